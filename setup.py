@@ -1,0 +1,31 @@
+"""Installs the ROS 2 package fep_language_robot (ament_python) and its executables."""
+
+from glob import glob
+
+from setuptools import setup
+
+PACKAGE = 'fep_language_robot'
+
+# Every executable: ROS nodes and the ``fep`` command line (``ros2 run fep_language_robot <exe>``).
+EXECUTABLES = {
+    'fep': 'fep_language_robot.cli:main',
+}
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=['fep_language_robot', 'fep_sim_bridge'],
+    package_data={'fep_language_robot': ['data/*']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
+        (f'share/{PACKAGE}', ['package.xml']),
+        (f'share/{PACKAGE}/params', sorted(glob('params/*.yaml'))),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='fep_language_robot maintainers',
+    maintainer_email='maintainers@fep-language-robot.org',
+    description='Language-grounded robot planning by active inference (PV-RNN), ROS 2 nodes.',
+    license='Apache-2.0',
+    entry_points={'console_scripts': [f'{k} = {v}' for k, v in EXECUTABLES.items()]},
+)

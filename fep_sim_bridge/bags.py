@@ -1,0 +1,440 @@
+"""rosbag2 bags in MCAP storage: writing, crash-safe reading and repair, without ROS.
+
+Bags are written with ``rosbags`` in the standard rosbag2 layout (a directory with
+``metadata.yaml`` version 9 and one ``.mcap`` file, CDR messages, ``ros2msg`` schemas), which is
+what ``ros2 bag play`` on Jazzy reads.  Chunks are zstd-compressed.
+
+Crash safety: rosbags writes ``metadata.yaml`` and the MCAP summary only on close, and keeps the
+current chunk in memory.  ``BagWriter`` therefore closes and flushes a chunk whenever it holds
+``chunk_bytes`` of messages or (if ``flush_s`` is set, as the recorder does) ``flush_s`` seconds
+have passed, so a process that dies loses at most the last unflushed chunk.  Reading never needs
+``metadata.yaml`` or the MCAP footer: ``read_raw`` streams the MCAP records from the start and
+stops cleanly at a truncated record, and ``repair`` rewrites a cut-off bag into a complete one.
+"""
+
+import json
+import os
+import shutil
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+TOPIC_TYPES = {'/joint_states': 'sensor_msgs/msg/JointState',
+               '/camera/image_raw': 'sensor_msgs/msg/Image',
+               '/task/episode': 'std_msgs/msg/String',
+               '/sim/scene': 'std_msgs/msg/String'}
+# A chunk is closed (compressed, written and flushed to the OS) when it holds this many bytes.
+CHUNK_BYTES = 1 << 20
+METADATA = 'metadata.yaml'
+BAG_VERSION = 9
+
+_typestore = None
+
+
+class BagError(ValueError):
+    """A bag that cannot be read or written; the message names the bag and the problem."""
+
+
+def typestore():
+    """Return the ROS 2 Jazzy message typestore of rosbags (created once)."""
+    global _typestore
+    if _typestore is None:
+        from rosbags.typesys import Stores, get_typestore
+        _typestore = get_typestore(Stores.ROS2_JAZZY)
+    return _typestore
+
+
+def serialize(msg, msgtype=None):
+    """Serialise a rosbags message object to CDR bytes (exact size, little endian)."""
+    return bytes(typestore().serialize_cdr(msg, msgtype or msg.__msgtype__))
+
+
+def deserialize(data, msgtype):
+    """Deserialise CDR bytes of ``msgtype`` (e.g. ``sensor_msgs/msg/Image``)."""
+    try:
+        return typestore().deserialize_cdr(data, msgtype)
+    except KeyError:
+        raise BagError(f'message type {msgtype} is not known to the Jazzy typestore') from None
+
+
+def _stamp(t_ns):
+    ts = typestore()
+    return ts.types['builtin_interfaces/msg/Time'](sec=int(t_ns // 10**9),
+                                                   nanosec=int(t_ns % 10**9))
+
+
+def _header(t_ns, frame_id=''):
+    return typestore().types['std_msgs/msg/Header'](stamp=_stamp(t_ns), frame_id=frame_id)
+
+
+def joint_state_msg(t_ns, names, positions, velocities):
+    """Return a ``sensor_msgs/msg/JointState`` stamped ``t_ns`` (no efforts)."""
+    return typestore().types['sensor_msgs/msg/JointState'](
+        header=_header(t_ns), name=list(names),
+        position=np.asarray(positions, dtype=np.float64),
+        velocity=np.asarray(velocities, dtype=np.float64),
+        effort=np.zeros(0, dtype=np.float64))
+
+
+def image_msg(t_ns, rgb, frame_id='camera'):
+    """Return a ``sensor_msgs/msg/Image`` in ``rgb8`` from a uint8 (H, W, 3) array."""
+    rgb = np.ascontiguousarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f'image must be uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}')
+    h, w, _ = rgb.shape
+    return typestore().types['sensor_msgs/msg/Image'](
+        header=_header(t_ns, frame_id), height=h, width=w, encoding='rgb8', is_bigendian=0,
+        step=w * 3, data=rgb.reshape(-1))
+
+
+def string_msg(text):
+    """Return a ``std_msgs/msg/String``."""
+    return typestore().types['std_msgs/msg/String'](data=str(text))
+
+
+class BagWriter:
+    """Write a rosbag2 bag (MCAP storage, zstd chunks) with rosbags; a context manager.
+
+    ``topics`` ({topic: msgtype}) are registered up front; ``write_raw`` registers others on
+    first use.  Thread-safe.  Leaving the ``with`` block closes the bag even on an exception or
+    Ctrl-C, so an interrupted job leaves a complete bag.  ``flush_s`` (seconds, None = only by
+    size) bounds what a crash can lose.
+    """
+
+    def __init__(self, path, topics=TOPIC_TYPES, compress=True, chunk_bytes=CHUNK_BYTES,
+                 flush_s=None):
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+        self.path = Path(path)
+        if self.path.exists():
+            raise BagError(f'{self.path} exists already; bags are never overwritten')
+        self.chunk_bytes = chunk_bytes
+        self.flush_s = flush_s
+        self._lock = threading.Lock()
+        self._last_flush = time.monotonic()
+        self._conns = {}
+        self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self._writer.open()
+        self._storage = self._writer.storage
+        if not (hasattr(self._storage, 'close_chunk') and hasattr(self._storage, 'chunk')):
+            raise BagError('this rosbags version has no MCAP chunk control; pin rosbags 0.11')
+        self.count = 0
+        for topic, msgtype in topics.items():
+            self.add_topic(topic, msgtype)
+
+    def add_topic(self, topic, msgtype, msgdef=None, rihs01=None):
+        """Register ``topic`` with ``msgtype`` (a Jazzy type, or one given by its definition)."""
+        with self._lock:
+            return self._add(topic, msgtype, msgdef, rihs01)
+
+    def _add(self, topic, msgtype, msgdef=None, rihs01=None):
+        conn = self._conns.get(topic)
+        if conn is None:
+            if msgdef is None and msgtype not in typestore().types:
+                raise BagError(f'message type {msgtype} of {topic} is not in the Jazzy typestore')
+            if msgdef is not None and rihs01 is None:
+                rihs01 = 'RIHS01_' + '0' * 64
+            conn = self._writer.add_connection(topic, msgtype, typestore=typestore(),
+                                               msgdef=msgdef, rihs01=rihs01)
+            self._conns[topic] = conn
+        elif conn.msgtype != msgtype:
+            raise BagError(f'{topic} was registered as {conn.msgtype}, not {msgtype}')
+        return conn
+
+    def write(self, topic, t_ns, msg):
+        """Write a rosbags message object on ``topic`` at time ``t_ns``."""
+        self.write_raw(topic, t_ns, serialize(msg), msg.__msgtype__)
+
+    def write_raw(self, topic, t_ns, data, msgtype=None):
+        """Write already-serialised CDR bytes; ``msgtype`` is needed for a new topic."""
+        with self._lock:
+            conn = self._conns.get(topic)
+            if conn is None or (msgtype and conn.msgtype != msgtype):
+                if msgtype is None:
+                    raise BagError(f'topic {topic} is not registered; give its msgtype')
+                conn = self._add(topic, msgtype)
+            self._writer.write(conn, int(t_ns), bytes(data))
+            self.count += 1
+            if self._storage.chunk.bio.tell() >= self.chunk_bytes or (
+                    self.flush_s is not None
+                    and time.monotonic() - self._last_flush >= self.flush_s):
+                self._flush()
+
+    def flush(self):
+        """Close the current chunk and hand it to the OS, so that it survives a crash."""
+        with self._lock:
+            if self._writer.storage is not None:
+                self._flush()
+
+    def _flush(self):
+        if self._storage.chunk.bio.tell():
+            self._storage.close_chunk()
+        self._storage.bio.flush()
+        self._last_flush = time.monotonic()
+
+    def close(self):
+        """Finish the MCAP file (summary, footer) and write ``metadata.yaml``; idempotent."""
+        with self._lock:
+            if self._writer.storage is not None:
+                self._writer.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    """One recorded message: topic, type, bag time (ns) and CDR bytes."""
+
+    topic: str
+    msgtype: str
+    t_ns: int
+    data: bytes
+
+
+def storage_files(path):
+    """Return ``(storage, [files])`` of a bag directory or a single ``.mcap`` / ``.db3`` file."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'no bag at {path}')
+    if path.is_file():
+        if path.suffix not in ('.mcap', '.db3'):
+            raise BagError(f'{path} is not a bag: expected a directory, .mcap or .db3 file')
+        return ('mcap' if path.suffix == '.mcap' else 'sqlite3'), [path]
+    meta = _read_metadata(path)
+    if meta is not None:
+        storage = meta.get('storage_identifier', 'mcap')
+        files = [path / f for f in meta.get('relative_file_paths', [])]
+        if all(f.exists() for f in files) and files:
+            return storage, files
+    for storage, ext in (('mcap', '.mcap'), ('sqlite3', '.db3')):
+        files = sorted(path.glob('*' + ext))
+        if files:
+            return storage, files
+    raise BagError(f'{path} holds no .mcap or .db3 file')
+
+
+def _read_metadata(path):
+    meta = Path(path) / METADATA
+    if not meta.exists():
+        return None
+    import yaml
+    try:
+        return yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
+    except (yaml.YAMLError, KeyError, TypeError) as e:
+        raise BagError(f'{meta} is not rosbag2 metadata: {e}') from None
+
+
+class _Truncated(Exception):
+    pass
+
+
+def _mcap_records(f, report):
+    """Yield MCAP records of ``f``; stop at a cut-off record and note it in ``report``."""
+    import zstandard
+    from mcap.exceptions import EndOfFile, McapError
+    from mcap.stream_reader import StreamReader
+    it = StreamReader(f, record_size_limit=1 << 32).records
+    while True:
+        try:
+            rec = next(it)
+        except StopIteration:
+            report['complete'] = True
+            return
+        except (EndOfFile, McapError, struct.error, zstandard.ZstdError, RuntimeError,
+                UnicodeDecodeError, EOFError, ValueError) as e:
+            report['complete'] = False
+            report['error'] = f'{type(e).__name__}: {e}'.strip(': ')
+            return
+        yield rec
+
+
+def read_raw(path, topics=None, report=None):
+    """Yield every ``BagMessage`` of a bag in file order, optionally only ``topics``.
+
+    Reads MCAP files record by record, so a bag without ``metadata.yaml`` or whose file was cut
+    off by a crash is read up to its last complete chunk; ``report`` (a dict, if given) gets
+    ``complete`` (False for a cut-off file) and ``error``.  sqlite3 bags are read with rosbags.
+    """
+    from mcap.records import Channel, Message, Schema
+    storage, files = storage_files(path)
+    wanted = None if topics is None else set(topics)
+    report = {} if report is None else report
+    report['complete'] = True
+    if storage == 'sqlite3':
+        yield from _read_sqlite(path, wanted)
+        return
+    if storage != 'mcap':
+        raise BagError(f'{path}: unsupported storage "{storage}" (mcap or sqlite3)')
+    for fname in files:
+        schemas, channels = {}, {}
+        part = {}
+        with open(fname, 'rb') as f:
+            try:
+                for rec in _mcap_records(f, part):
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec.name
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ''),
+                                            rec.message_encoding)
+                    elif isinstance(rec, Message):
+                        topic, msgtype, enc = channels.get(rec.channel_id, (None, None, None))
+                        if topic is None:
+                            raise BagError(f'{fname}: message on unknown channel '
+                                           f'{rec.channel_id}')
+                        if wanted is None or topic in wanted:
+                            if enc != 'cdr':
+                                raise BagError(f'{fname}: {topic} is {enc}-encoded, '
+                                               'expected cdr')
+                            yield BagMessage(topic, msgtype, rec.log_time, rec.data)
+            except FileNotFoundError:
+                raise BagError(f'{fname} vanished while reading') from None
+        if not part.get('complete', False):
+            report['complete'] = False
+            report['error'] = f'{fname.name}: cut off ({part.get("error")})'
+
+
+def _read_sqlite(path, wanted):
+    from rosbags.rosbag2 import Reader
+    with Reader(path) as reader:
+        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        for conn, t, data in reader.messages(connections=conns):
+            yield BagMessage(conn.topic, conn.msgtype, t, bytes(data))
+
+
+def read_messages(path, topics=None, report=None):
+    """Yield ``(topic, t_ns, message)`` with messages deserialised by the Jazzy typestore."""
+    for m in read_raw(path, topics, report):
+        yield m.topic, m.t_ns, deserialize(m.data, m.msgtype)
+
+
+def bag_summary(path):
+    """Return topics ({topic: {type, count}}), start/end times (ns) and completeness of a bag."""
+    report = {}
+    topics, t0, t1 = {}, None, None
+    for m in read_raw(path, report=report):
+        entry = topics.setdefault(m.topic, {'type': m.msgtype, 'count': 0})
+        entry['count'] += 1
+        t0 = m.t_ns if t0 is None else min(t0, m.t_ns)
+        t1 = m.t_ns if t1 is None else max(t1, m.t_ns)
+    path = Path(path)
+    has_meta = path.is_dir() and (path / METADATA).exists()
+    return {'topics': topics, 'start_ns': t0, 'end_ns': t1,
+            'complete': report['complete'] and (has_meta or path.is_file()),
+            'metadata': has_meta, 'error': report.get('error')}
+
+
+def repair(path):
+    """Rewrite a bag cut off by a crash into a complete one (MCAP summary and metadata.yaml).
+
+    Every message that can be read is kept, in order; the bag is rebuilt next to the original
+    and swapped in, so an interruption leaves either the old or the new bag.  Return the number
+    of messages kept.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise BagError(f'{path}: repair needs a bag directory')
+    storage, _ = storage_files(path)
+    if storage != 'mcap':
+        raise BagError(f'{path}: only mcap bags can be repaired')
+    tmp = path.with_name(path.name + '.repairing')
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    defs = _msgdefs(path)
+    n = 0
+    with BagWriter(tmp, topics={}) as w:
+        for m in read_raw(path):
+            if m.topic not in w._conns:
+                msgdef = None if m.msgtype in typestore().types else defs.get(m.msgtype)
+                w.add_topic(m.topic, m.msgtype, msgdef=msgdef)
+            w.write_raw(m.topic, m.t_ns, m.data)
+            n += 1
+    # rosbags names the file after the directory: rename it to the bag's name.
+    (tmp / f'{tmp.name}.mcap').rename(tmp / f'{path.name}.mcap')
+    meta = (tmp / METADATA).read_text().replace(f'{tmp.name}.mcap', f'{path.name}.mcap')
+    (tmp / METADATA).write_text(meta)
+    old = path.with_name(path.name + '.broken')
+    if old.exists():
+        shutil.rmtree(old)
+    os.replace(path, old)
+    os.replace(tmp, path)
+    shutil.rmtree(old)
+    return n
+
+
+def _msgdefs(path):
+    """Return {msgtype: ros2msg definition} from the MCAP schemas of a bag."""
+    from mcap.records import Schema
+    out = {}
+    for fname in storage_files(path)[1]:
+        with open(fname, 'rb') as f:
+            for rec in _mcap_records(f, {}):
+                if isinstance(rec, Schema):
+                    out[rec.name] = rec.data.decode()
+    return out
+
+
+def parse_marker(text):
+    """Parse an ``/task/episode`` marker (JSON with at least ``phase``); None if it is not one."""
+    try:
+        marker = json.loads(text)
+    except (json.JSONDecodeError, TypeError):
+        return None
+    if not isinstance(marker, dict) or marker.get('phase') not in ('start', 'end'):
+        return None
+    return marker
+
+
+@dataclass
+class Episode:
+    """One episode of a bag: the start and end markers and their bag times (ns)."""
+
+    start: dict
+    end: dict
+    t_start: int
+    t_end: int
+
+    @property
+    def sentence(self):
+        """The sentence of the episode as given in its start marker."""
+        return self.start.get('sentence', self.end.get('sentence'))
+
+    @property
+    def success(self):
+        """The end marker's verdict (False if the episode never ended)."""
+        return bool(self.end.get('success', False)) if self.end else False
+
+    @property
+    def complete(self):
+        """Whether the episode has an end marker."""
+        return self.end is not None
+
+
+def pair_episodes(markers):
+    """Pair ``(t_ns, marker)`` items into ``Episode``s: each start with the next end.
+
+    A start followed by another start, or by nothing (the bag was cut off), is an incomplete
+    episode (``end`` None, ``t_end`` the last time seen); an end without a start is ignored.
+    """
+    episodes, open_ep = [], None
+    for t, m in sorted(markers, key=lambda x: x[0]):
+        if m['phase'] == 'start':
+            if open_ep is not None:
+                episodes.append(open_ep)
+            open_ep = Episode(m, None, t, t)
+        elif open_ep is not None:
+            open_ep.end, open_ep.t_end = m, t
+            episodes.append(open_ep)
+            open_ep = None
+    if open_ep is not None:
+        episodes.append(open_ep)
+    return episodes

@@ -27,6 +27,28 @@ def cmd_splits(args):
         print(split.grid())
 
 
+def cmd_inspect(args):
+    """Print the episodes of a bag: sentence, frames, duration, success, seed."""
+    from fep_sim_bridge.bag_inspect import format_report, inspect_bag
+    from fep_sim_bridge.bags import BagError
+    try:
+        info = inspect_bag(args.bag, image_topic=args.image_topic,
+                           episode_topic=args.episode_topic)
+    except BagError as e:
+        raise CliError(str(e))
+    print(json.dumps(info) if args.json else format_report(info))
+
+
+def cmd_repair(args):
+    """Rewrite a bag cut off by a crash into a complete one."""
+    from fep_sim_bridge.bags import BagError, repair
+    try:
+        n = repair(args.bag)
+    except BagError as e:
+        raise CliError(str(e))
+    print(f'{args.bag}: rewritten with {n} messages')
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -42,6 +64,23 @@ def build_parser():
     p.add_argument('--seed', type=int, default=0, help='split seed (default 0)')
     p.add_argument('--json', action='store_true', help='print JSON instead of a grid')
     p.set_defaults(func=cmd_splits)
+
+    p = sub.add_parser('inspect', help='list the episodes in a bag',
+                       description='List the episodes in a rosbag2 bag (from its /task/episode '
+                                   'markers): sentence, frames, duration, success, seed. Reads '
+                                   'bags cut off by a crash too.')
+    p.add_argument('bag', help='bag directory (or .mcap file)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument('--image-topic', default='/camera/image_raw', help='camera topic')
+    p.add_argument('--episode-topic', default='/task/episode', help='episode marker topic')
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser('repair', help='make a bag cut off by a crash complete again',
+                       description='Rewrite a bag whose recorder died (no metadata.yaml, '
+                                   'truncated MCAP) into a complete bag with every readable '
+                                   'message, so that tools like ros2 bag play accept it.')
+    p.add_argument('bag', help='bag directory')
+    p.set_defaults(func=cmd_repair)
     return parser
 
 

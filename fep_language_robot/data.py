@@ -1,11 +1,52 @@
 """The dataset loader: rosbag2 bags of demonstrations in, model-ready tensors out.
 
 This is the one loader used by training, evaluation and the tests.
+
+Conventions (``load_bags``):
+
+- An episode runs from a ``phase: start`` marker on the episode topic (``std_msgs/String`` JSON
+  with ``sentence``, ``seed``, ``success``, ...) to the next ``phase: end`` marker.  It becomes
+  ``T`` evenly spaced instants from the start marker's bag time to the end marker's; at each the
+  camera frame and every joint take the message nearest in bag time (ties: the earlier one)
+  among those recorded between the two markers.  Bag time is the time a message was recorded
+  (the MCAP log time), the one clock every topic shares.
+- Frames: ``rgb8``, ``bgr8``, ``rgba8``, ``bgra8`` and ``mono8`` images of any size become RGB
+  at ``image_size`` x ``image_size`` (the whole image resized, cv2 ``INTER_AREA``).
+- Joints are picked by name in ``JOINT_NAMES`` order from any JointState messages on the joint
+  topic (other joints and other orders are fine; joints may come in separate messages) and
+  normalised to [0, 1] per joint.  Ranges are the per-joint min/max over the loaded episodes,
+  widened on each side by ``RANGE_MARGIN`` of the span, or more to make the range at least
+  ``MIN_SPAN`` wide, then cut back to the hardware limits ``JOINT_LIMITS`` (never inside the
+  data), unless ``joint_ranges`` is given.
+- Other topics are ignored.  Missing topics or joints, episodes with fewer than ``T`` messages
+  of a topic, NaN and unknown sentences raise ``DatasetError`` naming the bag and problem.
 """
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import numpy as np
 import torch
+
+from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES, normalise
+from fep_language_robot.language import SentenceError, encode, parse
+
+DEFAULT_JOINT_TOPIC = '/joint_states'
+DEFAULT_IMAGE_TOPIC = '/camera/image_raw'
+DEFAULT_EPISODE_TOPIC = '/task/episode'
+# Joint ranges from data: widened by this fraction of the data's span on each side, so that
+# plans slightly beyond the demonstrations stay inside [0, 1]...
+RANGE_MARGIN = 0.05
+# ... and at least this wide (radians, metres for the finger), so that a joint that never moves
+# does not divide by zero.
+MIN_SPAN = 0.01
+# Channels and the channel order that gives RGB, for each supported image encoding.
+ENCODINGS = {'rgb8': (3, [0, 1, 2]), 'bgr8': (3, [2, 1, 0]), 'rgba8': (4, [0, 1, 2]),
+             'bgra8': (4, [2, 1, 0]), 'mono8': (1, [0, 0, 0])}
+
+
+class DatasetError(ValueError):
+    """Bags that cannot become a dataset; the message names the bag and the problem."""
 
 
 @dataclass
@@ -34,3 +75,238 @@ class SequenceData:
         return SequenceData(self.frames[idx], self.joints[idx], self.joint_ranges,
                             self.words[idx], [self.sentences[i] for i in index],
                             [self.meta[i] for i in index] if self.meta else [])
+
+
+def bag_paths(paths):
+    """Expand ``paths`` (one or a list) into bags: a folder holding bag folders gives each."""
+    from fep_sim_bridge.bags import storage_files
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    out = []
+    for p in map(Path, paths):
+        if not p.exists():
+            raise DatasetError(f'no bag at {p}')
+        if p.is_dir() and not any(p.glob('*.mcap')) and not any(p.glob('*.db3')):
+            subs = sorted(d for d in p.iterdir() if d.is_dir()
+                          and (any(d.glob('*.mcap')) or any(d.glob('*.db3'))))
+            if not subs:
+                raise DatasetError(f'{p} is neither a bag nor a folder of bags')
+            out.extend(subs)
+        else:
+            storage_files(p)
+            out.append(p)
+    return out
+
+
+def compute_joint_ranges(q):
+    """Per-joint (low, high) ranges (J, 2) of joint values q (..., J); see ``RANGE_MARGIN``."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, len(JOINT_NAMES))
+    dmin, dmax = q.min(axis=0), q.max(axis=0)
+    margin = np.maximum(RANGE_MARGIN * (dmax - dmin), (MIN_SPAN - (dmax - dmin)) / 2)
+    lo = np.maximum(dmin - margin, np.minimum(JOINT_LIMITS[:, 0], dmin))
+    hi = np.minimum(dmax + margin, np.maximum(JOINT_LIMITS[:, 1], dmax))
+    return np.stack([lo, hi], axis=1)
+
+
+def image_to_rgb(msg, size=None):
+    """Turn a ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8) into uint8 RGB (H, W, 3).
+
+    With ``size``, resize to ``size`` x ``size`` with cv2 ``INTER_AREA``.
+    """
+    enc = msg.encoding.lower()
+    if enc not in ENCODINGS:
+        raise DatasetError(f'image encoding "{msg.encoding}" is not supported '
+                           f'(expected one of {", ".join(ENCODINGS)})')
+    ch, order = ENCODINGS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if h == 0 or w == 0 or step < w * ch or data.size < h * step:
+        raise DatasetError(f'image of {h}x{w} {enc} with step {step} holds only '
+                           f'{data.size} bytes')
+    img = data[:h * step].reshape(h, step)[:, :w * ch].reshape(h, w, ch)[:, :, order]
+    if size is not None and (h, w) != (size, size):
+        import cv2
+        img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(img)
+
+
+def nearest(times, targets):
+    """Index into sorted ``times`` of the nearest entry to each target (ties: the earlier)."""
+    times, targets = np.asarray(times), np.asarray(targets)
+    if len(times) == 1:
+        return np.zeros(len(targets), dtype=np.int64)
+    i = np.clip(np.searchsorted(times, targets), 1, len(times) - 1)
+    return np.where(targets - times[i - 1] <= times[i] - targets, i - 1, i)
+
+
+def sample_times(t_start, t_end, T):
+    """``T`` evenly spaced bag times (int64 ns) from ``t_start`` to ``t_end`` inclusive."""
+    k = np.arange(T, dtype=np.int64)
+    return t_start + (k * (t_end - t_start)) // max(T - 1, 1)
+
+
+@dataclass
+class _BagIndex:
+    """What the first pass over a bag finds: markers, joint samples and image times."""
+
+    topics: dict = field(default_factory=dict)
+    markers: list = field(default_factory=list)
+    joints: dict = field(default_factory=dict)
+    image_times: list = field(default_factory=list)
+
+
+def _index_bag(path, joint_topic, image_topic, episode_topic):
+    from fep_sim_bridge.bags import deserialize, parse_marker, read_raw
+    idx = _BagIndex(joints={name: ([], []) for name in JOINT_NAMES})
+    wanted = set(JOINT_NAMES)
+    for m in read_raw(path):
+        idx.topics.setdefault(m.topic, m.msgtype)
+        if m.topic == joint_topic:
+            msg = deserialize(m.data, m.msgtype)
+            if len(msg.position) != len(msg.name):
+                raise DatasetError(f'{path}: a JointState on {joint_topic} has '
+                                   f'{len(msg.name)} names but {len(msg.position)} positions')
+            for name, q in zip(msg.name, msg.position):
+                if name in wanted:
+                    idx.joints[name][0].append(m.t_ns)
+                    idx.joints[name][1].append(float(q))
+        elif m.topic == image_topic:
+            idx.image_times.append(m.t_ns)
+        elif m.topic == episode_topic:
+            marker = parse_marker(deserialize(m.data, m.msgtype).data)
+            if marker is not None:
+                idx.markers.append((m.t_ns, marker))
+    return idx
+
+
+def _check_bag(path, idx, joint_topic, image_topic, episode_topic):
+    expected = {joint_topic: 'sensor_msgs/msg/JointState', image_topic: 'sensor_msgs/msg/Image',
+                episode_topic: 'std_msgs/msg/String'}
+    missing = [t for t in expected if t not in idx.topics]
+    if missing:
+        raise DatasetError(f'{path}: missing topic(s) {", ".join(missing)}; the bag has '
+                           f'{", ".join(sorted(idx.topics)) or "no topics"}')
+    for topic, msgtype in expected.items():
+        if idx.topics[topic] != msgtype:
+            raise DatasetError(f'{path}: {topic} is {idx.topics[topic]}, expected {msgtype}')
+    absent = [n for n in JOINT_NAMES if not idx.joints[n][0]]
+    if absent:
+        raise DatasetError(f'{path}: missing joint(s) {", ".join(absent)} on {joint_topic}; '
+                           f'needed: {", ".join(JOINT_NAMES)}')
+
+
+def _window(times, t0, t1):
+    """Return the slice of sorted ``times`` within [t0, t1]."""
+    return slice(int(np.searchsorted(times, t0, 'left')),
+                 int(np.searchsorted(times, t1, 'right')))
+
+
+def _sample_episode(path, k, ep, idx, T, what):
+    """Pick, for each of the T instants, the image ordinal and every joint's value."""
+    targets = sample_times(ep.t_start, ep.t_end, T)
+    img_t, img_order = idx.image_times
+    win = _window(img_t, ep.t_start, ep.t_end)
+    n_frames = win.stop - win.start
+    if n_frames < T:
+        raise DatasetError(f'{path}: episode {k} ({what}) has {n_frames} camera frames between '
+                           f'its markers, fewer than T={T}')
+    images = img_order[win][nearest(img_t[win], targets)]
+    q = np.empty((T, len(JOINT_NAMES)))
+    for j, name in enumerate(JOINT_NAMES):
+        t, v = idx.joints[name]
+        w = _window(t, ep.t_start, ep.t_end)
+        if w.stop - w.start < T:
+            raise DatasetError(f'{path}: episode {k} ({what}) has {w.stop - w.start} samples '
+                               f'of {name} between its markers, fewer than T={T}')
+        bad = np.flatnonzero(~np.isfinite(v[w]))
+        if len(bad):
+            raise DatasetError(f'{path}: episode {k} ({what}): {name} is {v[w][bad[0]]} at '
+                               f'{(t[w][bad[0]] - ep.t_start) / 1e9:.3f} s')
+        q[:, j] = v[w][nearest(t[w], targets)]
+    return images, q, n_frames
+
+
+def _decode_images(path, image_topic, wanted, image_size):
+    """Second pass: decode the image messages whose ordinals are in ``wanted``."""
+    from fep_sim_bridge.bags import deserialize, read_raw
+    out = {}
+    for i, m in enumerate(read_raw(path, [image_topic])):
+        if i in wanted:
+            try:
+                out[i] = image_to_rgb(deserialize(m.data, m.msgtype), image_size)
+            except DatasetError as e:
+                raise DatasetError(f'{path}: {image_topic}: {e}') from None
+    return out
+
+
+def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=True,
+              joint_topic=DEFAULT_JOINT_TOPIC, image_topic=DEFAULT_IMAGE_TOPIC,
+              episode_topic=DEFAULT_EPISODE_TOPIC):
+    """Load the episodes of rosbag2 bags as a ``SequenceData`` (see the module docstring).
+
+    ``paths``: a bag, a folder of bags, or a list of them.  ``joint_ranges`` (J, 2): use these
+    ranges (a checkpoint's) instead of computing them.  ``require_success``: skip episodes whose
+    end marker does not say ``success: true``.  Episodes without an end marker (a cut-off bag)
+    are always skipped.
+    """
+    from fep_sim_bridge.bags import BagError, pair_episodes
+    if T < 2:
+        raise DatasetError(f'T must be at least 2, got {T}')
+    frames, joints, words, sentences, meta = [], [], [], [], []
+    skipped = {'incomplete': 0, 'unsuccessful': 0}
+    for path in bag_paths(paths):
+        try:
+            idx = _index_bag(path, joint_topic, image_topic, episode_topic)
+        except BagError as e:
+            raise DatasetError(str(e)) from None
+        _check_bag(path, idx, joint_topic, image_topic, episode_topic)
+        for name in JOINT_NAMES:
+            t, v = (np.asarray(a) for a in idx.joints[name])
+            order = np.argsort(t, kind='stable')
+            idx.joints[name] = (t[order], v[order])
+        img_t = np.asarray(idx.image_times, dtype=np.int64)
+        order = np.argsort(img_t, kind='stable')
+        idx.image_times = (img_t[order], order)
+        picks = []
+        for k, ep in enumerate(pair_episodes(idx.markers)):
+            if not ep.complete:
+                skipped['incomplete'] += 1
+                continue
+            if require_success and not ep.success:
+                skipped['unsuccessful'] += 1
+                continue
+            what = f'"{ep.sentence}"'
+            try:
+                task = parse(ep.sentence)
+            except SentenceError as e:
+                raise DatasetError(f'{path}: episode {k}: {e}') from None
+            images, q, n_frames = _sample_episode(path, k, ep, idx, T, what)
+            picks.append(images)
+            joints.append(q)
+            words.append(encode(task))
+            sentences.append(task.sentence)
+            info = {key: v for key, v in ep.start.items() if key != 'phase'}
+            info.update({key: v for key, v in ep.end.items() if key != 'phase'})
+            info.update(bag=str(path), episode=k, t_start_ns=int(ep.t_start),
+                        t_end_ns=int(ep.t_end), n_frames=int(n_frames))
+            meta.append(info)
+        wanted = set(int(i) for p in picks for i in p)
+        decoded = _decode_images(path, image_topic, wanted, image_size)
+        for p in picks:
+            frames.append(np.stack([decoded[int(i)] for i in p]).transpose(0, 3, 1, 2))
+    if not frames:
+        raise DatasetError(f'no usable episodes in {paths} (skipped {skipped["incomplete"]} '
+                           f'incomplete, {skipped["unsuccessful"]} unsuccessful)')
+    q = np.stack(joints)
+    if joint_ranges is None:
+        ranges = compute_joint_ranges(q)
+    else:
+        ranges = np.asarray(joint_ranges, dtype=np.float64)
+        if ranges.shape != (len(JOINT_NAMES), 2) or not (ranges[:, 1] > ranges[:, 0]).all():
+            raise DatasetError(f'joint_ranges must be ({len(JOINT_NAMES)}, 2) with high > low, '
+                               f'got {ranges.tolist()}')
+    return SequenceData(frames=torch.from_numpy(np.stack(frames)),
+                        joints=torch.from_numpy(normalise(q, ranges).astype(np.float32)),
+                        joint_ranges=torch.from_numpy(ranges.astype(np.float32)),
+                        words=torch.from_numpy(np.stack(words)), sentences=sentences,
+                        meta=meta)

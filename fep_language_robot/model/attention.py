@@ -1,0 +1,155 @@
+"""Visual attention, its inverse, and the two visual working memories (paper eqs. 1, 16-22).
+
+The attention transformer is an affine spatial transformer parameterised by a scale s (fraction
+of the image width the window covers) and a focal position (cx, cy) in [-1, 1] image coordinates:
+it samples a ``glimpse_size`` window of the ``image_size`` image (64 -> 40 at s = 1 is the paper's
+0.625 downscale).  Its inverse maps the window back into image space with zeros outside it, so that
+inverse-attended masks leave the image outside the window to VWM-1.  (The authors' code uses a
+foveated warp instead; the paper describes scale and focal position, which this is.)
+
+VWM-2 lives in window space and is moved by its own affine transform (scale and shift, identity
+at zero parameters).  The fusion of equations 19-22, with masks from the visual decoder:
+
+- eq. 21: v_att = g_net * v_net + (1 - g_net) * TRAN(vwm2)
+- eq. 22: v_pred = g_pred * ATT^-1(v_att) + (1 - g_pred) * vwm1      (masks inverse-attended)
+- eq. 19: vwm1' = (1 - g_vwm1) * vwm1 + g_vwm1 * ATT^-1(v_att)
+- eq. 20: vwm2' = g_vwm2 * TRAN(vwm2) + (1 - g_vwm2) * v_att
+
+Ablations drop a memory (its masks and fusion disappear) or the attention (the window is then the
+fixed whole image, a plain resize).
+"""
+
+import math
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+# theta (B, 6) = params (B, 3) @ _AFFINE: (s, x, y) -> [[s, 0, x], [0, s, y]].
+_AFFINE = torch.tensor([[1., 0., 0., 0., 1., 0.],
+                        [0., 0., 1., 0., 0., 0.],
+                        [0., 0., 0., 0., 0., 1.]])
+ALIGN = False  # grid convention of affine_grid / grid_sample
+
+
+def affine_theta(params):
+    """Turn (scale, x, y) rows (B, 3) into affine matrices (B, 2, 3)."""
+    return (params @ _AFFINE.to(params)).view(-1, 2, 3)
+
+
+def inverse_params(params):
+    """Return the (scale, x, y) of the inverse map of ``params``: (1/s, -x/s, -y/s)."""
+    inv_s = params[:, :1].reciprocal()
+    return torch.cat([inv_s, -params[:, 1:] * inv_s], 1)
+
+
+def warp(img, params, size):
+    """Sample ``img`` (B, C, H, W) through the affine map of ``params`` into (B, C, size, size)."""
+    grid = F.affine_grid(affine_theta(params), (img.shape[0], img.shape[1], size, size),
+                         align_corners=ALIGN)
+    return F.grid_sample(img, grid, align_corners=ALIGN)
+
+
+class Attention(nn.Module):
+    """Map the raw attention readout (B, 3) to (scale, x, y) and apply it or its inverse.
+
+    scale = s_min + (1 - s_min) * sigmoid(raw_0); (x, y) = (1 - scale) * tanh(raw_1, raw_2) keeps
+    the window inside the image (a choice; the paper gives no parameterisation).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.image_size, self.glimpse_size = cfg.image_size, cfg.glimpse_size
+        self.s_min = cfg.att_scale_min
+        frac = (cfg.att_scale_init - self.s_min) / (1.0 - self.s_min)
+        self.init_bias = [math.log(frac / (1.0 - frac)), 0.0, 0.0]
+
+    def params(self, raw):
+        """Return (scale, x, y) (B, 3) from the raw readout."""
+        s = self.s_min + (1.0 - self.s_min) * torch.sigmoid(raw[:, :1])
+        return torch.cat([s, (1.0 - s) * torch.tanh(raw[:, 1:])], 1)
+
+    def glimpse(self, img, params):
+        """Return the attended window of ``img`` (B, C, G, G)."""
+        return warp(img, params, self.glimpse_size)
+
+    def inverse(self, win, params):
+        """Map a window (B, C, G, G) back to image space (B, C, N, N), zero outside it."""
+        return warp(win, inverse_params(params), self.image_size)
+
+    @staticmethod
+    def focus(params):
+        """Return the focal position (B, 2) as (x, y) in [0, 1] image coordinates."""
+        return (params[:, 1:] + 1.0) * 0.5
+
+
+class FixedWindow(nn.Module):
+    """The no-attention ablation: the window is always the whole image (a bilinear resize)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.image_size, self.glimpse_size = cfg.image_size, cfg.glimpse_size
+
+    def params(self, batch, like):
+        """Return identity (1, 0, 0) parameters for ``batch`` rows."""
+        return like.new_tensor([1.0, 0.0, 0.0]).expand(batch, 3)
+
+    def glimpse(self, img, params):
+        """Return the whole image resized to the window resolution."""
+        return warp(img, params, self.glimpse_size)
+
+    def inverse(self, win, params):
+        """Return the window resized back to the image resolution."""
+        return warp(win, params, self.image_size)
+
+    @staticmethod
+    def focus(params):
+        """Return the image centre."""
+        return (params[:, 1:] + 1.0) * 0.5
+
+
+class VWM2Transform(nn.Module):
+    """The affine transform TRAN of VWM-2: scale exp(r * tanh(raw_0)), shift r' * tanh(raw_1:3)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.size = cfg.glimpse_size
+        self.scale_range, self.shift_range = cfg.vwm2_scale_range, cfg.vwm2_shift_range
+
+    def params(self, raw):
+        """Return (scale, x, y) of the transform from the raw readout (identity at zero)."""
+        t = torch.tanh(raw)
+        return torch.cat([torch.exp(self.scale_range * t[:, :1]), self.shift_range * t[:, 1:]], 1)
+
+    def forward(self, vwm2, params):
+        """Return TRAN(vwm2)."""
+        return warp(vwm2, params, self.size)
+
+
+def fuse(cfg, v_net, masks, vwm1, vwm2, tran, att, att_params):
+    """Apply equations 19-22; return (v_pred, vwm1', vwm2').
+
+    ``masks`` holds, in order, (g_net, g_vwm2) when VWM-2 is used, then (g_vwm1, g_pred) when VWM-1
+    is used.  ``tran`` is TRAN(vwm2) (None without VWM-2).  Absent memories come back as None.
+    """
+    m = 0
+    if cfg.use_vwm2:
+        g_net, g_vwm2 = masks[:, 0:1], masks[:, 1:2]
+        v_att = torch.lerp(tran, v_net, g_net)                     # eq. 21
+        vwm2 = torch.lerp(v_att, tran, g_vwm2)                     # eq. 20
+        m = 2
+    else:
+        v_att = v_net
+    if cfg.use_vwm1:
+        back = att.inverse(torch.cat([v_att, masks[:, m:m + 2]], 1), att_params)
+        v_back, g_vwm1, g_pred = back[:, :3], back[:, 3:4], back[:, 4:5]
+        v_pred = torch.lerp(vwm1, v_back, g_pred)                  # eq. 22
+        vwm1 = torch.lerp(vwm1, v_back, g_vwm1)                    # eq. 19
+    else:
+        v_pred = att.inverse(v_att, att_params)
+    return v_pred, vwm1, (vwm2 if cfg.use_vwm2 else None)
+
+
+def n_masks(cfg):
+    """Return the number of mask channels the decoder needs for this configuration."""
+    return 2 * int(cfg.use_vwm1) + 2 * int(cfg.use_vwm2)

@@ -1,0 +1,189 @@
+"""The model and training configuration: one flat dataclass, read from ``params/<preset>.yaml``.
+
+Every size and hyper-parameter of the model, the loss and the training loop lives here, so that a
+checkpoint stores its whole configuration as a plain dict and ``--set key=value`` can change any
+of them.  Where the paper is silent the default is the choice made for this project and the
+comment says so.
+"""
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+
+import yaml
+
+PARAMS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(
+    os.path.abspath(__file__)))), 'params')
+# The installed package keeps the YAML files under share/; fall back to it when run installed.
+_SHARE_PARAMS = os.path.join('share', 'fep_language_robot', 'params')
+
+
+class ConfigError(ValueError):
+    """A configuration problem: unknown preset, unknown key or a value of the wrong type."""
+
+
+@dataclass
+class Config:
+    """All sizes and hyper-parameters (defaults: the paper's model, ``params/paper.yaml``)."""
+
+    # --- data ---
+    T: int = 50                      # frames per sequence; the rollout runs T - 1 steps
+    image_size: int = 64             # observed frames are image_size x image_size RGB
+    n_joints: int = 6
+    n_words: int = 5                 # word steps of a sentence
+    n_vocab: int = 20
+    # --- vision (ConvLSTM) ---
+    glimpse_size: int = 40           # attention window resolution (64 -> 40: factor 0.625)
+    vision_channels: list = field(default_factory=lambda: [16, 32, 64])
+    kernel: int = 5                  # conv kernel (stride 2 up, padding kernel // 2)
+    deconv_kernel: int = 6           # transposed conv kernel (stride 2 down, padding 2)
+    # --- proprioception (LSTM) ---
+    proprio_units: list = field(default_factory=lambda: [256, 128, 64])
+    n_ref: int = 10                  # softmax code: reference points per joint on [0, 1]
+    ref_var: float = 0.01            # p_k ~ exp(-(c_k - x)^2 / ref_var)
+    readout_hidden: int = 256        # MLP readouts: one hidden layer + LayerNorm + ReLU
+    # --- attention and visual working memories ---
+    use_attention: bool = True       # ablation: False = fixed full-image window (resize only)
+    use_vwm1: bool = True            # ablation: False = no image-space memory
+    use_vwm2: bool = True            # ablation: False = no attended-space memory
+    att_scale_min: float = 0.2       # window scale (fraction of the image) in (min, 1)
+    att_scale_init: float = 0.9      # initial window scale (choice: near the whole image)
+    vwm2_scale_range: float = 0.5    # VWM-2 transform: scale = exp(range * tanh(raw))
+    vwm2_shift_range: float = 0.5    # VWM-2 transform: shift = range * tanh(raw) (of half-width)
+    # --- associative PV-RNN (MTRNN cell) ---
+    d_dim: int = 256
+    z_dim: int = 20
+    tau: float = 50.0                # time constant (paper silent; the authors' code: 50)
+    # --- language ---
+    lang_units: int = 40
+    pb_dim: int = 10
+    # --- loss (equation 31) ---
+    w: float = 0.05                  # meta-prior on the KL for steps t >= 2
+    w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
+    k: float = 100.0                 # binding coefficient
+    vision_weight: float = 1.0       # scale of L_v (mean over pixels, summed over steps)
+    joint_weight: float = 1.0        # scale of L_m (KL summed over codes, mean over joints)
+    language_weight: float = 1.0     # scale of L_S (squared error, summed over words and vocab)
+    focal_alpha: float = 1.0         # S1 focal weighting: c = focal_base + alpha * dist^2
+    focal_base: float = 1.0          # (choice: base 1 keeps the focal region in the loss)
+    focal_epochs: int = -1           # use the focal weighting for the first N epochs (-1: all)
+    # --- rollout ---
+    obs_ratio: float = 0.1           # closed-loop inputs: obs_ratio * obs + (1 - ratio) * pred
+    closed_loop_from: int = 2        # first step (1-based) that mixes in the own prediction
+    # --- training ---
+    epochs: int = 5000
+    batch_size: int = 5
+    lr: float = 5.0e-4               # Adam, weights
+    lr_table: float = 1.5e-2         # Adam, per-sequence A and PB (authors: 30 x lr)
+    weight_decay: float = 1.0e-5     # weights only (authors' code)
+    grad_clip: float = 0.2           # l2 norm clip, weights and table clipped separately
+    a_sigma_init: float = 0.0        # initial A_sigma (log std of the posterior)
+    pb_init_std: float = 0.1         # PB rows start as N(0, std): distinct per sequence
+    checkpoint_every: int = 50       # epochs between checkpoints
+    num_threads: int = 0             # torch threads (0: leave torch's default)
+    compile: bool = False            # torch.compile the step function
+
+    @property
+    def steps(self):
+        """Return the number of rollout steps of a full sequence (frame t predicts t + 1)."""
+        return self.T - 1
+
+    def to_dict(self):
+        """Return the configuration as plain data (for checkpoints and JSON)."""
+        return dataclasses.asdict(self)
+
+    def validate(self):
+        """Raise ConfigError if values are inconsistent."""
+        if len(self.vision_channels) != len(self.proprio_units):
+            raise ConfigError('vision_channels and proprio_units need the same number of layers, '
+                              f'got {len(self.vision_channels)} and {len(self.proprio_units)}')
+        size = self.glimpse_size
+        for _ in self.vision_channels:
+            if size % 2:
+                raise ConfigError(f'glimpse_size {self.glimpse_size} must stay even through '
+                                  f'{len(self.vision_channels)} stride-2 layers')
+            size //= 2
+        if self.T < 2:
+            raise ConfigError(f'T must be at least 2, got {self.T}')
+        if not 0.0 <= self.obs_ratio <= 1.0:
+            raise ConfigError(f'obs_ratio must be in [0, 1], got {self.obs_ratio}')
+        return self
+
+
+FIELDS = {f.name: f for f in dataclasses.fields(Config)}
+
+
+def _coerce(key, value):
+    """Check ``value`` against the type of field ``key``; return it (ints promoted to float)."""
+    default = getattr(Config(), key)
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, list):
+        ok = isinstance(value, list) and all(isinstance(v, int) for v in value)
+    else:  # pragma: no cover
+        ok = True
+    if not ok:
+        raise ConfigError(f'{key} must be of type {type(default).__name__} '
+                          f'(like {default!r}), got {value!r}')
+    return value
+
+
+def from_dict(values, where='config'):
+    """Build a Config from a dict, refusing unknown keys by name."""
+    unknown = sorted(set(values) - set(FIELDS))
+    if unknown:
+        raise ConfigError(f'unknown key{"s" if len(unknown) > 1 else ""} '
+                          f'{", ".join(unknown)} in {where}; valid keys: '
+                          f'{", ".join(FIELDS)}')
+    return Config(**{k: _coerce(k, v) for k, v in values.items()}).validate()
+
+
+def preset_path(preset):
+    """Return the YAML file of a preset name (or the path itself if it is a file)."""
+    if os.path.isfile(preset):
+        return preset
+    for root in (PARAMS_DIR, os.path.join(os.sys.prefix, _SHARE_PARAMS)):
+        path = os.path.join(root, f'{preset}.yaml')
+        if os.path.isfile(path):
+            return path
+    names = sorted(n[:-5] for n in os.listdir(PARAMS_DIR)
+                   if n.endswith('.yaml') and n[:-5] in PRESETS) if os.path.isdir(PARAMS_DIR) \
+        else list(PRESETS)
+    raise ConfigError(f'unknown preset "{preset}", expected one of {", ".join(names)}')
+
+
+PRESETS = ('paper', 'cpu')
+
+
+def parse_overrides(items):
+    """Turn ``['key=value', ...]`` into a dict with values typed as YAML (``3``, ``[1, 2]``)."""
+    out = {}
+    for item in items or ():
+        key, sep, text = item.partition('=')
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f'--set expects key=value, got "{item}"')
+        try:
+            out[key] = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ConfigError(f'--set {key}: value "{text}" is not valid YAML ({e})')
+    return out
+
+
+def load_config(preset='paper', overrides=None):
+    """Read ``params/<preset>.yaml`` and apply ``overrides`` (a dict or ``key=value`` strings)."""
+    path = preset_path(preset)
+    with open(path) as f:
+        values = yaml.safe_load(f) or {}
+    if not isinstance(values, dict):
+        raise ConfigError(f'{path} must hold a mapping of key: value')
+    from_dict(values, where=path)
+    if overrides is not None and not isinstance(overrides, dict):
+        overrides = parse_overrides(overrides)
+    values.update(overrides or {})
+    return from_dict(values, where=f'{path} + --set overrides')

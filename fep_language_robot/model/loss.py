@@ -1,0 +1,92 @@
+"""The free energy of equation 31, each term returned separately.
+
+Reductions (the paper writes sums without saying over what; these are the choices, all summed over
+the rollout steps and averaged over the batch):
+
+- vision L_v: squared error of frames in [-1, 1], averaged over channels and pixels, weighted per
+  pixel by the focal weighting c_att of S1: c = focal_base + focal_alpha * |focus - pixel|^2 with
+  positions in [0, 1].  The focus keeps its gradient, which pulls the attention toward large
+  errors (what the authors' code does with an auxiliary loss); ``focal=False`` gives plain MSE.
+- joints L_m: KL(target code || predicted code) summed over the reference points, averaged over
+  the joints.
+- language L_S: squared error between one-hot words and the softmax, summed over word steps and
+  vocabulary (eq. 27; one sentence per sequence, so not summed over steps).
+- binding L_pb: k * sum_t mean_dims (PB-tilde_t - PB)^2.
+- kl: sum over z of KL(q || p) at each step, weighted by ``w_first`` at step 1 and ``w`` after
+  (true Gaussian KL with standard deviations; the authors' code mixed variances and stds).
+
+``total`` is vision_weight * L_v + joint_weight * L_m + language_weight * L_S + L_pb + kl.
+"""
+
+import torch
+import torch.nn.functional as F
+
+TERMS = ('vision', 'joints', 'language', 'binding', 'kl')
+
+
+def gaussian_kl(mu_q, sigma_q, mu_p, sigma_p):
+    """Return KL(N(mu_q, sigma_q^2) || N(mu_p, sigma_p^2)) element-wise."""
+    ratio = (sigma_q / sigma_p) ** 2
+    return 0.5 * (ratio + ((mu_q - mu_p) / sigma_p) ** 2 - 1.0 - torch.log(ratio))
+
+
+def focal_weights(focus, size, alpha, base):
+    """Return c_att (B, S, size, size) from focal positions (B, S, 2) as (x, y) in [0, 1]."""
+    pos = torch.arange(size, device=focus.device, dtype=focus.dtype) / size
+    dx = (focus[..., 0:1] - pos) ** 2      # (B, S, W)
+    dy = (focus[..., 1:2] - pos) ** 2      # (B, S, H)
+    return base + alpha * (dy.unsqueeze(-1) + dx.unsqueeze(-2))
+
+
+def vision_error(pred, target, focus=None, alpha=0.0, base=1.0):
+    """Return L_v per sequence (B,): focal-weighted MSE per step, summed over steps."""
+    err = (pred - target).pow(2).mean(2)  # (B, S, H, W)
+    if focus is not None and alpha:
+        err = err * focal_weights(focus, err.shape[-1], alpha, base)
+    return err.mean((-2, -1)).sum(1)
+
+
+def joint_error(logp, target_codes):
+    """Return L_m per sequence (B,): KL(target || prediction) of the joint codes."""
+    kl = target_codes * (torch.log(target_codes.clamp_min(1e-12)) - logp)
+    return kl.sum(-1).mean(-1).sum(1)
+
+
+def language_error(word_logits, words):
+    """Return L_S per sequence (B,) against word indices (B, n_words)."""
+    target = F.one_hot(words, word_logits.shape[-1]).to(word_logits.dtype)
+    return (torch.softmax(word_logits, -1) - target).pow(2).sum((-2, -1))
+
+
+def binding_error(pb_tilde, pb):
+    """Return sum_t mean_dims (PB-tilde_t - PB)^2 per sequence (B,), without k."""
+    return (pb_tilde - pb.unsqueeze(1)).pow(2).mean(-1).sum(1)
+
+
+def kl_term(out, w, w_first):
+    """Return the weighted complexity term per sequence (B,)."""
+    kl = gaussian_kl(out.mu_q, out.sigma_q, out.mu_p, out.sigma_p).sum(-1)  # (B, S)
+    weights = torch.full_like(kl[0], w)
+    weights[0] = w_first
+    return (kl * weights).sum(1)
+
+
+def free_energy(cfg, out, frames, codes, words, pb, focal=True):
+    """Return a dict of the loss terms (batch means) and their weighted ``total``.
+
+    ``out``: a ``Rollout`` of S steps; ``frames`` (B, S, 3, N, N) the observed frames 1..S in
+    [-1, 1]; ``codes`` (B, S, J, R) the observed joint codes of frames 1..S; ``words`` (B, 5);
+    ``pb`` (B, pb_dim).
+    """
+    focus = (out.attention[..., 1:] + 1.0) * 0.5 if focal else None
+    terms = {
+        'vision': vision_error(out.frames, frames, focus, cfg.focal_alpha, cfg.focal_base),
+        'joints': joint_error(out.joint_logp, codes),
+        'language': language_error(out.word_logits, words),
+        'binding': cfg.k * binding_error(out.pb_tilde, pb),
+        'kl': kl_term(out, cfg.w, cfg.w_first),
+    }
+    terms = {k: v.mean() for k, v in terms.items()}
+    terms['total'] = (cfg.vision_weight * terms['vision'] + cfg.joint_weight * terms['joints']
+                      + cfg.language_weight * terms['language'] + terms['binding'] + terms['kl'])
+    return terms

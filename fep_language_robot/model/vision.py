@@ -1,0 +1,103 @@
+"""The visual pathway: stacked ConvLSTM layers with layer-normalised gates (paper eq. 7).
+
+Layer l receives bottom-up input from layer l-1 at the same step (a stride-2 convolution halves
+the resolution), top-down input from layer l+1 at the previous step (a stride-2 transposed
+convolution doubles it; the top layer gets the associative state a_{t-1} instead) and a lateral
+input from proprioceptive layer l at the previous step.  Vector inputs (lateral, associative) are
+projected to gate maps by one linear map, which equals a transposed convolution whose kernel covers
+the whole map (the paper: "kernel sizes selected to match the feature dimensionality").
+"""
+
+import torch
+from torch import nn
+
+N_GATES = 4  # input, forget, output, candidate
+
+
+def lstm_update(pre, c, units_dim=1):
+    """Apply the LSTM cell non-linearities to gate pre-activations; return (h, c).
+
+    The gates are stacked along ``units_dim`` in the order input, forget, output, candidate.
+    """
+    n = pre.shape[units_dim] // N_GATES
+    sig = torch.sigmoid(pre.narrow(units_dim, 0, 3 * n))
+    i, f, o = sig.chunk(3, units_dim)
+    g = torch.tanh(pre.narrow(units_dim, 3 * n, n))
+    c = torch.addcmul(f * c, i, g)
+    return o * torch.tanh(c), c
+
+
+def deconv_padding(kernel):
+    """Return the padding that makes a stride-2 transposed conv exactly double the size."""
+    return (kernel - 2) // 2
+
+
+class ConvLSTMLayer(nn.Module):
+    """One ConvLSTM layer at ``size`` x ``size`` with ``channels`` maps.
+
+    ``in_channels``: channels of the bottom-up input (at twice the resolution).
+    ``topdown_channels``: channels of the layer above (at half the resolution), or 0 for the top
+    layer, whose top-down input is the vector part.  ``vec_dim``: size of the vector inputs
+    (lateral proprioceptive state, plus the associative state for the top layer).
+    """
+
+    def __init__(self, in_channels, channels, size, kernel, deconv_kernel, topdown_channels,
+                 vec_dim):
+        super().__init__()
+        self.channels, self.size = channels, size
+        gates = N_GATES * channels
+        self.conv_in = nn.Conv2d(in_channels, gates, kernel, stride=2, padding=kernel // 2)
+        self.conv_h = nn.Conv2d(channels, gates, kernel, padding=kernel // 2, bias=False)
+        self.topdown = (nn.ConvTranspose2d(topdown_channels, gates, deconv_kernel, stride=2,
+                                           padding=deconv_padding(deconv_kernel), bias=False)
+                        if topdown_channels else None)
+        self.vec = nn.Linear(vec_dim, gates * size * size, bias=False)
+        # Layer normalisation of each gate's pre-activation over (channels, height, width).
+        self.norm = nn.GroupNorm(N_GATES, gates)
+
+    def forward(self, x, vec, h, c, topdown=None):
+        """Return (h, c) at this step from the bottom-up input and the previous-step inputs."""
+        pre = self.conv_in(x) + self.conv_h(h)
+        pre = pre + self.vec(vec).view(-1, N_GATES * self.channels, self.size, self.size)
+        if self.topdown is not None:
+            pre = pre + self.topdown(topdown)
+        return lstm_update(self.norm(pre), c)
+
+
+class VisionPathway(nn.Module):
+    """The stack of ConvLSTM layers and the decoder of the attended image and the masks.
+
+    The decoder is one transposed convolution from the lowest layer to the glimpse resolution with
+    3 RGB channels (tanh, eq. 16) and ``n_masks`` sigmoid mask channels (eqs. 17-18); each output
+    channel has its own weights.
+    """
+
+    def __init__(self, cfg, n_masks):
+        super().__init__()
+        chans = cfg.vision_channels
+        self.sizes = [cfg.glimpse_size // 2 ** (i + 1) for i in range(len(chans))]
+        layers = []
+        for i, ch in enumerate(chans):
+            top = i == len(chans) - 1
+            vec_dim = cfg.proprio_units[i] + (cfg.d_dim if top else 0)
+            layers.append(ConvLSTMLayer(3 if i == 0 else chans[i - 1], ch, self.sizes[i],
+                                        cfg.kernel, cfg.deconv_kernel,
+                                        0 if top else chans[i + 1], vec_dim))
+        self.layers = nn.ModuleList(layers)
+        self.n_masks = n_masks
+        self.decoder = nn.ConvTranspose2d(chans[0], 3 + n_masks, cfg.deconv_kernel, stride=2,
+                                          padding=deconv_padding(cfg.deconv_kernel))
+
+    def state_shapes(self):
+        """Return the (channels, size, size) of each layer's state."""
+        return [(layer.channels, s, s) for layer, s in zip(self.layers, self.sizes)]
+
+    def decode(self, h0):
+        """Return the attended image v_net (B, 3, G, G) in [-1, 1] and masks (B, n_masks, G, G)."""
+        out = self.decoder(h0)
+        return torch.tanh(out[:, :3]), torch.sigmoid(out[:, 3:])
+
+
+def flat(x):
+    """Flatten all but the batch dimension."""
+    return x.flatten(1)

@@ -2,9 +2,9 @@
 
 s_i = LSTM(s_{i-1}, PB) for the ``n_words`` word steps, then a linear layer and a softmax over the
 vocabulary (eq. 24).  The LSTM is driven by PB alone (no word input): the sentence is generated
-from PB the same way in training, planning and description, so nothing is teacher-forced (a choice: the
-paper's eq. 3 lists word inputs but eq. 9 only the previous state and PB).  PB's contribution to
-the gates is the same at every word step and is computed once.
+from PB the same way in training, planning and description, so nothing is teacher-forced (a
+choice: the paper's eq. 3 lists word inputs but eq. 9 only the previous state and PB).  PB's
+contribution to the gates is the same at every word step and is computed once.
 """
 
 import torch

@@ -9,6 +9,8 @@ PACKAGE = 'fep_language_robot'
 # Every executable: ROS nodes and the ``fep`` command line (``ros2 run fep_language_robot <exe>``).
 EXECUTABLES = {
     'fep': 'fep_language_robot.cli:main',
+    'recorder_node': 'fep_sim_bridge.recorder_node:main',
+    'player_node': 'fep_sim_bridge.player_node:main',
 }
 
 setup(

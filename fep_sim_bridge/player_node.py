@@ -1,0 +1,132 @@
+"""player_node: replay a rosbag2 bag onto its topics, as ``ros2 bag play``.
+
+Messages are published unchanged (their recorded CDR bytes, so header stamps are the recorded
+ones), spaced as recorded divided by ``rate`` (2.0 plays twice as fast).  Every topic is
+published reliable and volatile, which both reliable and best-effort (sensor-data) subscribers
+accept.  With ``publish_clock`` the recorded time goes out on ``/clock`` for nodes that run with
+``use_sim_time``.  Bags cut off by a crash play up to their last complete chunk.  The node exits
+when the bag has been played (unless ``loop``).
+"""
+
+import threading
+import time
+
+from fep_language_robot.node_main import Param, declare_params, run_node
+from fep_sim_bridge.bags import bag_summary, read_raw
+
+NAME = 'player_node'
+PARAMS = {
+    'bag': Param('', 'bag directory (or .mcap file) to play'),
+    'rate': Param(1.0, 'playback speed: 1.0 as recorded, 2.0 twice as fast'),
+    'topics': Param([''], 'topics to play; [""] plays all'),
+    'delay_s': Param(1.0, 'seconds to wait before playing, so that subscribers connect'),
+    'loop': Param(False, 'play the bag again and again'),
+    'publish_clock': Param(False, 'publish the recorded time on /clock'),
+    'depth': Param(100, 'publisher queue depth'),
+}
+
+
+class Playback:
+    """Send a bag's messages to ``publish(topic, data, t_ns)`` at ``rate`` times recorded speed.
+
+    Plain Python (no ROS), so that the timing is tested on its own; ``stop`` ends it early.
+    """
+
+    def __init__(self, path, publish, rate=1.0, topics=None, sleep=time.sleep,
+                 clock=time.monotonic):
+        if not rate > 0:
+            raise ValueError(f'rate must be > 0, got {rate}')
+        self.path, self.publish, self.rate, self.topics = path, publish, float(rate), topics
+        self.sleep, self.clock = sleep, clock
+        self.stopped = threading.Event()
+        self.count = 0
+
+    def play(self):
+        """Play the bag once; return the number of messages sent."""
+        wall0 = t0 = None
+        for m in read_raw(self.path, self.topics):
+            if self.stopped.is_set():
+                break
+            if t0 is None:
+                wall0, t0 = self.clock(), m.t_ns
+            wait = wall0 + (m.t_ns - t0) / 1e9 / self.rate - self.clock()
+            if wait > 0:
+                self.stopped.wait(wait)
+            self.publish(m.topic, m.data, m.t_ns)
+            self.count += 1
+        return self.count
+
+    def stop(self):
+        """Stop playing as soon as possible."""
+        self.stopped.set()
+
+
+def make_node():
+    """Build the player node (rclpy must be initialised)."""
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from fep_sim_bridge.recorder_node import message_class
+
+    class PlayerNode(Node):
+        def __init__(self):
+            super().__init__(NAME)
+            p = declare_params(self, PARAMS)
+            if not p['bag']:
+                raise SystemExit(f'{NAME}: set the bag parameter (-p bag:=PATH)')
+            self.bag, self.loop = p['bag'], bool(p['loop'])
+            topics = [t for t in p['topics'] if t] or None
+            summary = bag_summary(self.bag)
+            qos = QoSProfile(depth=int(p['depth']), reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+            self.pubs = {}
+            for topic, info in summary['topics'].items():
+                if topics is None or topic in topics:
+                    self.pubs[topic] = self.create_publisher(message_class(info['type']),
+                                                             topic, qos)
+            self.clock_pub = None
+            if p['publish_clock']:
+                from rosgraph_msgs.msg import Clock
+                self.clock_pub = self.create_publisher(Clock, '/clock', 10)
+            self.playback = Playback(self.bag, self.send, p['rate'], list(self.pubs))
+            self.get_logger().info(f'playing {self.bag} ({", ".join(self.pubs)}) at '
+                                   f'{p["rate"]}x in {p["delay_s"]} s')
+            self.thread = threading.Thread(target=self.run, args=(float(p['delay_s']),),
+                                           daemon=True)
+            self.thread.start()
+
+        def send(self, topic, data, t_ns):
+            if self.clock_pub is not None:
+                from rosgraph_msgs.msg import Clock
+                msg = Clock()
+                msg.clock.sec, msg.clock.nanosec = t_ns // 10**9, t_ns % 10**9
+                self.clock_pub.publish(msg)
+            self.pubs[topic].publish(data)
+
+        def run(self, delay):
+            if self.playback.stopped.wait(delay):
+                return
+            while True:
+                self.playback.play()
+                if not self.loop or self.playback.stopped.is_set():
+                    break
+            self.get_logger().info(f'played {self.playback.count} messages')
+            if not self.playback.stopped.is_set():
+                time.sleep(0.2)  # let the last messages leave before shutting down
+                rclpy.try_shutdown(context=self.context)
+
+        def close(self):
+            self.playback.stop()
+            self.thread.join(timeout=2.0)
+
+    return PlayerNode()
+
+
+def main(argv=None):
+    """Run the player node."""
+    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+
+
+if __name__ == '__main__':
+    main()

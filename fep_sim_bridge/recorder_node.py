@@ -1,0 +1,116 @@
+"""recorder_node: record topics into a rosbag2 bag (MCAP, zstd chunks), as ``ros2 bag record``.
+
+Subscribes raw (the exact CDR bytes, no deserialisation) to each topic once it has a publisher,
+with the publishers' reliability and durability (so a best-effort camera and a latched topic are
+both matched), and writes every message at its receive time.  Chunks are flushed every
+``flush_s`` seconds, so a bag cut off by a crash is readable up to its last flushed chunk; on
+Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written).
+"""
+
+import importlib
+import time
+from pathlib import Path
+
+from fep_language_robot.node_main import Param, declare_params, run_node
+from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagWriter, typestore
+
+NAME = 'recorder_node'
+PARAMS = {
+    'bag': Param('', 'output bag directory (must not exist); empty: '
+                     'bags/rosbag2_YYYY_MM_DD-HH_MM_SS'),
+    'topics': Param(list(TOPIC_TYPES), 'topics to record'),
+    'flush_s': Param(0.5, 'seconds between flushes: at most this much is lost in a crash'),
+    'chunk_bytes': Param(CHUNK_BYTES, 'MCAP chunk size (bytes) before compression'),
+    'compress': Param(True, 'zstd-compress MCAP chunks'),
+    'discovery_s': Param(0.1, 'seconds between looks for publishers of not yet recorded topics'),
+    'depth': Param(100, 'subscription queue depth'),
+}
+
+
+def default_bag_name(now=None):
+    """Return ``bags/rosbag2_YYYY_MM_DD-HH_MM_SS``, the name ``ros2 bag record`` would pick."""
+    return time.strftime('bags/rosbag2_%Y_%m_%d-%H_%M_%S', time.localtime(now))
+
+
+def message_class(msgtype):
+    """Return the rclpy message class of ``pkg/msg/Name``; ImportError/AttributeError if none."""
+    pkg, kind, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+def subscription_qos(publisher_qos, depth):
+    """Return a QoS that matches every publisher: reliable, latched only if all of them are."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in publisher_qos)
+    latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in publisher_qos)
+    return QoSProfile(
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def make_node():
+    """Build the recorder node (rclpy must be initialised)."""
+    from rclpy.node import Node
+
+    class RecorderNode(Node):
+        def __init__(self):
+            super().__init__(NAME)
+            p = declare_params(self, PARAMS)
+            self.path = Path(p['bag'] or default_bag_name())
+            self.depth = int(p['depth'])
+            self.pending = list(dict.fromkeys(p['topics']))
+            self.subs = {}
+            self.writer = BagWriter(self.path, topics={}, compress=bool(p['compress']),
+                                    chunk_bytes=int(p['chunk_bytes']),
+                                    flush_s=float(p['flush_s']))
+            self.create_timer(float(p['discovery_s']), self.discover)
+            self.create_timer(float(p['flush_s']), self.writer.flush)
+            self.get_logger().info(f'recording {", ".join(self.pending)} into {self.path}')
+            self.discover()
+
+        def discover(self):
+            """Subscribe to each pending topic that now has publishers."""
+            for topic in list(self.pending):
+                pubs = self.get_publishers_info_by_topic(topic)
+                if not pubs:
+                    continue
+                self.pending.remove(topic)
+                msgtype = pubs[0].topic_type
+                if msgtype not in typestore().types:
+                    self.get_logger().error(f'not recording {topic}: type {msgtype} is not a '
+                                            'Jazzy message type known to rosbags')
+                    continue
+                try:
+                    cls = message_class(msgtype)
+                except (ImportError, AttributeError, ValueError):
+                    self.get_logger().error(f'not recording {topic}: cannot import {msgtype}')
+                    continue
+                qos = subscription_qos([x.qos_profile for x in pubs], self.depth)
+                self.writer.add_topic(topic, msgtype)
+                self.subs[topic] = self.create_subscription(
+                    cls, topic, self.make_callback(topic, msgtype), qos, raw=True)
+                self.get_logger().info(f'recording {topic} ({msgtype}, '
+                                       f'{qos.reliability.name.lower()}, '
+                                       f'{qos.durability.name.lower()})')
+
+        def make_callback(self, topic, msgtype):
+            def callback(data):
+                self.writer.write_raw(topic, self.get_clock().now().nanoseconds, data, msgtype)
+            return callback
+
+        def close(self):
+            """Finish the bag (called by run_node on shutdown)."""
+            self.writer.close()
+            self.get_logger().info(f'{self.writer.count} messages in {self.path}')
+
+    return RecorderNode()
+
+
+def main(argv=None):
+    """Run the recorder node."""
+    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,164 @@
+"""recorder_node and player_node as separate processes, talking over a private ROS domain."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fep_language_robot.joints import JOINT_NAMES
+from fep_sim_bridge import bags
+
+ROOT = Path(__file__).resolve().parents[1]
+# A domain of our own, so that tests running at the same time do not hear each other.
+DOMAIN = 100 + os.getpid() % 100
+
+
+def start_node(module, *params):
+    """Start ``python -m module`` with ``-p`` parameters in the private domain."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    args = [sys.executable, '-m', module, '--ros-args']
+    for p in params:
+        args += ['-p', p]
+    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc, sig=signal.SIGINT, timeout=10):
+    """Send ``sig`` and wait; kill if it does not end.  Return its output."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.stdout.read()
+
+
+@pytest.fixture
+def ros():
+    import rclpy
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN)
+    node = rclpy.create_node('test_record_play', context=ctx)
+    yield node
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
+def wait_for(cond, timeout, what):
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f'timed out waiting for {what}')
+        time.sleep(0.05)
+
+
+def frame(i):
+    img = np.zeros((64, 64, 3), np.uint8)
+    img[:, :, 0], img[i % 64, :, 1] = i, 255
+    return img
+
+
+@pytest.mark.timeout(60)
+def test_recorder_records_and_survives_sigkill(ros, tmp_path):
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image, JointState
+    from std_msgs.msg import String
+    path = tmp_path / 'live'
+    rec = start_node('fep_sim_bridge.recorder_node', f'bag:={path}', 'flush_s:=0.2')
+    try:
+        pub_js = ros.create_publisher(JointState, '/joint_states', 10)
+        pub_img = ros.create_publisher(Image, '/camera/image_raw', qos_profile_sensor_data)
+        pub_ep = ros.create_publisher(String, '/task/episode', 10)
+        wait_for(lambda: all(p.get_subscription_count() for p in (pub_js, pub_img, pub_ep)),
+                 20, 'the recorder to subscribe')
+        marker = {'sentence': 'grasp red .', 'seed': 3}
+        pub_ep.publish(String(data=json.dumps(dict(marker, phase='start'))))
+        for i in range(40):
+            js = JointState(name=list(JOINT_NAMES), position=[i * 0.01] * 6, velocity=[0.0] * 6)
+            js.header.stamp.sec, js.header.stamp.nanosec = 1000 + i, 7
+            pub_js.publish(js)
+            img = Image(height=64, width=64, encoding='rgb8', step=192,
+                        data=frame(i).tobytes())
+            img.header.stamp.sec = 1000 + i
+            pub_img.publish(img)
+            time.sleep(0.05)
+        pub_ep.publish(String(data=json.dumps(dict(marker, phase='end', success=True))))
+        time.sleep(1.0)  # several flush periods
+        out = stop(rec, signal.SIGKILL)
+    finally:
+        stop(rec, signal.SIGKILL)
+    assert rec.returncode == -signal.SIGKILL, out
+    assert not (path / 'metadata.yaml').exists()
+    got = {}
+    for topic, t, msg in bags.read_messages(path):
+        got.setdefault(topic, []).append((t, msg))
+    js = got['/joint_states']
+    assert [m.header.stamp.sec for _, m in js] == list(range(1000, 1040))
+    assert [m.position[0] for _, m in js] == pytest.approx([i * 0.01 for i in range(40)])
+    assert list(js[0][1].name) == list(JOINT_NAMES)
+    images = got['/camera/image_raw']
+    assert len(images) >= 36  # best effort; nothing is lost on loopback in practice
+    for _, m in images:
+        i = m.header.stamp.sec - 1000
+        np.testing.assert_array_equal(m.data.reshape(64, 64, 3), frame(i))
+    phases = [json.loads(m.data)['phase'] for _, m in got['/task/episode']]
+    assert phases == ['start', 'end']
+    # Receive times: 20 Hz apart, monotonic.
+    t = np.array([t for t, _ in js])
+    assert np.all(np.diff(t) > 0) and 1.5 < (t[-1] - t[0]) / 1e9 < 3.5
+
+
+def write_bag(path, n=40):
+    t0 = 1_700_000_000 * 10**9
+    with bags.BagWriter(path) as w:
+        w.write('/task/episode', t0, bags.string_msg(json.dumps(
+            {'phase': 'start', 'sentence': 'grasp red .', 'seed': 1})))
+        for i in range(n):
+            t = t0 + i * 50_000_000
+            js = bags.joint_state_msg(t, JOINT_NAMES, [i / n] * 6, [0.0] * 6)
+            w.write('/joint_states', t, js)
+            w.write('/camera/image_raw', t, bags.image_msg(t, frame(i)))
+        w.write('/task/episode', t, bags.string_msg(json.dumps(
+            {'phase': 'end', 'sentence': 'grasp red .', 'seed': 1, 'success': True})))
+
+
+@pytest.mark.timeout(60)
+def test_player_replays_into_recorder(tmp_path):
+    src, dst = tmp_path / 'src', tmp_path / 'dst'
+    write_bag(src)
+    rec = start_node('fep_sim_bridge.recorder_node', f'bag:={dst}')
+    player = None
+    try:
+        player = start_node('fep_sim_bridge.player_node', f'bag:={src}', 'rate:=2.0',
+                            'delay_s:=2.5')
+        player.wait(30)  # the player ends by itself once the bag is played
+        assert player.returncode == 0, player.stdout.read()
+        time.sleep(0.5)
+        out = stop(rec)
+    finally:
+        stop(rec, signal.SIGKILL)
+        if player is not None:
+            stop(player, signal.SIGKILL)
+    assert rec.returncode == 0, out
+    assert (dst / 'metadata.yaml').exists()  # closed properly on Ctrl-C
+    original, replayed = {}, {}
+    for d, store in ((src, original), (dst, replayed)):
+        for m in bags.read_raw(d):
+            # Canonical CDR (DDS may pad the end of a message to 4 bytes).
+            data = bags.serialize(bags.deserialize(m.data, m.msgtype), m.msgtype)
+            store.setdefault(m.topic, []).append((m.t_ns, data))
+    assert set(replayed) == set(original)
+    for topic in original:
+        # The same messages, recorded header stamps included, in the same order.
+        assert [d for _, d in replayed[topic]] == [d for _, d in original[topic]], topic
+    t = np.array([t for t, _ in replayed['/joint_states']])
+    span = (original['/joint_states'][-1][0] - original['/joint_states'][0][0]) / 1e9
+    assert (t[-1] - t[0]) / 1e9 == pytest.approx(span / 2.0, rel=0.2)

@@ -32,12 +32,11 @@ class Playback:
     Plain Python (no ROS), so that the timing is tested on its own; ``stop`` ends it early.
     """
 
-    def __init__(self, path, publish, rate=1.0, topics=None, sleep=time.sleep,
-                 clock=time.monotonic):
+    def __init__(self, path, publish, rate=1.0, topics=None, clock=time.monotonic):
         if not rate > 0:
             raise ValueError(f'rate must be > 0, got {rate}')
         self.path, self.publish, self.rate, self.topics = path, publish, float(rate), topics
-        self.sleep, self.clock = sleep, clock
+        self.clock = clock
         self.stopped = threading.Event()
         self.count = 0
 

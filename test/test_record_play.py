@@ -162,3 +162,28 @@ def test_player_replays_into_recorder(tmp_path):
     t = np.array([t for t, _ in replayed['/joint_states']])
     span = (original['/joint_states'][-1][0] - original['/joint_states'][0][0]) / 1e9
     assert (t[-1] - t[0]) / 1e9 == pytest.approx(span / 2.0, rel=0.2)
+
+
+def test_playback_timing_without_ros(tmp_path):
+    from fep_sim_bridge.player_node import Playback
+    write_bag(tmp_path / 'b', n=10)
+    now = [0.0]
+    sent = []
+
+    class FakeEvent:
+        def is_set(self):
+            return False
+
+        def wait(self, s):
+            now[0] += s
+            return False
+
+    pb = Playback(tmp_path / 'b', lambda topic, data, t: sent.append((topic, now[0], t)),
+                  rate=4.0, clock=lambda: now[0])
+    pb.stopped = FakeEvent()
+    assert pb.play() == 22
+    t0 = sent[0][2]
+    for topic, wall, t in sent:
+        assert wall == pytest.approx((t - t0) / 1e9 / 4.0)
+    with pytest.raises(ValueError, match='rate must be > 0'):
+        Playback(tmp_path / 'b', print, rate=0)

@@ -1,0 +1,109 @@
+"""The one place where scene and episode JSON are built, shared by the nodes and ``fep dataset``.
+
+Scene (``/sim/scene``, ``std_msgs/String``), from ``scene_dict``::
+
+    {"seed": 3, "grid": "train", "grid_size": 10, "task": "grasp red ." or null,
+     "time": 0.5,                       # simulated seconds since the reset
+     "cubes": [{"id": "red", "colour": "red", "cell": [i, j],   # laid-out grid cell
+                "position": [x, y, z], "orientation": [qx, qy, qz, qw],   # robot frame, m
+                "touching": ["panda_leftfinger", "table", ...]}, ...]}
+
+``id`` is the colour, and ``Y2`` for the second cube of ``put Y on Y``.  A scene is published
+after every reset and, at the publishing rate, whenever it changed (``scene_changed``).
+
+Episode markers (``/task/episode``, ``std_msgs/String``), from ``episode_marker``::
+
+    {"phase": "start" | "end" | "error", "sentence": "grasp red .", "seed": 3,
+     "grid": "train", "cells": {"red": [i, j], ...}, "T": 50, "rate_hz": 10.0,
+     "duration": 4.9, "success": null (start) | true | false (end), "reason": "...",
+     "source": "live" | "offline"}
+
+An episode runs from its start marker to its end marker, ``duration`` = (T - 1) / rate_hz
+seconds apart; its sentence, seed and grid regenerate it (``ArmSim.reset(seed, grid,
+sentence)`` and ``plan``).  ``error`` markers (unknown sentence, busy, ...) carry ``error``.
+"""
+
+import json
+
+import numpy as np
+
+from fep_language_robot.language import parse
+
+# The data rate of datasets and the default number of frames per demo (issue conventions).
+DATA_RATE_HZ = 10.0
+DEFAULT_T = 50
+# The rate of the live topics (/joint_states, /camera/image_raw).
+LIVE_RATE_HZ = 20.0
+# A scene counts as changed when a cube moved or turned more than this, or its contacts changed.
+SCENE_MOVE_M = 0.001
+SCENE_TURN_RAD = 0.01
+# Floats in the scene JSON are rounded to this many decimals (10 um, 1e-6 of a quaternion).
+SCENE_DECIMALS = 6
+
+
+def episode_duration(T=DEFAULT_T):
+    """Return the seconds from an episode's start marker to its end marker: (T - 1) / 10 Hz."""
+    if int(T) < 2:
+        raise ValueError(f'T must be at least 2 frames, got {T}')
+    return (int(T) - 1) / DATA_RATE_HZ
+
+
+def scene_dict(seed, grid, task, time, cubes):
+    """Build the scene dict (see the module docstring) from the simulator's cube list."""
+    from fep_sim_bridge.sim import GRIDS
+
+    def r(v):
+        return [round(float(x), SCENE_DECIMALS) for x in v]
+    return {'seed': int(seed), 'grid': grid, 'grid_size': GRIDS[grid],
+            'task': parse(task).sentence if task is not None else None,
+            'time': round(float(time), SCENE_DECIMALS),
+            'cubes': [dict(c, position=r(c['position']), orientation=r(c['orientation']),
+                           cell=[int(i) for i in c['cell']], touching=sorted(c['touching']))
+                      for c in cubes]}
+
+
+def scene_json(scene):
+    """Serialise a scene dict to the text of a ``/sim/scene`` message."""
+    return json.dumps(scene, sort_keys=True)
+
+
+def cube(scene, cid):
+    """Return the cube ``cid`` of a scene dict; KeyError naming it if absent."""
+    for c in scene['cubes']:
+        if c['id'] == cid:
+            return c
+    raise KeyError(f'no cube "{cid}" in the scene (cubes: {[c["id"] for c in scene["cubes"]]})')
+
+
+def scene_changed(prev, cur):
+    """Return whether ``cur`` differs from ``prev`` enough to be published again."""
+    if prev is None or prev['seed'] != cur['seed'] or prev['task'] != cur['task'] \
+            or [c['id'] for c in prev['cubes']] != [c['id'] for c in cur['cubes']]:
+        return True
+    for a, b in zip(prev['cubes'], cur['cubes']):
+        if a['touching'] != b['touching']:
+            return True
+        if np.linalg.norm(np.subtract(a['position'], b['position'])) > SCENE_MOVE_M:
+            return True
+        dot = abs(float(np.dot(a['orientation'], b['orientation'])))
+        if 2 * np.arccos(min(1.0, dot)) > SCENE_TURN_RAD:
+            return True
+    return False
+
+
+def episode_marker(phase, sentence, seed, grid, cells, T=DEFAULT_T, success=None, reason='',
+                   source='offline', **extra):
+    """Build an episode marker dict (see the module docstring)."""
+    if phase not in ('start', 'end', 'error'):
+        raise ValueError(f'unknown episode phase "{phase}"')
+    marker = {'phase': phase, 'sentence': sentence, 'seed': None if seed is None else int(seed),
+              'grid': grid, 'cells': {k: [int(i) for i in v] for k, v in (cells or {}).items()},
+              'T': int(T), 'rate_hz': DATA_RATE_HZ, 'duration': episode_duration(T),
+              'success': success, 'reason': reason, 'source': source}
+    marker.update(extra)
+    return marker
+
+
+def marker_json(marker):
+    """Serialise an episode marker to the text of a ``/task/episode`` message."""
+    return json.dumps(marker, sort_keys=True)

@@ -49,6 +49,32 @@ def cmd_repair(args):
     print(f'{args.bag}: rewritten with {n} messages')
 
 
+def cmd_dataset(args):
+    """Generate demos offline into a new bag and print the summary."""
+    from fep_language_robot.language import SentenceError
+    from fep_sim_bridge.bags import BagError
+    from fep_sim_bridge.dataset import format_summary, generate
+    try:
+        summary = generate(args.out, per_cell=args.per_cell, cells=args.cells, grid=args.grid,
+                           seed=args.seed, T=args.T, progress=not args.json)
+    except (SentenceError, BagError, ValueError) as e:
+        raise CliError(str(e))
+    print(json.dumps(summary) if args.json else format_summary(summary))
+    if summary['interrupted']:
+        raise KeyboardInterrupt
+
+
+def cmd_bench_dataset(args):
+    """Time offline demo generation and print demos per second."""
+    from fep_sim_bridge.dataset import bench
+    r = bench(per_cell=args.per_cell, grid=args.grid, seed=args.seed)
+    if args.json:
+        print(json.dumps(r))
+    else:
+        print(f'{r["demos"]} demos in {r["seconds"]:.1f} s: {r["demos_per_s"]:.2f} demos/s, '
+              f'{r["s_per_demo"]:.3f} s/demo, 400 demos in {r["minutes_for_400"]:.1f} min')
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -81,6 +107,37 @@ def build_parser():
                                    'message, so that tools like ros2 bag play accept it.')
     p.add_argument('bag', help='bag directory')
     p.set_defaults(func=cmd_repair)
+
+    p = sub.add_parser('dataset', help='generate demos offline into a bag',
+                       description='Generate successful demos with the PyBullet simulator '
+                                   'stepped directly (no ROS graph) into a new rosbag2 bag with '
+                                   'the topics of a live recording. Failed demos are counted '
+                                   'and replaced by the next seed. Ctrl-C keeps a readable bag.')
+    p.add_argument('--out', required=True, help='new bag directory, e.g. bags/train400')
+    p.add_argument('--per-cell', type=int, default=10, help='demos per cell (default 10)')
+    p.add_argument('--cells', nargs='+', metavar='SENTENCE',
+                   help='cells as sentences, e.g. "grasp red" "put red on green" '
+                        '(default: all 40)')
+    p.add_argument('--grid', default='train', choices=('train', 'test'),
+                   help='object positions: 10x10 train or 8x8 test grid (default train)')
+    p.add_argument('--seed', type=int, default=0,
+                   help='first scene seed; a cell\'s demos use seed, seed+1, ... (default 0)')
+    p.add_argument('--T', type=int, default=50, help='frames per demo at 10 Hz (default 50)')
+    p.add_argument('--json', action='store_true', help='print the summary as JSON, no bar')
+    p.set_defaults(func=cmd_dataset)
+
+    p = sub.add_parser('bench', help='benchmarks',
+                       description='Benchmarks of this machine.')
+    bench = p.add_subparsers(dest='bench', metavar='BENCH')
+    bench.required = True
+    p = bench.add_parser('dataset', help='offline demos per second',
+                         description='Generate demos offline (rendered, written to a '
+                                     'temporary bag) and report demos per second.')
+    p.add_argument('--per-cell', type=int, default=1, help='demos per cell (default 1: 40)')
+    p.add_argument('--grid', default='train', choices=('train', 'test'), help='grid')
+    p.add_argument('--seed', type=int, default=0, help='first scene seed')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_bench_dataset)
     return parser
 
 

@@ -34,15 +34,14 @@ Success tests on the final state (``judge``), in the style of Ravens and CALVIN:
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet
-from pybullet_utils import bullet_client
 
 from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
 from fep_language_robot.language import parse
 from fep_sim_bridge.episode import DEFAULT_T, cube, episode_duration
+# PyBullet comes through sim, which imports it with its start-up banner silenced.
 from fep_sim_bridge.sim import (ARM_JOINTS, CUBE_SIZE, GRASP_LINK, GRIPPER_OPEN, HOME,
-                                PHYSICS_HZ, Trajectory, move_target, panda_urdf, quiet_stdout,
-                                tilt_deg)
+                                PHYSICS_HZ, Trajectory, bullet_client, move_target, panda_urdf,
+                                pybullet, quiet_stdout, tilt_deg)
 
 POINT_RATE_HZ = 40.0
 # Phases: (name, seconds at the reference duration).

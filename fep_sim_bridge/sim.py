@@ -32,6 +32,7 @@ Determinism
 """
 
 import contextlib
+import ctypes
 import hashlib
 import math
 import os
@@ -40,12 +41,37 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import pybullet
-import pybullet_data
-from pybullet_utils import bullet_client
 
-from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
-from fep_language_robot.language import ALL_TASKS, NOUNS, parse
+
+@contextlib.contextmanager
+def quiet_stdout(fds=(1,)):
+    """Silence C-level prints to file descriptors ``fds`` (PyBullet writes to 1, its banner to 2).
+
+    The C library's buffers are flushed before the descriptors are restored, so nothing leaks.
+    """
+    libc = ctypes.CDLL(None)
+    saved = []
+    try:
+        with open(os.devnull, 'w') as null:
+            libc.fflush(None)
+            for fd in fds:
+                saved.append((fd, os.dup(fd)))
+                os.dup2(null.fileno(), fd)
+            yield
+    finally:
+        libc.fflush(None)
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+with quiet_stdout((1, 2)):
+    import pybullet
+import pybullet_data  # noqa: E402
+from pybullet_utils import bullet_client  # noqa: E402
+
+from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
+from fep_language_robot.language import ALL_TASKS, NOUNS, parse  # noqa: E402
 
 PHYSICS_HZ = 240
 SOLVER_ITERATIONS = 50
@@ -100,23 +126,6 @@ URDF_CACHE = Path(tempfile.gettempdir()) / 'fep_sim_bridge'
 
 class TrajectoryError(ValueError):
     """A joint trajectory that cannot be executed; the message names the problem."""
-
-
-@contextlib.contextmanager
-def quiet_stdout():
-    """Silence C-level prints to file descriptor 1 (PyBullet's loaders write there)."""
-    try:
-        fd = os.dup(1)
-    except OSError:
-        yield
-        return
-    try:
-        with open(os.devnull, 'w') as null:
-            os.dup2(null.fileno(), 1)
-            yield
-    finally:
-        os.dup2(fd, 1)
-        os.close(fd)
 
 
 def panda_urdf():

@@ -1,0 +1,233 @@
+"""Offline datasets: demos generated with ``ArmSim`` stepped directly, written as a rosbag2 bag.
+
+The bag holds exactly what a live recording of ``sim_node`` + ``demonstrator_node`` +
+``recorder_node`` holds (same topics, types, rates and markers, see ``fep_sim_bridge.episode``),
+only generated faster than real time:
+
+- ``/joint_states`` (``sensor_msgs/JointState``, the 6 joints in ``JOINT_NAMES`` order, position
+  and velocity) and ``/camera/image_raw`` (``sensor_msgs/Image`` rgb8 64x64) every 1 / 20 Hz,
+  stamped with their bag time;
+- ``/sim/scene`` (``std_msgs/String``) after every reset and at a tick whenever it changed;
+- ``/task/episode`` (``std_msgs/String``) start and end markers.
+
+Timeline of one demo (bag time; the first reset is at ``START_NS``): reset (scene) at t_r,
+``LEAD_TICKS`` frames of the arm at rest at t_r + k / 20 Hz, then at t0 = t_r + LEAD_TICKS / 20 Hz
+the start marker and the trajectory's time 0, frames at t0 + k / 20 Hz up to the end marker at
+t0 + (T - 1) / 10 Hz (also a frame time), then the next reset one tick later.  The plan is made
+from the last scene published before t0, as ``demonstrator_node`` does live.
+
+Seeds: demo attempts of a cell use scene seeds ``seed``, ``seed + 1``, ...; a failed demo (its
+success test fails, see ``demonstrator.judge``) is not written, counted as rejected, and the
+next seed is tried (at most ``per_cell + MAX_EXTRA_ATTEMPTS`` attempts per cell).  Cells are
+visited round-robin, so a bag cut short by Ctrl-C holds about as many demos of every cell.
+Only whole, successful demos are ever written, and the bag is closed properly on Ctrl-C.
+"""
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.language import ALL_TASKS, parse
+from fep_sim_bridge.demonstrator import PlanError, Planner, judge
+from fep_sim_bridge.episode import (DEFAULT_T, LIVE_RATE_HZ, episode_marker, marker_json,
+                                    scene_changed, scene_json)
+from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim
+
+START_NS = 1_000_000_000
+LEAD_TICKS = 10
+MAX_EXTRA_ATTEMPTS = 20
+TICK_NS = int(round(1e9 / LIVE_RATE_HZ))
+STEPS_PER_TICK = int(round(PHYSICS_HZ / LIVE_RATE_HZ))
+
+
+class DemoRunner:
+    """Run demos offline and return their messages: [(topic, t_ns, kind, payload)].
+
+    ``kind`` is ``joints`` (positions, velocities), ``image`` (uint8 RGB) or ``text`` (JSON
+    string); ``write_messages`` turns them into bag messages.
+    """
+
+    def __init__(self, T=DEFAULT_T, render=True):
+        self.T = int(T)
+        self.render = render
+        self.sim = ArmSim()
+        self.planner = Planner()
+
+    def close(self):
+        """Release both PyBullet connections."""
+        self.sim.close()
+        self.planner.close()
+
+    def _tick(self, out, t_ns, last_scene):
+        q, v = self.sim.joint_state()
+        out.append(('/joint_states', t_ns, 'joints', (q, v)))
+        if self.render:
+            out.append(('/camera/image_raw', t_ns, 'image', self.sim.render()))
+        scene = self.sim.scene()
+        if scene_changed(last_scene, scene):
+            out.append(('/sim/scene', t_ns, 'text', scene_json(scene)))
+            return scene
+        return last_scene
+
+    def run(self, sentence, seed, grid, t_reset_ns):
+        """Run one demo from its reset at ``t_reset_ns``; return (messages, end_ns, end marker)."""
+        sentence = parse(sentence).sentence
+        sim, out = self.sim, []
+        sim.reset(seed, grid, sentence)
+        scene = sim.scene()
+        out.append(('/sim/scene', t_reset_ns, 'text', scene_json(scene)))
+        t = t_reset_ns
+        for _ in range(LEAD_TICKS):
+            scene = self._tick(out, t, scene)
+            sim.step(STEPS_PER_TICK)
+            t += TICK_NS
+        cells = {c['id']: c['cell'] for c in scene['cubes']}
+        try:
+            plan = self.planner.plan(sentence, scene, self.T)
+        except PlanError as e:
+            end = episode_marker('end', sentence, seed, grid, cells, self.T, success=False,
+                                 reason=f'no plan: {e}')
+            return [], t, end
+        start = episode_marker('start', sentence, seed, grid, cells, self.T)
+        out.append(('/task/episode', t, 'text', marker_json(start)))
+        sim.follow(plan.trajectory())
+        n_ticks = int(round(plan.duration * LIVE_RATE_HZ))
+        for k in range(n_ticks + 1):
+            scene = self._tick(out, t, scene)
+            if k < n_ticks:
+                sim.step(STEPS_PER_TICK)
+                t += TICK_NS
+        ok, reason = judge(plan, sim.scene())
+        end = episode_marker('end', sentence, seed, grid, cells, self.T, success=ok,
+                             reason=reason)
+        out.append(('/task/episode', t, 'text', marker_json(end)))
+        return out, t, end
+
+
+def write_messages(writer, messages):
+    """Write ``DemoRunner`` messages into a ``bags.BagWriter``."""
+    from fep_sim_bridge.bags import image_msg, joint_state_msg, string_msg
+    for topic, t_ns, kind, payload in messages:
+        if kind == 'joints':
+            msg = joint_state_msg(t_ns, JOINT_NAMES, payload[0], payload[1])
+        elif kind == 'image':
+            msg = image_msg(t_ns, payload)
+        else:
+            msg = string_msg(payload)
+        writer.write(topic, t_ns, msg)
+
+
+def cell_tasks(cells):
+    """Return the tasks of ``cells`` (sentences; None or empty: all 40), without repeats."""
+    if not cells:
+        return list(ALL_TASKS)
+    tasks = []
+    for c in cells:
+        t = parse(c)
+        if t not in tasks:
+            tasks.append(t)
+    return tasks
+
+
+def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, progress=True,
+             render=True):
+    """Generate ``per_cell`` successful demos of every cell into a new bag ``out``.
+
+    Return a summary dict: demos kept, attempts, rejected demos (sentence, seed, reason),
+    cells that fell short, seconds and demos per second.  Raises ``SentenceError`` for a bad
+    cell, ``ValueError`` for a bad grid or count and ``bags.BagError`` if ``out`` exists.
+    """
+    from fep_sim_bridge.bags import BagError, BagWriter
+    from fep_sim_bridge.sim import GRIDS
+    if grid not in GRIDS:
+        raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
+    if int(per_cell) < 1:
+        raise ValueError(f'--per-cell must be at least 1, got {per_cell}')
+    tasks = cell_tasks(cells)
+    out = Path(out)
+    if out.exists():
+        raise BagError(f'{out} exists already; bags are never overwritten')
+    out.parent.mkdir(parents=True, exist_ok=True)
+    kept = {t.sentence: 0 for t in tasks}
+    tried = {t.sentence: 0 for t in tasks}
+    rejected = []
+    limit = per_cell + MAX_EXTRA_ATTEMPTS
+    runner = DemoRunner(T, render=render)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=per_cell * len(tasks), unit='demo', desc=out.name)
+    t_ns = START_NS
+    started = time.perf_counter()
+    interrupted = False
+    try:
+        with BagWriter(out) as writer:
+            for r in range(per_cell):
+                for task in tasks:
+                    s = task.sentence
+                    while kept[s] == r and tried[s] < limit:
+                        demo_seed = seed + tried[s]
+                        tried[s] += 1
+                        messages, t_end, end = runner.run(s, demo_seed, grid, t_ns)
+                        if end['success']:
+                            write_messages(writer, messages)
+                            t_ns = t_end + TICK_NS
+                            kept[s] += 1
+                            if bar:
+                                bar.update(1)
+                            break
+                        rejected.append({'sentence': s, 'seed': demo_seed,
+                                         'reason': end['reason']})
+                        if bar:
+                            bar.set_postfix(rejected=len(rejected))
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar:
+            bar.close()
+        runner.close()
+    seconds = time.perf_counter() - started
+    short = [{'sentence': s, 'kept': k} for s, k in kept.items() if k < per_cell]
+    n = sum(kept.values())
+    attempts = sum(tried.values())
+    return {'out': str(out), 'grid': grid, 'seed': int(seed), 'T': int(T),
+            'per_cell': int(per_cell), 'cells': len(tasks), 'demos': n, 'attempts': attempts,
+            'rejected': len(rejected), 'rejected_demos': rejected, 'short_cells': short,
+            'interrupted': interrupted, 'seconds': round(seconds, 3),
+            'demos_per_s': round(attempts / seconds, 3) if seconds > 0 else None}
+
+
+def format_summary(s):
+    """Return the human-readable summary printed by ``fep dataset``."""
+    lines = [f'{s["out"]}: {s["demos"]} demos kept of {s["attempts"]} attempts '
+             f'({s["cells"]} cells x {s["per_cell"]}, grid {s["grid"]}, seed {s["seed"]}), '
+             f'{s["rejected"]} rejected, {s["seconds"]:.1f} s '
+             f'({s["demos_per_s"]} demos/s)']
+    for r in s['rejected_demos']:
+        lines.append(f'  rejected: {r["sentence"]} seed {r["seed"]}: {r["reason"]}')
+    for c in s['short_cells']:
+        lines.append(f'  short: {c["sentence"]} has {c["kept"]} demos')
+    if s['interrupted']:
+        lines.append('  interrupted: the bag holds the demos finished before Ctrl-C')
+    return '\n'.join(lines)
+
+
+def bench(per_cell=1, grid='train', seed=0):
+    """Time ``per_cell`` demos of each of the 40 cells, written to a temporary bag.
+
+    Return figures: demos, seconds, demos per second, seconds per demo and the extrapolated
+    time of a 400-demo dataset.
+    """
+    tmp = Path(tempfile.mkdtemp(prefix='fep_bench_'))
+    try:
+        s = generate(tmp / 'bench', per_cell=per_cell, cells=None, grid=grid, seed=seed,
+                     progress=False)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    per_demo = s['seconds'] / s['attempts']
+    return {'demos': s['attempts'], 'kept': s['demos'], 'seconds': s['seconds'],
+            'demos_per_s': round(1.0 / per_demo, 3), 's_per_demo': round(per_demo, 4),
+            'minutes_for_400': round(400 * per_demo / 60.0, 2), 'grid': grid, 'seed': seed,
+            'rendered': True}

@@ -406,7 +406,7 @@ class Episode:
     @property
     def sentence(self):
         """The sentence of the episode as given in its start marker."""
-        return self.start.get('sentence', self.end.get('sentence'))
+        return self.start.get('sentence', (self.end or {}).get('sentence'))
 
     @property
     def success(self):

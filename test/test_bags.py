@@ -295,3 +295,21 @@ def test_fep_inspect(tmp_path):
                           str(tmp_path / 'nothing')], cwd=ROOT, capture_output=True, text=True,
                          timeout=30)
     assert bad.returncode == 2 and 'no bag at' in bad.stderr
+
+
+@pytest.mark.timeout(60)
+def test_inspect_and_load_cut_off_bag(tmp_path):
+    from fep_sim_bridge.bag_inspect import inspect_bag
+    full = tmp_path / 'full'
+    write_sim_bag(full, n_episodes=3, frames=60)
+    cut = tmp_path / 'cut'
+    cut.mkdir()
+    data = (full / 'full.mcap').read_bytes()
+    (cut / 'cut.mcap').write_bytes(data[:int(len(data) * 0.8)])  # no metadata.yaml, no footer
+    info = inspect_bag(cut)
+    assert not info['complete']
+    eps = info['episodes']
+    assert [e['complete'] for e in eps] == [True, True, False]
+    assert [e['frames'] for e in eps[:2]] == [60, 60] and 0 < eps[2]['frames'] < 60
+    data = load_bags(cut, T=50)  # the unfinished episode is skipped
+    assert [m['episode'] for m in data.meta] == [0, 1]

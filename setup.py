@@ -11,6 +11,10 @@ EXECUTABLES = {
     'fep': 'fep_language_robot.cli:main',
     'recorder_node': 'fep_sim_bridge.recorder_node:main',
     'player_node': 'fep_sim_bridge.player_node:main',
+    'planner_node': 'fep_language_robot.planner_node:main',
+    'describer_node': 'fep_language_robot.describer_node:main',
+    'sim_node': 'fep_sim_bridge.sim_node:main',
+    'demonstrator_node': 'fep_sim_bridge.demonstrator_node:main',
 }
 
 setup(

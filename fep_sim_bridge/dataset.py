@@ -32,11 +32,11 @@ from fep_language_robot.joints import JOINT_NAMES
 from fep_language_robot.language import ALL_TASKS, parse
 from fep_sim_bridge.demonstrator import PlanError, Planner, judge
 from fep_sim_bridge.episode import (DEFAULT_T, LIVE_RATE_HZ, episode_marker, marker_json,
-                                    scene_changed, scene_json)
+                                    scene_json)
 from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim
 
 START_NS = 1_000_000_000
-LEAD_TICKS = 10
+LEAD_TICKS = 4
 MAX_EXTRA_ATTEMPTS = 20
 TICK_NS = int(round(1e9 / LIVE_RATE_HZ))
 STEPS_PER_TICK = int(round(PHYSICS_HZ / LIVE_RATE_HZ))
@@ -61,14 +61,12 @@ class DemoRunner:
         self.planner.close()
 
     def _tick(self, out, t_ns, last_scene):
-        q, v = self.sim.joint_state()
+        q, v, rgb, scene, last_scene = self.sim.observe(last_scene, self.render)
         out.append(('/joint_states', t_ns, 'joints', (q, v)))
-        if self.render:
-            out.append(('/camera/image_raw', t_ns, 'image', self.sim.render()))
-        scene = self.sim.scene()
-        if scene_changed(last_scene, scene):
+        if rgb is not None:
+            out.append(('/camera/image_raw', t_ns, 'image', rgb))
+        if scene is not None:
             out.append(('/sim/scene', t_ns, 'text', scene_json(scene)))
-            return scene
         return last_scene
 
     def run(self, sentence, seed, grid, t_reset_ns):

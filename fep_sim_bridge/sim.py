@@ -438,6 +438,21 @@ class ArmSim:
                           'touching': self._touching(body)})
         return scene_dict(self.seed, self.grid, self.task, self.time, cubes)
 
+    def observe(self, last_scene, render=True):
+        """Return what one publishing tick sends: (positions, velocities, image, scene, last).
+
+        ``image`` is None unless ``render``; ``scene`` is the current scene dict if it changed
+        since ``last_scene`` (``episode.scene_changed``), else None; ``last`` is the scene to
+        compare the next tick with.  Shared by ``sim_node`` and ``fep dataset``.
+        """
+        from fep_sim_bridge.episode import scene_changed
+        q, v = self.joint_state()
+        rgb = self.render() if render else None
+        scene = self.scene()
+        if scene_changed(last_scene, scene):
+            return q, v, rgb, scene, scene
+        return q, v, rgb, None, last_scene
+
     # -- control ------------------------------------------------------------------------------
 
     def follow(self, trajectory):

@@ -1,0 +1,307 @@
+"""demonstrator_node: perform sentences in the running simulator and mark the episodes.
+
+Takes a sentence on ``/demo/command`` (``std_msgs/String``: ``grasp red``, or JSON
+``{"sentence": "grasp red", "seed": 3, "grid": "test"}``) and, one command after another:
+
+1. with ``reset_sim`` (default), lays out the scene for it: sets ``sim_node``'s ``seed``,
+   ``grid`` and ``task`` parameters and calls ``/sim/reset``.  A plain sentence gets seed
+   ``seed`` + the number of earlier commands of the same sentence, so sending every cell N
+   times reproduces ``fep dataset --per-cell N --seed S`` (seeds S .. S+N-1 per cell);
+2. plans it (``demonstrator.Planner``, the planner ``fep dataset`` uses) from the latest
+   ``/sim/scene`` and sends the trajectory on ``/arm_controller/joint_trajectory``, stamped to
+   start ``lead_s`` seconds later;
+3. publishes ``/task/episode`` markers (JSON, ``episode.episode_marker``): ``start`` at the
+   trajectory's start and ``end`` (T - 1) / 10 Hz later, with ``success`` judged
+   (``demonstrator.judge``) from the scene observed then.  The markers lie ``MARKER_MARGIN_S``
+   outside the motion so that the first and last frames fall between them.
+
+Unknown sentences, impossible scenes and a simulator that does not answer get a clear log line
+and an ``error`` marker; the node keeps running.
+"""
+
+import json
+import queue
+import threading
+import time
+
+from fep_language_robot.node_main import Param, declare_params, run_node
+
+NAME = 'demonstrator_node'
+PARAMS = {
+    'seed': Param(0, 'first scene seed; a plain sentence gets seed + its earlier count'),
+    'grid': Param('train', 'object positions: train (10x10) or test (8x8)'),
+    'T': Param(50, 'frames per demo at 10 Hz: the episode lasts (T - 1) / 10 s'),
+    'reset_sim': Param(True, 'lay out the scene for every demo (sim_node parameters + '
+                             '/sim/reset); false: use the scene as it is'),
+    'sim_node': Param('sim_node', 'name of the simulator node whose parameters are set'),
+    'lead_s': Param(0.5, 'seconds from sending a trajectory to its start'),
+    'timeout_s': Param(10.0, 'seconds to wait for the simulator (services, scene)'),
+    'home_tolerance': Param(0.05, 'largest joint error (rad, m) from HOME to start a demo'),
+}
+# Start marker this much before the motion, end marker this much after, so that the frames at
+# both ends lie between the markers despite delivery jitter.
+MARKER_MARGIN_S = 0.01
+MAX_QUEUE = 1000
+# Seconds to wait for joint states at the home pose before a demo.
+HOME_WAIT_S = 1.0
+
+
+class CommandError(ValueError):
+    """A command that cannot be performed; the message says why."""
+
+
+def parse_command(text, seed, grid, counts):
+    """Return (sentence, seed, grid) of a command (sentence or JSON); counts seeds per sentence.
+
+    Raises ``SentenceError`` for an unknown sentence, ``CommandError`` for bad JSON fields.
+    """
+    from fep_language_robot.language import parse
+    from fep_sim_bridge.sim import GRIDS
+    text = text.strip()
+    if text.startswith('{'):
+        try:
+            cmd = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise CommandError(f'command is not valid JSON: {e}')
+        if not isinstance(cmd, dict) or 'sentence' not in cmd:
+            raise CommandError('a JSON command needs "sentence" (and optionally seed, grid)')
+        sentence = parse(cmd['sentence']).sentence
+        grid = cmd.get('grid', grid)
+        if 'seed' in cmd:
+            if not isinstance(cmd['seed'], int):
+                raise CommandError(f'seed must be an integer, got {cmd["seed"]!r}')
+            demo_seed = cmd['seed']
+        else:
+            demo_seed = seed + counts.get(sentence, 0)
+    else:
+        sentence = parse(text).sentence
+        demo_seed = seed + counts.get(sentence, 0)
+    if grid not in GRIDS:
+        raise CommandError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
+    counts[sentence] = counts.get(sentence, 0) + 1
+    return sentence, int(demo_seed), grid
+
+
+def make_node():
+    """Build the demonstrator node (rclpy must be initialised)."""
+    import numpy as np
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.callback_groups import ReentrantCallbackGroup
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.time import Time
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from fep_language_robot.joints import JOINT_NAMES
+    from fep_language_robot.language import SentenceError
+    from fep_sim_bridge.demonstrator import PlanError, judge
+    from fep_sim_bridge.episode import episode_duration, episode_marker, marker_json
+    from fep_sim_bridge.sim import HOME
+
+    class DemonstratorNode(Node):
+        def __init__(self):
+            super().__init__(NAME)
+            self.p = declare_params(self, PARAMS)
+            self.T = int(self.p['T'])
+            episode_duration(self.T)   # validates T
+            group = ReentrantCallbackGroup()
+            latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.lock = threading.Lock()
+            self.scene, self.joints = None, None
+            self.scene_event = threading.Condition(self.lock)
+            self.create_subscription(String, '/sim/scene', self.on_scene, latched,
+                                     callback_group=group)
+            self.create_subscription(JointState, '/joint_states', self.on_joints, 10,
+                                     callback_group=group)
+            self.create_subscription(String, '/demo/command', self.on_command, 10,
+                                     callback_group=group)
+            self.pub_traj = self.create_publisher(JointTrajectory,
+                                                  '/arm_controller/joint_trajectory', 10)
+            self.pub_episode = self.create_publisher(String, '/task/episode', 10)
+            sim = str(self.p['sim_node']).strip('/')
+            self.set_params = self.create_client(SetParameters, f'/{sim}/set_parameters',
+                                                 callback_group=group)
+            self.reset = self.create_client(Trigger, '/sim/reset', callback_group=group)
+            self.counts = {}
+            self.commands = queue.Queue(MAX_QUEUE)
+            self.stopping = threading.Event()
+            self.worker = threading.Thread(target=self.work, name='demonstrator', daemon=True)
+            self.worker.start()
+            self.get_logger().info('waiting for sentences on /demo/command')
+
+        # -- callbacks (executor threads) ----------------------------------------------------
+
+        def on_scene(self, msg):
+            try:
+                scene = json.loads(msg.data)
+            except json.JSONDecodeError as e:
+                self.get_logger().error(f'ignored a /sim/scene that is not JSON: {e}')
+                return
+            with self.scene_event:
+                self.scene = scene
+                self.scene_event.notify_all()
+
+        def on_joints(self, msg):
+            pos = dict(zip(msg.name, msg.position))
+            if all(n in pos for n in JOINT_NAMES):
+                with self.lock:
+                    self.joints = np.array([pos[n] for n in JOINT_NAMES])
+
+        def on_command(self, msg):
+            try:
+                sentence, seed, grid = parse_command(msg.data, int(self.p['seed']),
+                                                     str(self.p['grid']), self.counts)
+            except (SentenceError, CommandError) as e:
+                self.fail(msg.data, None, None, f'unknown command "{msg.data}": {e}')
+                return
+            try:
+                self.commands.put_nowait((sentence, seed, grid))
+            except queue.Full:
+                self.fail(sentence, seed, grid, f'{MAX_QUEUE} commands queued already')
+                return
+            self.get_logger().info(f'queued "{sentence}" (seed {seed}, grid {grid})')
+
+        def fail(self, sentence, seed, grid, error):
+            self.get_logger().error(error)
+            marker = episode_marker('error', sentence, seed, grid, {}, self.T, success=False,
+                                    reason=error, source='live', error=error)
+            self.pub_episode.publish(String(data=marker_json(marker)))
+
+        # -- the worker thread: one demo at a time ------------------------------------------
+
+        def work(self):
+            from fep_sim_bridge.demonstrator import Planner
+            planner = Planner()    # its PyBullet connection belongs to this thread
+            try:
+                while not self.stopping.is_set():
+                    try:
+                        sentence, seed, grid = self.commands.get(timeout=0.2)
+                    except queue.Empty:
+                        continue
+                    try:
+                        self.perform(planner, sentence, seed, grid)
+                    except (CommandError, PlanError) as e:
+                        self.fail(sentence, seed, grid, f'"{sentence}" (seed {seed}): {e}')
+            finally:
+                planner.close()
+
+        def call(self, client, request, what):
+            timeout = float(self.p['timeout_s'])
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise CommandError(f'{what}: service {client.srv_name} is not available')
+            done = threading.Event()
+            future = client.call_async(request)
+            future.add_done_callback(lambda f: done.set())
+            if not done.wait(timeout):
+                raise CommandError(f'{what}: no answer from {client.srv_name} in {timeout} s')
+            return future.result()
+
+        def lay_out(self, sentence, seed, grid):
+            """Set the simulator's layout parameters, reset it and return the new scene."""
+            req = SetParameters.Request()
+            req.parameters = [Parameter('seed', value=int(seed)).to_parameter_msg(),
+                              Parameter('grid', value=str(grid)).to_parameter_msg(),
+                              Parameter('task', value=sentence).to_parameter_msg()]
+            res = self.call(self.set_params, req, 'setting the scene parameters')
+            bad = [r.reason for r in res.results if not r.successful]
+            if bad:
+                raise CommandError(f'sim_node refused the parameters: {bad}')
+            with self.lock:
+                self.scene, self.joints = None, None
+            res = self.call(self.reset, Trigger.Request(), 'resetting the simulator')
+            if not res.success:
+                raise CommandError(res.message)
+            return self.wait_scene(lambda s: (s['seed'], s['grid'], s['task'])
+                                   == (seed, grid, sentence))
+
+        def wait_scene(self, ok):
+            timeout = float(self.p['timeout_s'])
+            with self.scene_event:
+                if not self.scene_event.wait_for(
+                        lambda: self.scene is not None and ok(self.scene), timeout):
+                    raise CommandError(f'no matching /sim/scene within {timeout} s')
+                return self.scene
+
+        def wait_home(self):
+            """Wait for joint states at the home pose (those from before a reset may linger)."""
+            tol = float(self.p['home_tolerance'])
+            deadline = time.monotonic() + HOME_WAIT_S
+            err = None
+            while time.monotonic() < deadline and not self.stopping.is_set():
+                with self.lock:
+                    joints = self.joints
+                if joints is not None:
+                    err = float(np.max(np.abs(joints - np.array(HOME))))
+                    if err <= tol:
+                        return
+                time.sleep(0.01)
+            if err is None:
+                raise CommandError('no /joint_states from the simulator')
+            raise CommandError(f'the arm is {err:.3f} from its home pose (tolerance {tol}); '
+                               'reset the simulator first')
+
+        def sleep_until(self, t_ns):
+            while not self.stopping.is_set():
+                left = (t_ns - self.get_clock().now().nanoseconds) * 1e-9
+                if left <= 0:
+                    return
+                time.sleep(min(left, 0.05))
+
+        def perform(self, planner, sentence, seed, grid):
+            if bool(self.p['reset_sim']):
+                scene = self.lay_out(sentence, seed, grid)
+            else:
+                scene = self.wait_scene(lambda s: True)
+                seed, grid = scene['seed'], scene['grid']
+            self.wait_home()
+            plan = planner.plan(sentence, scene, self.T)
+            start_ns = self.get_clock().now().nanoseconds + int(float(self.p['lead_s']) * 1e9)
+            self.pub_traj.publish(trajectory_msg(plan, start_ns))
+            cells = plan.cells
+            margin = int(MARKER_MARGIN_S * 1e9)
+            self.sleep_until(start_ns - margin)
+            marker = episode_marker('start', sentence, seed, grid, cells, self.T,
+                                    source='live')
+            self.pub_episode.publish(String(data=marker_json(marker)))
+            self.get_logger().info(f'performing "{sentence}" (seed {seed}, grid {grid})')
+            self.sleep_until(start_ns + int(plan.duration * 1e9) + margin)
+            with self.lock:
+                final = self.scene
+            ok, reason = judge(plan, final)
+            marker = episode_marker('end', sentence, seed, grid, cells, self.T, success=ok,
+                                    reason=reason, source='live')
+            self.pub_episode.publish(String(data=marker_json(marker)))
+            log = self.get_logger().info if ok else self.get_logger().warn
+            log(f'"{sentence}" (seed {seed}): {"success" if ok else "failure"}: {reason}')
+
+        def close(self):
+            self.stopping.set()
+            self.worker.join(5.0)
+
+    def trajectory_msg(plan, start_ns):
+        msg = JointTrajectory()
+        msg.header.stamp = Time(nanoseconds=start_ns).to_msg()
+        msg.joint_names = list(JOINT_NAMES)
+        for t, q in zip(plan.times, plan.positions):
+            pt = JointTrajectoryPoint()
+            pt.positions = [float(x) for x in q]
+            ns = int(round(float(t) * 1e9))
+            pt.time_from_start.sec, pt.time_from_start.nanosec = ns // 10**9, ns % 10**9
+            msg.points.append(pt)
+        return msg
+
+    return DemonstratorNode()
+
+
+def main(argv=None):
+    """Run the demonstrator node."""
+    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+
+
+if __name__ == '__main__':
+    main()

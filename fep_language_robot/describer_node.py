@@ -1,0 +1,359 @@
+"""describer_node: say which sentence describes the behaviour the robot just showed.
+
+Buffers the last ``buffer_messages`` messages of ``/camera/image_raw`` (sensor-data QoS) and
+``/joint_states``, each at its receive time, and describes a window of them with the language
+inference (``fep_language_robot.inference.Describer``) whenever
+
+- ``episode``: an end marker arrives on ``/task/episode`` (``std_msgs/String`` JSON); window =
+  from that episode's start marker to its end marker (receive times);
+- ``trajectory``: a trajectory arrives on ``/arm_controller/joint_trajectory``; window = from its
+  receive time to that plus its last ``time_from_start``, described ``settle_s`` after that
+  window has passed.  A trajectory replaced by a newer one before it ended is not described
+  (an ``error`` status says so), as the arm never finished it;
+- ``request``: a ``std_msgs/Empty`` on ``/describer/request``; window = the last (T - 1) * dt
+  seconds (4.9 s for T = 50 at 10 Hz) before the request.
+
+The window becomes T frames with the loader's rule (``fep_language_robot.observations``).  The
+sentence goes out on ``/describer/sentence`` (``std_msgs/String``), the details on
+``/describer/status`` (JSON: state ``done`` with sentence, words, confidence, word_probs,
+trigger, window, seconds, loss; or state ``error`` with the reason, e.g. not enough data in the
+window).  Descriptions run one at a time on a worker thread; at most ``queue_size`` wait, more
+are rejected with an ``error`` status.  A bad checkpoint stops the node at start-up (exit 1).
+"""
+
+import json
+import sys
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fep_language_robot.node_main import Param, declare_params, run_node
+from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
+                                             WindowError)
+from fep_language_robot.planner_node import finite
+
+NAME = 'describer_node'
+TRIGGERS = ('episode', 'trajectory', 'request')
+PARAMS = {
+    'checkpoint': Param('', 'model checkpoint (.pt); empty: the one shipped with the package'),
+    'iterations': Param(50, 'inference iterations per description'),
+    'samples': Param(5, 'stochastic samples per iteration (one batch)'),
+    'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N'),
+    'seed': Param(0, 'random seed of the describer (the same seed gives the same result)'),
+    'triggers': Param(list(TRIGGERS), 'what starts a description: episode, trajectory, '
+                                      'request'),
+    'buffer_messages': Param(600, 'camera frames and joint states kept (600: 30 s at 20 Hz)'),
+    'queue_size': Param(4, 'descriptions that may wait while one runs; more are rejected'),
+    'settle_s': Param(0.3, 'seconds after a trajectory\'s end before it is described'),
+    'max_edge_gap_s': Param(DEFAULT_MAX_EDGE_GAP_S, 'a window needs messages this close '
+                                                    '(seconds) to its start and end'),
+    'image_topic': Param('/camera/image_raw', 'camera (sensor_msgs/Image)'),
+    'joint_topic': Param('/joint_states', 'joint states (sensor_msgs/JointState)'),
+    'episode_topic': Param('/task/episode', 'episode markers (std_msgs/String JSON)'),
+    'command_topic': Param('/arm_controller/joint_trajectory', 'trajectories sent to the arm'),
+    'request_topic': Param('/describer/request', 'describe the last (T - 1) * dt seconds '
+                                                 '(std_msgs/Empty)'),
+    'sentence_topic': Param('/describer/sentence', 'described sentences (std_msgs/String)'),
+    'status_topic': Param('/describer/status', 'JSON details of every description'),
+}
+STATUS_DEPTH = 100
+POLL_S = 0.05
+
+
+@dataclass
+class Job:
+    """A window of the past to describe: trigger, window (ns) and when it can be described."""
+
+    job_id: int
+    trigger: str
+    t0_ns: int
+    t1_ns: int
+    due_ns: int
+    info: dict = field(default_factory=dict)
+
+    def window(self):
+        """Return the window as JSON-able data."""
+        return {'start_ns': int(self.t0_ns), 'end_ns': int(self.t1_ns),
+                'seconds': round((self.t1_ns - self.t0_ns) / 1e9, 4)}
+
+
+class JobQueue:
+    """Description jobs, the earliest due first, at most ``size`` waiting."""
+
+    def __init__(self, size):
+        self.size = int(size)
+        self.jobs = []
+        self._cond = threading.Condition()
+
+    def put(self, job):
+        """Queue ``job``; raise ``OverflowError`` when ``size`` jobs already wait."""
+        with self._cond:
+            if len(self.jobs) >= max(self.size, 1):
+                raise OverflowError(f'{len(self.jobs)} descriptions already wait '
+                                    f'(queue_size {self.size})')
+            self.jobs.append(job)
+            self.jobs.sort(key=lambda j: (j.due_ns, j.job_id))
+            self._cond.notify_all()
+
+    def remove(self, trigger, t_ns):
+        """Remove and return the waiting jobs of ``trigger`` whose window ends after ``t_ns``."""
+        with self._cond:
+            gone = [j for j in self.jobs if j.trigger == trigger and j.t1_ns > t_ns]
+            self.jobs = [j for j in self.jobs if j not in gone]
+            return gone
+
+    def take_due(self, now_ns, timeout_s):
+        """Return the first job due by ``now_ns`` (removed from the queue), or None."""
+        with self._cond:
+            if not self.jobs or self.jobs[0].due_ns > now_ns:
+                self._cond.wait(timeout_s)
+            if self.jobs and self.jobs[0].due_ns <= now_ns:
+                return self.jobs.pop(0)
+            return None
+
+    def __len__(self):
+        with self._cond:
+            return len(self.jobs)
+
+
+class Triggers:
+    """Turn episode markers, executed trajectories and requests into ``Job``s.
+
+    ``T`` frames at ``dt`` seconds set the request window; ``settle_s`` delays trajectories.
+    """
+
+    def __init__(self, T, dt, settle_s=0.3, enabled=TRIGGERS):
+        unknown = [t for t in enabled if t not in TRIGGERS]
+        if unknown:
+            raise ValueError(f'unknown trigger(s) {unknown}, expected some of {list(TRIGGERS)}')
+        self.T, self.dt, self.settle_ns = int(T), float(dt), int(settle_s * 1e9)
+        self.enabled = set(enabled)
+        self.count = 0
+        self.episode_start = None      # (t_ns, marker)
+
+    def _job(self, trigger, t0, t1, due, **info):
+        self.count += 1
+        return Job(self.count, trigger, int(t0), int(t1), int(due), info)
+
+    def on_marker(self, t_ns, text):
+        """Handle an episode marker; return the Job of an episode that ended, else None."""
+        from fep_sim_bridge.bags import parse_marker
+        if 'episode' not in self.enabled:
+            return None
+        marker = parse_marker(text)
+        if marker is None:
+            return None
+        if marker['phase'] == 'start':
+            self.episode_start = (t_ns, marker)
+            return None
+        if self.episode_start is None:
+            return None
+        t0, start = self.episode_start
+        self.episode_start = None
+        return self._job('episode', t0, t_ns, t_ns, reference=start.get('sentence'),
+                         seed=start.get('seed'), success=marker.get('success'))
+
+    def on_trajectory(self, t_ns, duration_s):
+        """Return the Job of a trajectory received at ``t_ns`` lasting ``duration_s``."""
+        if 'trajectory' not in self.enabled:
+            return None
+        t1 = t_ns + int(round(duration_s * 1e9))
+        return self._job('trajectory', t_ns, t1, t1 + self.settle_ns)
+
+    def on_request(self, t_ns):
+        """Return the Job of a request at ``t_ns``: the last (T - 1) * dt seconds."""
+        if 'request' not in self.enabled:
+            return None
+        return self._job('request', t_ns - int(round((self.T - 1) * self.dt * 1e9)), t_ns,
+                         t_ns)
+
+
+def description_status(job, d):
+    """Return the ``/describer/status`` dict of a Description ``d`` of ``job``."""
+    out = {'state': 'done' if d.sentence is not None else 'error', 'job_id': job.job_id,
+           'trigger': job.trigger, 'window': job.window(), 'sentence': d.sentence,
+           'words': list(d.words), 'confidence': finite(d.confidence),
+           'word_probs': [finite(p) for p in np.asarray(d.word_probs).ravel()],
+           'loss': finite(d.loss), 'seconds': round(float(d.seconds), 4)}
+    out.update(job.info)
+    if d.sentence is None:
+        out['reason'] = f'the decoded words {" ".join(d.words)} are not a sentence'
+    return out
+
+
+def error_status(job, reason):
+    """Return an ``error`` status of ``job``."""
+    out = {'state': 'error', 'job_id': job.job_id, 'trigger': job.trigger,
+           'window': job.window(), 'reason': reason}
+    out.update(job.info)
+    return out
+
+
+class DescribeWorker:
+    """Describe due jobs one at a time on a thread of its own.
+
+    ``describer``: an ``inference.Describer``; ``publish(status_dict)`` sends the status (and the
+    sentence when there is one); ``clock_ns()`` is the node's clock.
+    """
+
+    def __init__(self, describer, buffer, publish, clock_ns, T, queue_size=4,
+                 max_edge_gap_s=DEFAULT_MAX_EDGE_GAP_S):
+        self.describer, self.buffer, self.publish, self.clock_ns = (describer, buffer, publish,
+                                                                    clock_ns)
+        self.T, self.max_edge_gap_s = int(T), float(max_edge_gap_s)
+        self.queue = JobQueue(queue_size)
+        self.stopped = threading.Event()
+        self.thread = None
+
+    def submit(self, job):
+        """Queue a job (None is ignored); a full queue gives an ``error`` status."""
+        if job is None:
+            return
+        if job.trigger == 'trajectory':
+            for old in self.queue.remove('trajectory', job.t0_ns):
+                self.publish(error_status(old, 'superseded: a new trajectory replaced this one '
+                                               'before it ended'))
+        try:
+            self.queue.put(job)
+        except OverflowError as e:
+            self.publish(error_status(job, f'rejected: {e}'))
+
+    def start(self):
+        """Start the worker thread."""
+        self.thread = threading.Thread(target=self.run, name='describer', daemon=True)
+        self.thread.start()
+
+    def stop(self, timeout_s=5.0):
+        """Stop the worker (a description in progress finishes first)."""
+        self.stopped.set()
+        if self.thread is not None:
+            self.thread.join(timeout_s)
+
+    def run(self):
+        """Describe due jobs until stopped."""
+        while not self.stopped.is_set():
+            job = self.queue.take_due(self.clock_ns(), POLL_S)
+            if job is not None:
+                self.handle(job)
+
+    def handle(self, job):
+        """Describe one job and publish its status; never raises."""
+        try:
+            frames, joints = self.buffer.window(job.t0_ns, job.t1_ns, self.T,
+                                                self.max_edge_gap_s)
+        except WindowError as e:
+            self.publish(error_status(job, str(e)))
+            return
+        try:
+            d = self.describer.describe(frames[None], joints[None])[0]
+        except Exception as e:  # a failed inference must not take the node down
+            self.publish(error_status(job, f'{type(e).__name__}: {e}'))
+            return
+        self.publish(description_status(job, d))
+
+
+def load_describer(p):
+    """Build the ``inference.Describer`` from the node's parameters (raises CheckpointError)."""
+    from fep_language_robot.inference import Describer
+    return Describer(p['checkpoint'] or None, device=p['device'],
+                     iterations=int(p['iterations']), samples=int(p['samples']),
+                     seed=int(p['seed']))
+
+
+def make_node():
+    """Build the describer node (rclpy must be initialised)."""
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image, JointState
+    from std_msgs.msg import Empty, String
+    from trajectory_msgs.msg import JointTrajectory
+
+    from fep_language_robot.data import DatasetError, image_to_rgb
+
+    class DescriberNode(Node):
+        def __init__(self):
+            super().__init__(NAME)
+            p = declare_params(self, PARAMS)
+            self.describer = load_describer(p)
+            T, dt = int(self.describer.T), float(self.describer.dt)
+            self.image_size = int(self.describer.image_size)
+            self.triggers = Triggers(T, dt, p['settle_s'], p['triggers'])
+            self.buffer = ObservationBuffer(p['buffer_messages'], p['image_topic'],
+                                            p['joint_topic'])
+            self.pub_sentence = self.create_publisher(String, p['sentence_topic'], 10)
+            self.pub_status = self.create_publisher(String, p['status_topic'], STATUS_DEPTH)
+            self.worker = DescribeWorker(self.describer, self.buffer, self.send, self.now_ns, T,
+                                         p['queue_size'], p['max_edge_gap_s'])
+            self.create_subscription(Image, p['image_topic'], self.on_image,
+                                     qos_profile_sensor_data)
+            self.create_subscription(JointState, p['joint_topic'], self.on_joints,
+                                     qos_profile_sensor_data)
+            self.create_subscription(String, p['episode_topic'], self.on_marker, 10)
+            self.create_subscription(JointTrajectory, p['command_topic'], self.on_trajectory,
+                                     10)
+            self.create_subscription(Empty, p['request_topic'], self.on_request, 10)
+            self.worker.start()
+            ckpt = p['checkpoint'] or 'the shipped checkpoint'
+            self.get_logger().info(
+                f'describing on {", ".join(p["triggers"])} with {ckpt} ({p["iterations"]} '
+                f'iterations x {p["samples"]} samples, T={T})')
+
+        def now_ns(self):
+            return self.get_clock().now().nanoseconds
+
+        def on_image(self, msg):
+            try:
+                self.buffer.add_frame(self.now_ns(), image_to_rgb(msg, self.image_size))
+            except DatasetError as e:
+                self.get_logger().warning(f'camera frame ignored: {e}',
+                                          throttle_duration_sec=5.0)
+
+        def on_joints(self, msg):
+            if not self.buffer.add_joint_state(self.now_ns(), msg.name, msg.position):
+                self.get_logger().warning('joint state ignored: names and positions differ '
+                                          'or a value is not finite', throttle_duration_sec=5.0)
+
+        def on_marker(self, msg):
+            self.worker.submit(self.triggers.on_marker(self.now_ns(), msg.data))
+
+        def on_trajectory(self, msg):
+            if not msg.points:
+                return
+            last = msg.points[-1].time_from_start
+            self.worker.submit(self.triggers.on_trajectory(
+                self.now_ns(), last.sec + last.nanosec * 1e-9))
+
+        def on_request(self, msg):
+            self.worker.submit(self.triggers.on_request(self.now_ns()))
+
+        def send(self, d):
+            text = json.dumps(d, sort_keys=True, allow_nan=False)
+            if d['state'] == 'done':
+                self.get_logger().info(f'{d["trigger"]}: "{d["sentence"]}" (confidence '
+                                       f'{d["confidence"]:.2f})')
+                self.pub_sentence.publish(String(data=d['sentence']))
+            else:
+                self.get_logger().error(f'{d["trigger"]}: {d["reason"]}')
+            self.pub_status.publish(String(data=text))
+
+        def close(self):
+            self.worker.stop()
+
+    return DescriberNode()
+
+
+def main(argv=None):
+    """Run the describer node; exit status 1 with a clear message for a bad checkpoint."""
+    try:
+        return run_node(make_node, NAME, __doc__, PARAMS, argv)
+    except Exception as e:
+        from fep_language_robot.inference import CheckpointError
+        if not isinstance(e, CheckpointError):
+            raise
+        print(f'{NAME}: error: {e}', file=sys.stderr)
+        return 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

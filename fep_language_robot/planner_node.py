@@ -1,0 +1,409 @@
+"""planner_node: plan a joint trajectory and the frames it expects to see from a goal sentence.
+
+Subscribes ``/goal`` (``std_msgs/String``), ``/camera/image_raw`` (sensor-data QoS) and
+``/joint_states``.  For each goal it plans from the latest observation with the active-inference
+planner (``fep_language_robot.inference.Planner``) and publishes
+
+- ``/planner/joint_trajectory`` (``trajectory_msgs/JointTrajectory``): the ``T`` points of the
+  plan with the simulator's joint names; header stamp T0 = the time the plan is published (the
+  time execution starts); point k at ``time_from_start`` = k * dt (dt = 0.1 s, the data rate),
+  so point 0, the observed start, is at 0 s and the last at (T - 1) * dt;
+- ``/planner/imagined/image_raw`` (``sensor_msgs/Image``, rgb8): one imagined frame per point,
+  stamped T0 + that point's ``time_from_start`` (frame 0 is the observed frame);
+- ``/planner/status`` (``std_msgs/String``, JSON, ``state`` one of ``accepted`` (with
+  ``position``: goals ahead of it), ``progress`` (iteration, best L^g so far), ``done``
+  (planning seconds, L^g and its terms) or ``error`` (``reason``, ``stage``));
+- with ``execute`` true, the same trajectory on ``/arm_controller/joint_trajectory``.
+
+Goal policy: goals are planned one at a time, in order, by a worker thread (subscriptions keep
+flowing while it plans).  Goals that arrive meanwhile wait in a queue of ``queue_size``; a goal
+that finds the queue full is rejected with an ``error`` status (stage ``queue``), never dropped
+silently.  With ``execute`` the next goal is planned from an observation received after the
+previous plan's execution ended (T0 + its duration + ``settle_s``).  A sentence that does not
+parse gets an ``error`` status naming the problem at once and is not queued; a silent camera or
+joint topic gets an ``error`` naming it.  A checkpoint that is missing, corrupt or of another
+vocabulary stops the node at start-up with a clear message and exit status 1.
+"""
+
+import json
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from fep_language_robot.language import SentenceError, parse
+from fep_language_robot.node_main import Param, declare_params, run_node
+from fep_language_robot.observations import ObservationBuffer, SilentTopicError
+
+NAME = 'planner_node'
+PARAMS = {
+    'checkpoint': Param('', 'model checkpoint (.pt); empty: the one shipped with the package'),
+    'execute': Param(True, 'also send each plan to the arm on command_topic'),
+    'iterations': Param(50, 'planning iterations per goal'),
+    'samples': Param(5, 'stochastic samples per iteration (one batch)'),
+    'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N'),
+    'seed': Param(0, 'random seed of the planner (the same seed gives the same plan)'),
+    'queue_size': Param(4, 'goals that may wait while one is planned; more are rejected'),
+    'progress_every': Param(5, 'publish a progress status every this many iterations'),
+    'settle_s': Param(0.3, 'seconds after a plan\'s execution ends before the next goal\'s '
+                           'observation is taken'),
+    'max_age_s': Param(1.0, 'an observation older than this (seconds) counts as silent'),
+    'observation_timeout_s': Param(3.0, 'seconds to wait for a recent camera frame and joint '
+                                        'state before reporting the silent topic'),
+    'goal_topic': Param('/goal', 'goal sentences (std_msgs/String)'),
+    'image_topic': Param('/camera/image_raw', 'camera (sensor_msgs/Image)'),
+    'joint_topic': Param('/joint_states', 'joint states (sensor_msgs/JointState)'),
+    'trajectory_topic': Param('/planner/joint_trajectory', 'planned trajectories'),
+    'imagined_topic': Param('/planner/imagined/image_raw', 'imagined frames, one per point'),
+    'status_topic': Param('/planner/status', 'JSON status of every goal'),
+    'command_topic': Param('/arm_controller/joint_trajectory', 'the arm controller\'s input'),
+}
+# Publisher depth of the imagined frames: a whole plan's frames fit, for late readers.
+IMAGINED_DEPTH = 100
+STATUS_DEPTH = 100
+# How often (seconds) the worker looks at its stop flag while it waits.
+POLL_S = 0.05
+
+
+@dataclass
+class Goal:
+    """A parsed goal: its id (order of arrival), canonical sentence and receive time."""
+
+    goal_id: int
+    sentence: str
+    text: str
+    received_ns: int
+
+
+class QueueFull(RuntimeError):
+    """The goal queue holds ``queue_size`` goals already."""
+
+
+class GoalQueue:
+    """Goals waiting to be planned, first in first out, at most ``size`` (plus the active one)."""
+
+    def __init__(self, size):
+        if int(size) < 0:
+            raise ValueError(f'queue size must be >= 0, got {size}')
+        self.size = int(size)
+        self.pending = deque()
+        self.active = None
+        self._cond = threading.Condition()
+
+    def put(self, goal):
+        """Queue ``goal``; return its position (goals ahead of it, the active one included).
+
+        Raises ``QueueFull`` when ``size`` goals are already waiting.
+        """
+        with self._cond:
+            if len(self.pending) >= self.size and (self.active is not None or self.pending):
+                behind = f' behind "{self.active.sentence}"' if self.active else ''
+                raise QueueFull(f'{len(self.pending)} goals already wait{behind} '
+                                f'(queue_size {self.size})')
+            position = len(self.pending) + (self.active is not None)
+            self.pending.append(goal)
+            self._cond.notify_all()
+            return position
+
+    def get(self, timeout_s):
+        """Take the next goal and make it the active one; None if none came in ``timeout_s``."""
+        with self._cond:
+            if not self.pending:
+                self._cond.wait(timeout_s)
+            if not self.pending:
+                return None
+            self.active = self.pending.popleft()
+            return self.active
+
+    def done(self):
+        """Mark the active goal finished."""
+        with self._cond:
+            self.active = None
+
+    def __len__(self):
+        with self._cond:
+            return len(self.pending)
+
+
+def status(state, goal=None, **fields):
+    """Return a ``/planner/status`` dict: state, goal id and sentence, and ``fields``."""
+    out = {'state': state}
+    if goal is not None:
+        out.update(goal_id=goal.goal_id, sentence=goal.sentence)
+    out.update(fields)
+    return out
+
+
+def status_json(d):
+    """Serialise a status dict to the text of a ``std_msgs/String``."""
+    return json.dumps(d, sort_keys=True, allow_nan=False)
+
+
+def plan_points(plan):
+    """Return [(time_from_start seconds, positions list)] of a plan: point k at k * dt."""
+    return [(k * float(plan.dt), [float(q) for q in row]) for k, row in enumerate(plan.joints)]
+
+
+def time_fields(ns):
+    """Split nanoseconds into (sec, nanosec), as a ``builtin_interfaces`` Time or Duration."""
+    ns = int(ns)
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def seconds_ns(seconds):
+    """Return seconds as integer nanoseconds."""
+    return int(round(float(seconds) * 1e9))
+
+
+def image_fields(rgb):
+    """Return the fields of an rgb8 ``sensor_msgs/Image`` holding uint8 (H, W, 3) ``rgb``."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f'an image must be (H, W, 3), got {rgb.shape}')
+    h, w, _ = rgb.shape
+    return {'height': h, 'width': w, 'encoding': 'rgb8', 'is_bigendian': 0, 'step': 3 * w,
+            'data': rgb.tobytes()}
+
+
+def finite(x):
+    """Return a float, or None for NaN and infinities (JSON has no NaN); shared by the nodes."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+class GoalIntake:
+    """Turn received texts into queued goals, with an accepted or error status for each."""
+
+    def __init__(self, queue, publish_status, clock_ns):
+        self.queue, self.publish_status, self.clock_ns = queue, publish_status, clock_ns
+        self.count = 0
+        self._lock = threading.Lock()
+
+    def receive(self, text):
+        """Parse and queue ``text``; return the Goal, or None if it was rejected."""
+        with self._lock:
+            self.count += 1
+            goal_id = self.count
+        try:
+            task = parse(text)
+        except SentenceError as e:
+            self.publish_status({'state': 'error', 'goal_id': goal_id, 'sentence': text,
+                                 'stage': 'parse', 'reason': str(e)})
+            return None
+        goal = Goal(goal_id, task.sentence, text, self.clock_ns())
+        try:
+            position = self.queue.put(goal)
+        except QueueFull as e:
+            self.publish_status(status('error', goal, stage='queue',
+                                       reason=f'goal rejected: {e}'))
+            return None
+        self.publish_status(status('accepted', goal, position=position))
+        return goal
+
+
+class PlanWorker:
+    """Plan the queued goals one at a time on a thread of its own.
+
+    ``planner``: an ``inference.Planner``.  ``publish_plan(plan, t0_ns)`` sends the messages of
+    a plan; ``publish_status(dict)`` a status; ``clock_ns()`` is the node's clock.  With
+    ``execute``, the next goal waits until the previous plan has been executed.
+    """
+
+    def __init__(self, planner, queue, observations, publish_plan, publish_status, clock_ns,
+                 execute=True, settle_s=0.3, max_age_s=1.0, observation_timeout_s=3.0,
+                 progress_every=5):
+        self.planner, self.queue, self.observations = planner, queue, observations
+        self.publish_plan, self.publish_status, self.clock_ns = (publish_plan, publish_status,
+                                                                 clock_ns)
+        self.execute, self.settle_ns = bool(execute), int(settle_s * 1e9)
+        self.max_age_ns = int(max_age_s * 1e9)
+        self.observation_timeout_s = float(observation_timeout_s)
+        self.progress_every = max(1, int(progress_every))
+        self.busy_until_ns = None
+        self.stopped = threading.Event()
+        self.thread = None
+
+    def start(self):
+        """Start the worker thread."""
+        self.thread = threading.Thread(target=self.run, name='planner', daemon=True)
+        self.thread.start()
+
+    def stop(self, timeout_s=5.0):
+        """Ask the worker to stop and wait for it (a plan in progress finishes first)."""
+        self.stopped.set()
+        if self.thread is not None:
+            self.thread.join(timeout_s)
+
+    def run(self):
+        """Plan goals until stopped."""
+        while not self.stopped.is_set():
+            goal = self.queue.get(POLL_S * 4)
+            if goal is None:
+                continue
+            try:
+                self.handle(goal)
+            finally:
+                self.queue.done()
+
+    def wait_for_execution(self):
+        """Sleep until the previous plan's execution (plus ``settle_s``) is over."""
+        while (self.busy_until_ns is not None and not self.stopped.is_set()
+               and self.clock_ns() < self.busy_until_ns):
+            time.sleep(min(POLL_S, (self.busy_until_ns - self.clock_ns()) / 1e9 + 1e-3))
+
+    def handle(self, goal):
+        """Plan one goal and publish its plan and statuses; never raises."""
+        self.wait_for_execution()
+        after = self.clock_ns() - self.max_age_ns
+        if self.busy_until_ns is not None:
+            after = max(after, self.busy_until_ns)
+        try:
+            frame, q, _, _ = self.observations.wait_latest(after, self.observation_timeout_s,
+                                                           self.stopped)
+        except SilentTopicError as e:
+            self.publish_status(status('error', goal, stage='observation', reason=str(e),
+                                       silent=list(e.topics)))
+            return
+
+        def progress(iteration, iterations, best_losses):
+            if iteration % self.progress_every == 0 or iteration == iterations:
+                self.publish_status(status('progress', goal, iteration=int(iteration),
+                                           iterations=int(iterations),
+                                           loss=finite(np.min(best_losses))))
+        try:
+            plan = self.planner.plan([goal.sentence], frame[None], q[None], progress)[0]
+        except SentenceError as e:
+            self.publish_status(status('error', goal, stage='parse', reason=str(e)))
+            return
+        except Exception as e:  # a planning failure must not take the node down
+            self.publish_status(status('error', goal, stage='planning',
+                                       reason=f'{type(e).__name__}: {e}'))
+            return
+        t0 = self.clock_ns()
+        duration = (len(plan.joints) - 1) * float(plan.dt)
+        try:
+            self.publish_plan(plan, t0)
+        except Exception as e:
+            self.publish_status(status('error', goal, stage='publish',
+                                       reason=f'{type(e).__name__}: {e}'))
+            return
+        if self.execute:
+            self.busy_until_ns = t0 + seconds_ns(duration) + self.settle_ns
+        self.publish_status(status(
+            'done', goal, seconds=round(float(plan.seconds), 4), loss=finite(plan.loss),
+            terms={k: finite(v) for k, v in plan.terms.items()},
+            iterations=int(plan.iterations), points=len(plan.joints), dt=float(plan.dt),
+            duration=duration, t0_ns=t0, executed=self.execute,
+            waited_s=round((t0 - goal.received_ns) / 1e9 - float(plan.seconds), 4)))
+
+
+def load_planner(p):
+    """Build the ``inference.Planner`` from the node's parameters (raises CheckpointError)."""
+    from fep_language_robot.inference import Planner
+    return Planner(p['checkpoint'] or None, device=p['device'], iterations=int(p['iterations']),
+                   samples=int(p['samples']), seed=int(p['seed']))
+
+
+def make_node():
+    """Build the planner node (rclpy must be initialised)."""
+    from builtin_interfaces.msg import Duration
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image, JointState
+    from std_msgs.msg import String
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from fep_language_robot.data import DatasetError, image_to_rgb
+
+    class PlannerNode(Node):
+        def __init__(self):
+            super().__init__(NAME)
+            p = declare_params(self, PARAMS)
+            self.planner = load_planner(p)
+            self.observations = ObservationBuffer(8, p['image_topic'], p['joint_topic'])
+            self.queue = GoalQueue(p['queue_size'])
+            self.pub_traj = self.create_publisher(JointTrajectory, p['trajectory_topic'], 10)
+            self.pub_img = self.create_publisher(Image, p['imagined_topic'], IMAGINED_DEPTH)
+            self.pub_status = self.create_publisher(String, p['status_topic'], STATUS_DEPTH)
+            self.pub_cmd = (self.create_publisher(JointTrajectory, p['command_topic'], 10)
+                            if p['execute'] else None)
+            self.intake = GoalIntake(self.queue, self.send_status, self.now_ns)
+            self.worker = PlanWorker(
+                self.planner, self.queue, self.observations, self.send_plan, self.send_status,
+                self.now_ns, execute=p['execute'], settle_s=p['settle_s'],
+                max_age_s=p['max_age_s'], observation_timeout_s=p['observation_timeout_s'],
+                progress_every=p['progress_every'])
+            self.create_subscription(String, p['goal_topic'],
+                                     lambda m: self.intake.receive(m.data), 10)
+            self.create_subscription(Image, p['image_topic'], self.on_image,
+                                     qos_profile_sensor_data)
+            self.create_subscription(JointState, p['joint_topic'], self.on_joints,
+                                     qos_profile_sensor_data)
+            self.worker.start()
+            ckpt = p['checkpoint'] or 'the shipped checkpoint'
+            self.get_logger().info(
+                f'planning goals from {p["goal_topic"]} with {ckpt} ({p["iterations"]} '
+                f'iterations x {p["samples"]} samples); execute={p["execute"]}')
+
+        def now_ns(self):
+            return self.get_clock().now().nanoseconds
+
+        def on_image(self, msg):
+            try:
+                self.observations.add_frame(self.now_ns(), image_to_rgb(msg))
+            except DatasetError as e:
+                self.get_logger().warning(f'camera frame ignored: {e}',
+                                          throttle_duration_sec=5.0)
+
+        def on_joints(self, msg):
+            if not self.observations.add_joint_state(self.now_ns(), msg.name, msg.position):
+                self.get_logger().warning('joint state ignored: names and positions differ '
+                                          'or a value is not finite', throttle_duration_sec=5.0)
+
+        def send_status(self, d):
+            text = status_json(d)
+            log = self.get_logger().error if d['state'] == 'error' else self.get_logger().info
+            if d['state'] != 'progress':
+                log(text)
+            self.pub_status.publish(String(data=text))
+
+        def send_plan(self, plan, t0_ns):
+            msg = JointTrajectory(joint_names=list(self.planner.joint_names))
+            msg.header.stamp.sec, msg.header.stamp.nanosec = time_fields(t0_ns)
+            points = plan_points(plan)
+            for t, q in points:
+                sec, nanosec = time_fields(seconds_ns(t))
+                msg.points.append(JointTrajectoryPoint(
+                    positions=q, time_from_start=Duration(sec=sec, nanosec=nanosec)))
+            if self.pub_cmd is not None:
+                self.pub_cmd.publish(msg)
+            self.pub_traj.publish(msg)
+            for (t, _), rgb in zip(points, plan.frames):
+                img = Image(**image_fields(rgb))
+                img.header.stamp.sec, img.header.stamp.nanosec = time_fields(t0_ns + seconds_ns(t))
+                img.header.frame_id = 'imagined'
+                self.pub_img.publish(img)
+
+        def close(self):
+            self.worker.stop()
+
+    return PlannerNode()
+
+
+def main(argv=None):
+    """Run the planner node; exit status 1 with a clear message for a bad checkpoint."""
+    try:
+        return run_node(make_node, NAME, __doc__, PARAMS, argv)
+    except Exception as e:
+        from fep_language_robot.inference import CheckpointError
+        if not isinstance(e, CheckpointError):
+            raise
+        print(f'{NAME}: error: {e}', file=sys.stderr)
+        return 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

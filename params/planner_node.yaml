@@ -1,0 +1,21 @@
+# planner_node: plan a joint trajectory and imagined frames from a goal sentence.
+planner_node:
+  ros__parameters:
+    checkpoint: ''          # empty: fep_language_robot/data/checkpoint.pt (shipped)
+    execute: true           # also send each plan to /arm_controller/joint_trajectory
+    iterations: 50          # planning iterations per goal
+    samples: 5              # stochastic samples per iteration, one batch
+    device: auto            # auto, cpu, cuda, cuda:N
+    seed: 0
+    queue_size: 4           # goals waiting while one is planned; more are rejected
+    progress_every: 5       # a progress status every N iterations
+    settle_s: 0.3           # after a plan's execution, before the next observation
+    max_age_s: 1.0          # older observations count as silent
+    observation_timeout_s: 3.0
+    goal_topic: /goal
+    image_topic: /camera/image_raw
+    joint_topic: /joint_states
+    trajectory_topic: /planner/joint_trajectory
+    imagined_topic: /planner/imagined/image_raw
+    status_topic: /planner/status
+    command_topic: /arm_controller/joint_trajectory

@@ -1,0 +1,276 @@
+"""The planner and describer nodes' logic, without ROS: buffers, queues, statuses, messages."""
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import yaml
+
+from fep_language_robot import describer_node, planner_node
+from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.observations import ObservationBuffer, SilentTopicError, WindowError
+
+ROOT = Path(__file__).resolve().parents[1]
+MS = 1_000_000
+
+
+def frame(i, size=8):
+    return np.full((size, size, 3), i % 256, np.uint8)
+
+
+def filled(n, period_ms=50, t0=0):
+    """Return a buffer with n frames and joint states, one every period_ms from t0 (ms)."""
+    buf = ObservationBuffer(1000)
+    for i in range(n):
+        t = (t0 + i * period_ms) * MS
+        buf.add_frame(t, frame(i))
+        buf.add_joint_state(t, JOINT_NAMES, [i * 0.01] * 6)
+    return buf
+
+
+# -- observations ---------------------------------------------------------------------------
+
+def test_latest_names_silent_topics():
+    buf = ObservationBuffer(10)
+    with pytest.raises(SilentTopicError, match='/camera/image_raw and /joint_states'):
+        buf.latest()
+    buf.add_frame(5, frame(1))
+    with pytest.raises(SilentTopicError, match='no message on /joint_states') as e:
+        buf.latest()
+    assert e.value.topics == ('/joint_states',)
+    buf.add_joint_state(6, JOINT_NAMES, np.arange(6.0))
+    f, q, tf, tj = buf.latest()
+    assert (tf, tj) == (5, 6) and q.tolist() == list(range(6)) and f[0, 0, 0] == 1
+    with pytest.raises(SilentTopicError, match='/camera/image_raw and /joint_states since'):
+        buf.latest(after_ns=7)
+
+
+def test_joint_states_by_name_merged_and_checked():
+    buf = ObservationBuffer(10)
+    names = list(reversed(JOINT_NAMES)) + ['panda_joint3']
+    assert buf.add_joint_state(1, JOINT_NAMES[:3], [1, 2, 3])
+    assert not buf.joints                    # not every joint known yet
+    assert buf.add_joint_state(2, names[:3], [6, 5, 4])
+    assert buf.joints[-1][1].tolist() == [1, 2, 3, 4, 5, 6]
+    assert buf.add_joint_state(3, names, [60, 50, 40, 30, 20, 10, 99])
+    assert buf.joints[-1][1].tolist() == [10, 20, 30, 40, 50, 60]
+    assert not buf.add_joint_state(4, JOINT_NAMES, [0.0] * 5)
+    assert not buf.add_joint_state(4, JOINT_NAMES, [np.nan] + [0.0] * 5)
+    assert len(buf.joints) == 2
+
+
+def test_wait_latest_waits_for_a_message():
+    buf = ObservationBuffer(10)
+    buf.add_joint_state(1, JOINT_NAMES, np.zeros(6))
+    threading.Timer(0.2, buf.add_frame, (2, frame(0))).start()
+    t = time.monotonic()
+    assert buf.wait_latest(None, 3.0)[2] == 2
+    assert time.monotonic() - t < 2.0
+    t = time.monotonic()
+    with pytest.raises(SilentTopicError, match='/camera/image_raw'):
+        buf.wait_latest(10, 0.3)
+    assert 0.25 < time.monotonic() - t < 2.0
+
+
+def test_window_resamples_with_the_loader_rule():
+    buf = filled(100)                        # 20 Hz for 5 s
+    frames, joints = buf.window(0, 4900 * MS, 50)
+    assert frames.shape == (50, 8, 8, 3) and joints.shape == (50, 6)
+    # 10 Hz targets on 20 Hz messages: every second message.
+    assert frames[:, 0, 0, 0].tolist() == list(range(0, 100, 2))
+    np.testing.assert_allclose(joints[:, 0], np.arange(0, 100, 2) * 0.01)
+    # Ties go to the earlier message, as in the loader (target 50 ms between 40 and 60 ms).
+    buf = ObservationBuffer(10)
+    for i, t in enumerate([0, 40, 60, 100]):
+        buf.add_frame(t * MS, frame(i))
+        buf.add_joint_state(t * MS, JOINT_NAMES, [i] * 6)
+    frames, joints = buf.window(0, 100 * MS, 3)
+    assert frames[:, 0, 0, 0].tolist() == [0, 1, 3] and joints[:, 0].tolist() == [0, 1, 3]
+
+
+def test_window_errors_say_why():
+    buf = filled(100)
+    with pytest.raises(WindowError, match='holds 40 camera frames from /camera/image_raw, '
+                                          'fewer than T=50'):
+        buf.window(0, 1950 * MS, 50)
+    with pytest.raises(WindowError, match='empty window'):
+        buf.window(10, 10, 50)
+    with pytest.raises(WindowError, match='covers only'):
+        buf.window(-2000 * MS, 4900 * MS, 50)     # the buffer does not reach back that far
+    short = ObservationBuffer(60)             # keeps 3 s of 20 Hz
+    for i in range(100):
+        short.add_frame(i * 50 * MS, frame(i))
+        short.add_joint_state(i * 50 * MS, JOINT_NAMES, np.zeros(6))
+    with pytest.raises(WindowError, match='not enough data'):
+        short.window(0, 4900 * MS, 50)
+
+
+# -- planner logic -------------------------------------------------------------------------
+
+def goal(i, sentence='grasp red .'):
+    return planner_node.Goal(i, sentence, sentence, 0)
+
+
+def test_goal_queue_bounded_fifo_with_positions():
+    q = planner_node.GoalQueue(2)
+    assert q.put(goal(1)) == 0
+    assert q.get(0.01).goal_id == 1          # being planned
+    assert q.put(goal(2)) == 1 and q.put(goal(3)) == 2
+    with pytest.raises(planner_node.QueueFull, match='2 goals already wait behind "grasp red ."'):
+        q.put(goal(4))
+    q.done()
+    assert q.get(0.01).goal_id == 2
+    assert q.put(goal(5)) == 2
+    assert [q.get(0.01).goal_id for _ in range(2)] == [3, 5]
+    q.done()
+    assert q.get(0.01) is None
+
+
+def test_goal_intake_statuses():
+    sent = []
+    intake = planner_node.GoalIntake(planner_node.GoalQueue(1), sent.append, lambda: 42)
+    g = intake.receive('Put red on green')
+    assert g.sentence == 'put red on green .' and g.received_ns == 42
+    assert sent[-1] == {'state': 'accepted', 'goal_id': 1, 'sentence': 'put red on green .',
+                        'position': 0}
+    assert intake.receive('grasp pink .') is None
+    assert sent[-1]['state'] == 'error' and sent[-1]['stage'] == 'parse'
+    assert 'unknown colour "pink"' in sent[-1]['reason'] and sent[-1]['goal_id'] == 2
+    intake.queue.get(0.01)
+    assert intake.receive('grasp blue') is not None and sent[-1]['position'] == 1
+    assert intake.receive('grasp green') is None
+    assert sent[-1]['stage'] == 'queue' and 'rejected' in sent[-1]['reason']
+    assert [s['goal_id'] for s in sent] == [1, 2, 3, 4]
+    json.loads(planner_node.status_json(sent[-1]))
+
+
+def test_plan_points_and_message_fields():
+    joints = np.linspace(0, 1, 50 * 6).reshape(50, 6)
+    plan = SimpleNamespace(joints=joints, dt=0.1)
+    points = planner_node.plan_points(plan)
+    assert len(points) == 50 and points[0] == (0.0, joints[0].tolist())
+    times = [t for t, _ in points]
+    assert times[-1] == pytest.approx(4.9) and np.all(np.diff(times) > 0)
+    ns = [planner_node.seconds_ns(t) for t in times]
+    assert ns[:3] == [0, 100 * MS, 200 * MS] and ns[-1] == 4900 * MS
+    assert planner_node.time_fields(1_700_000_000_123_456_789) == (1_700_000_000, 123_456_789)
+    img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    f = planner_node.image_fields(img)
+    assert (f['height'], f['width'], f['step'], f['encoding']) == (4, 5, 15, 'rgb8')
+    assert f['data'] == img.tobytes()
+    with pytest.raises(ValueError):
+        planner_node.image_fields(np.zeros((4, 4), np.uint8))
+
+
+def test_worker_reports_the_silent_topic_and_waits_for_execution():
+    sent = []
+    now = [10**9]
+    worker = planner_node.PlanWorker(None, planner_node.GoalQueue(1), ObservationBuffer(4),
+                                     None, sent.append, lambda: now[0],
+                                     observation_timeout_s=0.1)
+    worker.handle(goal(7))
+    assert sent[-1]['state'] == 'error' and sent[-1]['stage'] == 'observation'
+    assert sent[-1]['silent'] == ['/camera/image_raw', '/joint_states']
+    assert 'no message on /camera/image_raw and /joint_states' in sent[-1]['reason']
+    # A previous plan still executing: the worker waits until its end, then wants fresh data.
+    worker.observations.add_frame(now[0], frame(0))
+    worker.observations.add_joint_state(now[0], JOINT_NAMES, np.zeros(6))
+    worker.busy_until_ns = now[0] + 200 * MS
+    threading.Timer(0.2, lambda: now.__setitem__(0, now[0] + 300 * MS)).start()
+    t = time.monotonic()
+    worker.handle(goal(8))
+    assert time.monotonic() - t > 0.15
+    assert 'since the previous plan ended' in sent[-1]['reason']
+
+
+# -- describer logic -----------------------------------------------------------------------
+
+def marker(phase, **kw):
+    return json.dumps(dict(kw, phase=phase))
+
+
+def test_triggers_make_windows():
+    tr = describer_node.Triggers(50, 0.1, settle_s=0.3)
+    assert tr.on_marker(1, marker('end')) is None          # an end without a start
+    assert tr.on_marker(2, 'not json') is None
+    assert tr.on_marker(10, marker('start', sentence='grasp red .', seed=3)) is None
+    job = tr.on_marker(4910, marker('end', success=True))
+    assert (job.trigger, job.t0_ns, job.t1_ns, job.due_ns) == ('episode', 10, 4910, 4910)
+    assert job.info == {'reference': 'grasp red .', 'seed': 3, 'success': True}
+    job = tr.on_trajectory(10**9, 4.9)
+    assert (job.t0_ns, job.t1_ns, job.due_ns) == (10**9, 5.9e9, 6.2e9)
+    job = tr.on_request(10 * 10**9)
+    assert (job.t0_ns, job.t1_ns) == (5.1e9, 10e9) and job.window()['seconds'] == 4.9
+    only = describer_node.Triggers(50, 0.1, enabled=['request'])
+    assert only.on_trajectory(0, 1.0) is None and only.on_marker(0, marker('start')) is None
+    with pytest.raises(ValueError, match='unknown trigger'):
+        describer_node.Triggers(50, 0.1, enabled=['bogus'])
+
+
+def test_job_queue_due_order_bound_and_supersede():
+    sent = []
+    w = describer_node.DescribeWorker(None, filled(10), sent.append, lambda: 0, 50,
+                                      queue_size=2)
+    tr = describer_node.Triggers(50, 0.1, settle_s=0.0)
+    first = tr.on_trajectory(0, 4.9)
+    w.submit(first)
+    w.submit(tr.on_trajectory(2 * 10**9, 4.9))             # replaces the running one
+    assert sent[-1]['state'] == 'error' and 'superseded' in sent[-1]['reason']
+    assert sent[-1]['job_id'] == first.job_id
+    w.submit(tr.on_request(10**9))
+    w.submit(tr.on_request(10**9))
+    assert 'rejected' in sent[-1]['reason'] and len(w.queue) == 2
+    assert w.queue.take_due(10**9, 0.01).trigger == 'request'
+    assert w.queue.take_due(10**9, 0.01) is None           # the trajectory is not due yet
+    assert w.queue.take_due(7 * 10**9, 0.01).trigger == 'trajectory'
+
+
+def test_describe_worker_reports_short_windows():
+    sent = []
+    w = describer_node.DescribeWorker(None, filled(30), sent.append, lambda: 0, 50)
+    w.handle(describer_node.Triggers(50, 0.1).on_request(1450 * MS))
+    assert sent[-1]['state'] == 'error' and sent[-1]['trigger'] == 'request'
+    assert 'not enough data' in sent[-1]['reason'] and sent[-1]['window']['seconds'] == 4.9
+
+
+def test_description_status():
+    job = describer_node.Job(3, 'episode', 0, 4900 * MS, 0, {'reference': 'grasp red .'})
+    d = SimpleNamespace(sentence='grasp red .', words=['grasp', 'red', '.', '.', '.'],
+                        word_probs=np.array([0.9, 0.8, 1.0, 1.0, 1.0]), confidence=0.72,
+                        loss=1.5, seconds=0.25)
+    s = describer_node.description_status(job, d)
+    assert s['state'] == 'done' and s['sentence'] == 'grasp red .'
+    assert s['word_probs'] == [0.9, 0.8, 1.0, 1.0, 1.0] and s['reference'] == 'grasp red .'
+    assert s['window'] == {'start_ns': 0, 'end_ns': 4900 * MS, 'seconds': 4.9}
+    json.dumps(s, allow_nan=False)
+    d.sentence, d.words = None, ['grasp', 'on', '.', '.', '.']
+    s = describer_node.description_status(job, d)
+    assert s['state'] == 'error' and 'grasp on . . . are not a sentence' in s['reason']
+
+
+# -- parameters and --help -------------------------------------------------------------------
+
+@pytest.mark.parametrize('module', [planner_node, describer_node])
+def test_params_yaml_matches(module):
+    data = yaml.safe_load((ROOT / 'params' / f'{module.NAME}.yaml').read_text())
+    values = data[module.NAME]['ros__parameters']
+    assert values == {k: p.default for k, p in module.PARAMS.items()}
+    assert all(p.description for p in module.PARAMS.values())
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('module', ['planner_node', 'describer_node'])
+def test_help_exits_0_without_ros(module):
+    code = ('import sys; sys.argv[1:] = ["--help"]; from fep_language_robot import ' + module
+            + ' as m; r = m.main(); assert "rclpy" not in sys.modules, "imported ROS"; '
+            'sys.exit(r)')
+    out = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=50)
+    assert out.returncode == 0, out.stderr
+    assert 'checkpoint (default: \'\')' in out.stdout and 'parameters:' in out.stdout

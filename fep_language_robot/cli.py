@@ -75,6 +75,40 @@ def cmd_bench_dataset(args):
               f'{r["s_per_demo"]:.3f} s/demo, 400 demos in {r["minutes_for_400"]:.1f} min')
 
 
+def _config(args):
+    """Return the Config of --preset with the --set overrides, or raise CliError."""
+    from fep_language_robot.model.config import ConfigError, load_config
+    try:
+        return load_config(args.preset, args.set or [])
+    except ConfigError as e:
+        raise CliError(str(e))
+
+
+def cmd_model_info(args):
+    """Print every layer of the model with its size and parameter count."""
+    from fep_language_robot.model.info import format_table, layer_table
+    cfg = _config(args)
+    rows, total = layer_table(cfg)
+    if args.json:
+        print(json.dumps({'preset': args.preset, 'config': cfg.to_dict(), 'layers': rows,
+                          'total_params': total}))
+    else:
+        print(format_table(cfg, rows, total))
+
+
+def cmd_train(args):
+    """Train the model on bags (see fep_language_robot.train)."""
+    from fep_language_robot.train import run_from_cli
+    run_from_cli(args, CliError)
+
+
+def cmd_bench_train(args):
+    """Time training steps and print seconds per sequence and peak memory."""
+    from fep_language_robot.train import bench_train, format_bench
+    r = bench_train(_config(args), args.batch, steps=args.steps)
+    print(json.dumps(r) if args.json else format_bench(r))
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -138,6 +172,42 @@ def build_parser():
     p.add_argument('--seed', type=int, default=0, help='first scene seed')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_dataset)
+
+    p = bench.add_parser('train', help='seconds per training sequence',
+                         description='Time training steps (forward, backward, optimiser) of a '
+                                     'preset on random data and report seconds per sequence '
+                                     'and peak memory.')
+    p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
+    p.add_argument('--batch', type=int, default=8, help='batch size (default 8)')
+    p.add_argument('--steps', type=int, default=3, help='timed steps after one warm-up')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_bench_train)
+
+    p = sub.add_parser('model-info', help='layers and parameter counts of a preset',
+                       description='Print every layer of the model of a preset with its size '
+                                   'and parameter count.')
+    p.add_argument('--preset', default='paper', help='paper or cpu (default paper)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_model_info)
+
+    p = sub.add_parser('train', help='train the model on bags of demos',
+                       description='Train the free-energy model on the episodes of rosbag2 '
+                                   'bags; writes checkpoints (last.pt), metrics.jsonl and '
+                                   'loss_curves.png to --out. Under torchrun it trains with '
+                                   'DistributedDataParallel.')
+    p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
+    p.add_argument('--bags', nargs='+', required=True, metavar='BAG', help='bags or folders')
+    p.add_argument('--split', metavar='GROUP', help='train on the training cells of a group '
+                   '(A1..D3); default: all sequences')
+    p.add_argument('--seed', type=int, default=0, help='seed of the split and the run')
+    p.add_argument('--epochs', type=int, help='epochs (default: the preset\'s)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--out', required=True, help='run folder, e.g. runs/cpu')
+    p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.set_defaults(func=cmd_train)
     return parser
 
 

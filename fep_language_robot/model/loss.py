@@ -71,12 +71,13 @@ def kl_term(out, w, w_first):
     return (kl * weights).sum(1)
 
 
-def free_energy(cfg, out, frames, codes, words, pb, focal=True):
+def free_energy(cfg, out, frames, codes, words, pb, focal=True, batch_total=None):
     """Return a dict of the loss terms (batch means) and their weighted ``total``.
 
     ``out``: a ``Rollout`` of S steps; ``frames`` (B, S, 3, N, N) the observed frames 1..S in
     [-1, 1]; ``codes`` (B, S, J, R) the observed joint codes of frames 1..S; ``words`` (B, 5);
-    ``pb`` (B, pb_dim).
+    ``pb`` (B, pb_dim).  ``batch_total``: divide the batch sums by this instead of B (a shard
+    of a larger batch, as in distributed training).
     """
     focus = (out.attention[..., 1:] + 1.0) * 0.5 if focal else None
     terms = {
@@ -86,7 +87,8 @@ def free_energy(cfg, out, frames, codes, words, pb, focal=True):
         'binding': cfg.k * binding_error(out.pb_tilde, pb),
         'kl': kl_term(out, cfg.w, cfg.w_first),
     }
-    terms = {k: v.mean() for k, v in terms.items()}
+    n = out.frames.shape[0] if batch_total is None else batch_total
+    terms = {k: v.sum() / n for k, v in terms.items()}
     terms['total'] = (cfg.vision_weight * terms['vision'] + cfg.joint_weight * terms['joints']
                       + cfg.language_weight * terms['language'] + terms['binding'] + terms['kl'])
     return terms

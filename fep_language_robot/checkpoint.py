@@ -1,0 +1,91 @@
+"""Checkpoints of the free-energy model: written atomically, read with ``weights_only=True``.
+
+A checkpoint is a dict of tensors and plain data only (no pickled objects), enough to plan,
+describe and resume on its own:
+
+- ``config``: the model/training configuration as a dict; ``model``: the weights;
+- ``table``: the per-sequence adaptive variables ``a_mu``, ``a_sigma`` (N, S, z) and ``pb``
+  (N, pb_dim) of the training sequences, with ``words`` (N, 5) and ``sentences``;
+- ``optimizer`` (weights) and ``table_optimizer`` (row-wise Adam moments) states, ``epoch``
+  (epochs completed), ``seed``, ``split``, ``rng`` (torch generator states);
+- ``joint_ranges`` (J, 2) that normalised the joints, ``joint_names`` and ``vocab``;
+- ``meta_json``: the sequences' metadata as a JSON string.
+"""
+
+import json
+import os
+
+import torch
+
+from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.language import VOCAB
+from fep_language_robot.model.config import from_dict
+from fep_language_robot.model.network import Model
+
+FORMAT = 1
+LAST = 'last.pt'
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or does not fit; the message names the problem."""
+
+
+def atomic_save(obj, path):
+    """torch.save ``obj`` to ``path`` through a temporary file in the same folder and a rename."""
+    tmp = f'{path}.tmp{os.getpid()}'
+    try:
+        torch.save(obj, tmp)
+        with open(tmp, 'rb') as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def make_checkpoint(cfg, model, table, joint_ranges, sentences, words, epoch, seed, split=None,
+                    optimizer=None, table_optimizer=None, meta=None, rng=None):
+    """Assemble the checkpoint dict (see the module docstring)."""
+    return {
+        'format': FORMAT, 'config': cfg.to_dict(), 'model': model.state_dict(),
+        'table': {k: v.detach().cpu() for k, v in table.items()},
+        'optimizer': optimizer.state_dict() if optimizer is not None else None,
+        'table_optimizer': table_optimizer, 'epoch': int(epoch), 'seed': int(seed),
+        'split': split, 'rng': rng or {}, 'joint_ranges': torch.as_tensor(joint_ranges).cpu(),
+        'joint_names': list(JOINT_NAMES), 'vocab': list(VOCAB), 'sentences': list(sentences),
+        'words': torch.as_tensor(words).cpu(), 'meta_json': json.dumps(meta or [], default=str),
+    }
+
+
+def read_checkpoint(path, device='cpu'):
+    """Load a checkpoint dict with ``weights_only=True``; raise CheckpointError if unusable."""
+    if os.path.isdir(path):
+        path = os.path.join(path, LAST)
+    if not os.path.isfile(path):
+        raise CheckpointError(f'no checkpoint at {path}')
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # a truncated or foreign file
+        raise CheckpointError(f'{path} is not a readable checkpoint: {e}') from None
+    if not isinstance(ckpt, dict) or ckpt.get('format') != FORMAT:
+        raise CheckpointError(f'{path} is not a checkpoint of this project (format {FORMAT})')
+    return ckpt
+
+
+def load_checkpoint(path, device='cpu'):
+    """Return ``(model, config, extras)`` from a checkpoint file or run folder.
+
+    The model is in eval mode with the trained weights on ``device``.  ``extras`` holds the rest
+    of the checkpoint: ``table`` (a_mu, a_sigma, pb of the training sequences), ``joint_ranges``,
+    ``joint_names``, ``vocab``, ``sentences``, ``words``, ``epoch``, ``seed``, ``split``, ``meta``.
+    """
+    ckpt = read_checkpoint(path, device)
+    cfg = from_dict(ckpt['config'], where=f'checkpoint {path}')
+    cfg.compile = False
+    model = Model(cfg).to(device)
+    model.load_state_dict(ckpt['model'])
+    model.eval()
+    extras = {k: ckpt[k] for k in ('table', 'joint_ranges', 'joint_names', 'vocab', 'sentences',
+                                   'words', 'epoch', 'seed', 'split')}
+    extras['meta'] = json.loads(ckpt['meta_json'])
+    return model, cfg, extras

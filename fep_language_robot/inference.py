@@ -1,0 +1,393 @@
+"""Active inference with a trained model: plan from a goal sentence, describe a behaviour.
+
+Both inferences keep the network's weights frozen (``requires_grad_(False)``) and optimise only
+fresh per-sequence variables, the adaptive variables A (``a_mu``, ``a_sigma`` over the T - 1
+steps) and the parametric bias PB, with Adam (paper Algorithms 2 and 3).
+
+Planning (``Planner.plan``) sees the goal sentence and the first observation only (the camera
+frame and the joint state at the start): the rollout is pure generation from frame 0 (the model
+feeds itself its own predictions), so no later observation, and no ground truth of any kind, can
+enter the plan or the choice of the best iteration.  It minimises the expected free energy
+
+    L^g = language_weight * L_S + k * binding + w-weighted KL        (paper eq. 29)
+
+with the term functions of training (``model.loss``).  Every iteration rolls out ``samples``
+posterior samples of each goal in one batch (A and PB expanded over the samples) and scores a
+goal by the mean of its samples' L^g; the A and PB of the iteration with the smallest L^g are
+kept.  The final plan is generated from them with the posterior means (``sample=False``): a
+deterministic plan, the expected trajectory of the best posterior (a choice; the paper says "the
+sequences generated from the final latent states").  A batch of goals is one batch of
+goals x samples rollouts; each goal's loss is summed (not averaged) into the objective and every
+goal uses the same noise stream (drawn from ``seed``), so a goal planned in a batch gets the
+same plan as planned alone with the same seed, up to float rounding of batched kernels.
+
+Description (``Describer.describe``) explains an observed sequence: it minimises the free energy
+of vision and joints, ``vision_weight * L_v + joint_weight * L_m + k * binding + KL`` (paper
+eq. 30; plain MSE, without the focal weighting, which is a training aid), with the rollout fed
+the observed frames and joints as in training (``obs_ratio``, default the checkpoint's); the
+best iteration is the one with the smallest of that loss (the sentence is never looked at).  The
+sentence is decoded from the language LSTM with the best PB: the most probable word at each of
+the 5 steps; ``confidence`` is the product of the 5 word probabilities.
+
+Variables start at A = 0 (posterior mean 0), A_sigma = the checkpoint's ``a_sigma_init`` and
+PB = 0 (a choice: no information from the training table enters).  Seeds: the same seed, inputs
+and options give the same result on the same machine.
+"""
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from fep_language_robot.checkpoint import CheckpointError, load_checkpoint
+from fep_language_robot.joints import JOINT_NAMES, denormalise, normalise
+from fep_language_robot.language import SentenceError, VOCAB, decode, encode, parse
+from fep_language_robot.model import loss as L
+from fep_language_robot.model.network import to_model_frames, to_uint8_frames
+from fep_sim_bridge.episode import DATA_RATE_HZ
+
+__all__ = ['CheckpointError', 'Plan', 'Planner', 'Description', 'Describer',
+           'default_checkpoint', 'SentenceError']
+
+DEFAULT_ITERATIONS = 50
+DEFAULT_SAMPLES = 5
+# Adam step size for A and PB (the authors' planner uses 0.15).
+DEFAULT_LR = 0.1
+CHECKPOINT_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data',
+                               'checkpoint.pt')
+
+
+def default_checkpoint():
+    """Return the path of the checkpoint shipped in the package."""
+    return CHECKPOINT_FILE
+
+
+@dataclass
+class Plan:
+    """A plan for one goal: the joint trajectory and the imagined frames, T points each."""
+
+    sentence: str           # canonical goal sentence
+    joints: np.ndarray      # (T, J) float64, radians / metres, JOINT_NAMES order; row 0 = start
+    frames: np.ndarray      # (T, H, W, 3) uint8 RGB imagined frames; frame 0 = observed frame
+    dt: float               # seconds between consecutive points (the training data rate)
+    loss: float             # best L^g (mean over the samples of the best iteration)
+    terms: dict             # its terms: language, binding, kl
+    iterations: int
+    seconds: float
+    best_iteration: int = 0                         # 0-based iteration of the best L^g
+    history: list = field(default_factory=list)     # L^g of every iteration
+
+
+@dataclass
+class Description:
+    """The sentence inferred for one observed sequence."""
+
+    sentence: object        # str, or None when the decoded words are not a sentence
+    words: list             # the 5 decoded words
+    word_probs: np.ndarray  # (5,) probability of each decoded word
+    confidence: float       # the product of word_probs
+    loss: float             # best free energy of the observation (vision, joints, binding, kl)
+    seconds: float
+    terms: dict = field(default_factory=dict)
+    best_iteration: int = 0
+    history: list = field(default_factory=list)
+
+
+def pick_device(device):
+    """Return a torch.device for ``auto`` (CUDA when present), ``cpu``, ``cuda`` or ``cuda:N``."""
+    if device in (None, 'auto'):
+        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f'unknown device "{device}": {e}') from None
+    if dev.type == 'cuda' and not torch.cuda.is_available():
+        raise ValueError(f'device "{device}" asked for, but CUDA is not available here')
+    return dev
+
+
+def resize_frames(frames, size):
+    """Return uint8 RGB frames (..., H, W, 3) at ``size`` x ``size`` (cv2 INTER_AREA, as loaded).
+
+    The loader (``data.image_to_rgb``) resizes camera images the same way.
+    """
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8 or frames.ndim < 3 or frames.shape[-1] != 3:
+        raise ValueError(f'frames must be uint8 RGB (..., H, W, 3), got {frames.dtype} '
+                         f'{frames.shape}')
+    if frames.shape[-3:-1] == (size, size):
+        return np.ascontiguousarray(frames)
+    import cv2
+    flat = frames.reshape(-1, *frames.shape[-3:])
+    out = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in flat])
+    return out.reshape(*frames.shape[:-3], size, size, 3)
+
+
+class _Inference:
+    """What both inferences share: the frozen model, its ranges, the options and the loop."""
+
+    def __init__(self, checkpoint=None, device='auto', iterations=DEFAULT_ITERATIONS,
+                 samples=DEFAULT_SAMPLES, seed=0, lr=DEFAULT_LR, threads=None, model=None,
+                 joint_ranges=None, split=None):
+        if int(iterations) < 1 or int(samples) < 1:
+            raise ValueError(f'iterations and samples must be at least 1, got {iterations} '
+                             f'and {samples}')
+        self.iterations, self.samples, self.seed = int(iterations), int(samples), int(seed)
+        self.lr = float(lr)
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.device = pick_device(device)
+        if model is None:
+            path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
+            model, _, extras = _load(path, self.device)
+            joint_ranges, split = extras['joint_ranges'], extras.get('split')
+            self.checkpoint = path
+        else:  # a model in memory (benchmarks, tests): the caller gives its ranges
+            if joint_ranges is None:
+                raise ValueError('a model given directly needs its joint_ranges')
+            self.checkpoint = None
+        self.model = model.to(self.device).eval()
+        self.model.requires_grad_(False)
+        self.cfg = model.cfg
+        self.joint_ranges = np.asarray(torch.as_tensor(joint_ranges).cpu(), dtype=np.float64)
+        self.split = split
+        self.joint_names = tuple(JOINT_NAMES)
+        self.T = int(self.cfg.T)
+        self.image_size = int(self.cfg.image_size)
+        self.dt = 1.0 / DATA_RATE_HZ  # the data rate of training: one point per frame
+
+    # -- inputs -------------------------------------------------------------------------------
+
+    def _frames(self, frames):
+        """Return uint8 (..., N, N, 3) frames resized and the model tensor (..., 3, N, N)."""
+        rgb = resize_frames(frames, self.image_size)
+        x = torch.from_numpy(rgb).to(self.device)
+        return rgb, to_model_frames(x.movedim(-1, -3))
+
+    def _joints(self, q):
+        """Return joints (..., J) in radians/metres as float64 and normalised on the device."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape[-1:] != (len(JOINT_NAMES),):
+            raise ValueError(f'joints must have {len(JOINT_NAMES)} values in the order '
+                             f'{", ".join(JOINT_NAMES)}, got shape {q.shape}')
+        if not np.all(np.isfinite(q)):
+            raise ValueError('joints hold NaN or infinite values')
+        x = torch.as_tensor(normalise(q, self.joint_ranges), dtype=torch.float32)
+        return q, x.to(self.device)
+
+    # -- the optimisation loop ----------------------------------------------------------------
+
+    def _variables(self, n):
+        """Return fresh (a_mu, a_sigma, pb) leaves for ``n`` sequences."""
+        cfg, dev = self.cfg, self.device
+        a_mu = torch.zeros(n, cfg.steps, cfg.z_dim, device=dev, requires_grad=True)
+        a_sigma = torch.full((n, cfg.steps, cfg.z_dim), float(cfg.a_sigma_init), device=dev,
+                             requires_grad=True)
+        pb = torch.zeros(n, cfg.pb_dim, device=dev, requires_grad=True)
+        return a_mu, a_sigma, pb
+
+    def _optimise(self, n, loss_fn, progress):
+        """Minimise ``loss_fn`` over fresh A and PB of ``n`` sequences; keep each one's best.
+
+        ``loss_fn(a_mu, a_sigma, pb, eps)`` gets the variables expanded over the samples
+        ((n * samples, ...), sample-major within a sequence) and returns per-sequence losses
+        (n,) and a dict of per-sequence terms.  Return the best variables, losses, terms, the
+        best iteration of each sequence and the loss history (iterations, n).
+        """
+        k = self.samples
+        a_mu, a_sigma, pb = self._variables(n)
+        opt = torch.optim.Adam([a_mu, a_sigma, pb], lr=self.lr)
+        gen = torch.Generator().manual_seed(self.seed)
+        best = [v.detach().clone() for v in (a_mu, a_sigma, pb)]
+        best_loss = torch.full((n,), float('inf'), device=self.device)
+        best_terms, best_iter = None, torch.zeros(n, dtype=torch.long, device=self.device)
+        history = []
+        shape = (k, self.cfg.steps, self.cfg.z_dim)
+        for it in range(self.iterations):
+            # The same noise for every sequence: a batch equals its sequences planned alone.
+            eps = torch.randn(shape, generator=gen).to(self.device).repeat(n, 1, 1)
+            losses, terms = loss_fn(a_mu.repeat_interleave(k, 0),
+                                    a_sigma.repeat_interleave(k, 0),
+                                    pb.repeat_interleave(k, 0), eps)
+            opt.zero_grad(set_to_none=True)
+            losses.sum().backward()
+            with torch.no_grad():
+                better = losses < best_loss
+                best_loss = torch.where(better, losses, best_loss)
+                best_iter = torch.where(better, torch.full_like(best_iter, it), best_iter)
+                for b, v in zip(best, (a_mu, a_sigma, pb)):
+                    b.copy_(torch.where(better.view(-1, *[1] * (v.dim() - 1)), v, b))
+                if best_terms is None:
+                    best_terms = {key: t.detach().clone() for key, t in terms.items()}
+                else:
+                    for key, t in terms.items():
+                        best_terms[key] = torch.where(better, t, best_terms[key])
+            opt.step()
+            history.append(losses.detach())
+            if progress is not None:
+                progress(it + 1, self.iterations, best_loss.tolist())
+        hist = torch.stack(history).cpu().numpy()
+        return (best, best_loss.cpu().numpy(), {key: t.cpu().numpy() for key, t in
+                                                best_terms.items()},
+                best_iter.cpu().numpy(), hist)
+
+    def _mean_over_samples(self, per_row):
+        """Average per-row values (n * samples,) over each sequence's samples: (n,)."""
+        return per_row.view(-1, self.samples).mean(1)
+
+
+def _load(path, device):
+    """Load a checkpoint's model and extras; CheckpointError if it does not fit this project."""
+    try:
+        model, cfg, extras = load_checkpoint(path, device)
+    except CheckpointError:
+        raise
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        raise CheckpointError(f'{path} is not a usable checkpoint: {e}') from None
+    vocab = list(extras.get('vocab') or [])
+    if vocab != list(VOCAB):
+        diff = next((i for i, (a, b) in enumerate(zip(vocab, VOCAB)) if a != b),
+                    min(len(vocab), len(VOCAB)))
+        raise CheckpointError(f'{path} was trained with another vocabulary ({len(vocab)} words, '
+                              f'first difference at slot {diff}: '
+                              f'{vocab[diff] if diff < len(vocab) else None!r} vs '
+                              f'{VOCAB[diff] if diff < len(VOCAB) else None!r})')
+    names = list(extras.get('joint_names') or [])
+    if names != list(JOINT_NAMES):
+        raise CheckpointError(f'{path} was trained with joints {names}, expected '
+                              f'{list(JOINT_NAMES)}')
+    if cfg.n_vocab != len(VOCAB) or cfg.n_joints != len(JOINT_NAMES):
+        raise CheckpointError(f'{path}: model sizes n_vocab={cfg.n_vocab}, '
+                              f'n_joints={cfg.n_joints} do not fit the language and the arm')
+    ranges = torch.as_tensor(extras.get('joint_ranges'))
+    if tuple(ranges.shape) != (len(JOINT_NAMES), 2):
+        raise CheckpointError(f'{path}: joint_ranges of shape {tuple(ranges.shape)}, expected '
+                              f'({len(JOINT_NAMES)}, 2)')
+    return model, cfg, extras
+
+
+class Planner(_Inference):
+    """Plan joint trajectories and imagined frames from goal sentences (see the module doc).
+
+    Options: ``lr`` (Adam step size, default ``DEFAULT_LR``), ``threads`` (torch CPU threads;
+    None leaves torch's setting), ``model`` + ``joint_ranges`` (plan with a model in memory
+    instead of a checkpoint).
+    """
+
+    def plan(self, goals, frames0, joints0, progress=None):
+        """Return one ``Plan`` per goal, planned together in one batch.
+
+        ``goals``: sentences (str or Task); ``frames0``: uint8 (B, H, W, 3) RGB at the start;
+        ``joints0``: (B, J) radians/metres in ``JOINT_NAMES`` order.  ``progress(iteration,
+        iterations, best_losses)`` is called after every iteration.  Bad sentences raise
+        ``SentenceError`` before any work.
+        """
+        if isinstance(goals, str):
+            goals = [goals]
+        tasks = [parse(g) for g in goals]
+        n = len(tasks)
+        if n == 0:
+            return []
+        rgb0, x0 = self._frames(frames0)
+        q0, j0 = self._joints(joints0)
+        if rgb0.ndim != 4 or len(rgb0) != n or q0.shape != (n, len(JOINT_NAMES)):
+            raise ValueError(f'{n} goals need frames0 (B, H, W, 3) and joints0 (B, J) with '
+                             f'B = {n}, got {np.shape(frames0)} and {np.shape(joints0)}')
+        started = time.perf_counter()
+        cfg, k = self.cfg, self.samples
+        words = torch.as_tensor(np.stack([encode(t) for t in tasks]), device=self.device)
+        words_k = words.repeat_interleave(k, 0)
+        frames_k = x0[:, None].repeat_interleave(k, 0)
+        joints_k = j0[:, None].repeat_interleave(k, 0)
+
+        def goal_loss(a_mu, a_sigma, pb, eps):
+            out = self.model.rollout(a_mu, a_sigma, pb, frames_k, joints_k, eps=eps)
+            terms = {'language': cfg.language_weight * L.language_error(out.word_logits,
+                                                                        words_k),
+                     'binding': cfg.k * L.binding_error(out.pb_tilde, pb),
+                     'kl': L.kl_term(out, cfg.w, cfg.w_first)}
+            terms = {key: self._mean_over_samples(v) for key, v in terms.items()}
+            return terms['language'] + terms['binding'] + terms['kl'], terms
+
+        (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
+            n, goal_loss, progress)
+        with torch.no_grad():
+            out = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None], sample=False)
+        q = denormalise(out.joints.double().cpu().numpy(), self.joint_ranges)
+        imagined = to_uint8_frames(out.frames).movedim(-3, -1).cpu().numpy()
+        seconds = time.perf_counter() - started
+        return [Plan(sentence=t.sentence,
+                     joints=np.concatenate([q0[i:i + 1], q[i]]),
+                     frames=np.concatenate([rgb0[i:i + 1], imagined[i]]),
+                     dt=self.dt, loss=float(losses[i]),
+                     terms={key: float(v[i]) for key, v in terms.items()},
+                     iterations=self.iterations, seconds=seconds,
+                     best_iteration=int(best_iter[i]), history=hist[:, i].tolist())
+                for i, t in enumerate(tasks)]
+
+
+class Describer(_Inference):
+    """Infer the sentence that describes observed sequences (see the module doc).
+
+    Options as ``Planner``'s, plus ``obs_ratio`` (how much of each observation the rollout's
+    inputs take from the data; default the checkpoint's ``obs_ratio``, as in training).
+    """
+
+    def __init__(self, checkpoint=None, device='auto', iterations=DEFAULT_ITERATIONS,
+                 samples=DEFAULT_SAMPLES, seed=0, obs_ratio=None, **options):
+        super().__init__(checkpoint, device, iterations, samples, seed, **options)
+        self.obs_ratio = self.cfg.obs_ratio if obs_ratio is None else float(obs_ratio)
+
+    def describe(self, frames, joints, progress=None):
+        """Return one ``Description`` per observed sequence, inferred together in one batch.
+
+        ``frames``: uint8 (B, T, H, W, 3) RGB; ``joints``: (B, T, J) radians/metres, both at
+        the data rate (T = the model's T).
+        """
+        rgb, x = self._frames(frames)
+        q, j = self._joints(joints)
+        if rgb.ndim != 5 or q.ndim != 3 or rgb.shape[:2] != q.shape[:2] \
+                or rgb.shape[1] != self.T:
+            raise ValueError(f'frames (B, T, H, W, 3) and joints (B, T, J) with T = {self.T} '
+                             f'(the data rate), got {np.shape(frames)} and {np.shape(joints)}')
+        n = len(rgb)
+        if n == 0:
+            return []
+        started = time.perf_counter()
+        cfg, k = self.cfg, self.samples
+        frames_k = x.repeat_interleave(k, 0)
+        joints_k = j.repeat_interleave(k, 0)
+        target_codes = self.model.proprio.code.encode(joints_k[:, 1:])
+
+        def obs_loss(a_mu, a_sigma, pb, eps):
+            out = self.model.rollout(a_mu, a_sigma, pb, frames_k, joints_k,
+                                     obs_ratio=self.obs_ratio, eps=eps)
+            terms = {'vision': cfg.vision_weight * L.vision_error(out.frames, frames_k[:, 1:]),
+                     'joints': cfg.joint_weight * L.joint_error(out.joint_logp, target_codes),
+                     'binding': cfg.k * L.binding_error(out.pb_tilde, pb),
+                     'kl': L.kl_term(out, cfg.w, cfg.w_first)}
+            terms = {key: self._mean_over_samples(v) for key, v in terms.items()}
+            return sum(terms.values()), terms
+
+        (_, _, pb), losses, terms, best_iter, hist = self._optimise(n, obs_loss, progress)
+        with torch.no_grad():
+            probs = torch.softmax(self.model.language(pb), -1).cpu().numpy()
+        seconds = time.perf_counter() - started
+        out = []
+        for i in range(n):
+            idx = probs[i].argmax(-1)
+            word_probs = probs[i][np.arange(len(idx)), idx]
+            try:
+                sentence = decode(idx).sentence
+            except SentenceError:
+                sentence = None
+            out.append(Description(sentence=sentence, words=[VOCAB[int(w)] for w in idx],
+                                   word_probs=word_probs.astype(np.float64),
+                                   confidence=float(np.prod(word_probs)),
+                                   loss=float(losses[i]), seconds=seconds,
+                                   terms={key: float(v[i]) for key, v in terms.items()},
+                                   best_iteration=int(best_iter[i]),
+                                   history=hist[:, i].tolist()))
+        return out

@@ -1,0 +1,189 @@
+"""The PyBullet scene: layouts, camera, trajectory validation and following, determinism."""
+
+import numpy as np
+import pytest
+
+from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.language import ALL_TASKS, parse
+from fep_sim_bridge.demonstrator import Planner
+from fep_sim_bridge.sim import (CUBE_SIZE, GRIDS, HOME, IMAGE_SIZE, MIN_SPACING, ArmSim,
+                                Trajectory, TrajectoryError, grid_positions, in_workspace,
+                                layout, move_target)
+
+
+@pytest.fixture(scope='module')
+def sim():
+    s = ArmSim()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope='module')
+def planner():
+    p = Planner()
+    yield p
+    p.close()
+
+
+def test_train_and_test_grids_share_the_workspace_but_no_position():
+    train, test = grid_positions('train'), grid_positions('test')
+    assert train.shape == (10, 10, 2) and test.shape == (8, 8, 2)
+    d = np.linalg.norm(train.reshape(-1, 1, 2) - test.reshape(1, -1, 2), axis=-1)
+    assert d.min() > 0.003
+    assert np.allclose(train.reshape(-1, 2).mean(0), test.reshape(-1, 2).mean(0))
+    with pytest.raises(ValueError, match='unknown grid'):
+        grid_positions('val')
+
+
+@pytest.mark.parametrize('grid', sorted(GRIDS))
+def test_layouts_are_spaced_and_leave_move_targets_free(grid):
+    pos = grid_positions(grid)
+    for task in ALL_TASKS:
+        for seed in range(3):
+            cells = layout(seed, grid, task)
+            ids = set(cells)
+            assert set(['red', 'green', 'blue', 'purple', 'yellow']) <= ids
+            if task.action == 'put' and task.base == task.noun:
+                assert task.base + '2' in ids and len(ids) == 6
+            else:
+                assert len(ids) == 5
+            xy = {k: pos[c] for k, c in cells.items()}
+            keys = sorted(xy)
+            for i, a in enumerate(keys):
+                for b in keys[i + 1:]:
+                    assert np.linalg.norm(xy[a] - xy[b]) >= MIN_SPACING - 1e-9
+            if task.action == 'move':
+                target = np.array(move_target(xy[task.noun], task.direction))
+                assert in_workspace(target)
+                assert all(np.linalg.norm(target - xy[k]) >= MIN_SPACING - 1e-9
+                           for k in keys if k != task.noun)
+    assert layout(5, grid, 'grasp red') == layout(5, grid, 'grasp red')
+    assert layout(5, grid, 'grasp red') != layout(6, grid, 'grasp red')
+
+
+def test_directions_are_in_the_robot_frame():
+    assert move_target((0.5, 0.0), 'front')[0] > 0.5     # away from the robot: +x
+    assert move_target((0.5, 0.0), 'back')[0] < 0.5
+    assert move_target((0.5, 0.0), 'left')[1] > 0.0      # the robot's left: +y
+    assert move_target((0.5, 0.0), 'right')[1] < 0.0
+
+
+@pytest.mark.timeout(120)
+def test_every_cube_is_at_least_5x5_pixels(sim):
+    smallest = IMAGE_SIZE
+    for grid in sorted(GRIDS):
+        for seed in range(10):
+            task = ALL_TASKS[(seed * 7) % len(ALL_TASKS)]
+            sim.reset(seed, grid, task)
+            seg = sim.segmentation()
+            for cid, body in sim.cubes.items():
+                rows, cols = np.nonzero(seg == body)
+                assert rows.size, f'{cid} invisible (seed {seed}, {grid})'
+                h = rows.max() - rows.min() + 1
+                w = cols.max() - cols.min() + 1
+                smallest = min(smallest, h, w)
+    assert smallest >= 5
+
+
+@pytest.mark.timeout(120)
+def test_gripper_stays_in_view(sim, planner):
+    links = ('panda_hand', 'panda_leftfinger', 'panda_rightfinger', 'panda_grasptarget')
+    for sentence in ('put red on green', 'move blue front', 'move yellow back',
+                     'move purple left', 'move green right', 'grasp red'):
+        for grid in sorted(GRIDS):
+            sim.reset(1, grid, sentence)
+            plan = planner.plan(sentence, sim.scene())
+            sim.follow(plan.trajectory())
+            for _ in range(int(plan.duration * 20) + 1):
+                for link in links:
+                    u, v = sim.project(sim.link_position(link))
+                    assert 0 <= u < IMAGE_SIZE and 0 <= v < IMAGE_SIZE, (sentence, link, u, v)
+                sim.step(12)
+
+
+def test_render_and_joint_state_shapes(sim):
+    sim.reset(0, 'train', None)
+    rgb = sim.render()
+    assert rgb.shape == (64, 64, 3) and rgb.dtype == np.uint8
+    q, v = sim.joint_state()
+    assert q.shape == v.shape == (len(JOINT_NAMES),)
+    assert np.allclose(q, HOME, atol=1e-6)
+    sim.step(10)                  # contacts exist once the physics has run
+    scene = sim.scene()
+    assert scene['seed'] == 0 and scene['grid'] == 'train' and scene['task'] is None
+    for c in scene['cubes']:
+        assert abs(c['position'][2] - CUBE_SIZE / 2) < 1e-3 and c['touching'] == ['table']
+
+
+def good_points():
+    return [[0.2, -0.1, -2.3, 2.2, 1.0, 0.02], [0.3, 0.0, -2.0, 2.0, 1.2, 0.01]]
+
+
+@pytest.mark.parametrize('names, times, positions, match', [
+    (('panda_joint1', 'elbow'), [1.0], [[0.0, 0.0]], 'unknown joints'),
+    (JOINT_NAMES, [1.0], [[0.0, 0.0, -2.0, 2.0, 0.0, 0.5]], 'panda_finger_joint1 outside'),
+    (JOINT_NAMES, [1.0], [[9.0, 0.0, -2.0, 2.0, 0.0, 0.01]], 'panda_joint1 outside'),
+    (JOINT_NAMES, [1.0], [[np.nan, 0.0, -2.0, 2.0, 0.0, 0.01]], 'NaN'),
+    (JOINT_NAMES, [], np.zeros((0, 6)), 'empty'),
+    ((), [1.0], [[]], 'no joints'),
+    (JOINT_NAMES, [1.0, 1.0], good_points(), 'strictly increasing'),
+    (JOINT_NAMES, [1.0], [[0.0, 0.0]], 'shape'),
+])
+def test_bad_trajectories_are_refused_with_a_clear_error(names, times, positions, match):
+    with pytest.raises(TrajectoryError, match=match):
+        Trajectory(names, times, positions)
+
+
+def test_trajectory_interpolates_like_a_controller():
+    t = Trajectory(JOINT_NAMES, [1.0, 2.0], good_points())
+    start = np.array(HOME)
+    assert np.allclose(t.sample(0.0, start), start)
+    assert np.allclose(t.sample(0.5, start), (start + np.array(good_points()[0])) / 2)
+    assert np.allclose(t.sample(1.5, start), np.mean(good_points(), axis=0))
+    assert np.allclose(t.sample(5.0, start), good_points()[1])
+
+
+@pytest.mark.timeout(60)
+def test_follows_a_trajectory_to_its_final_point(sim):
+    sim.reset(0, 'train', None)
+    names = JOINT_NAMES[:5]
+    final = [0.3, 0.0, -2.0, 2.0, 1.2]
+    sim.follow(Trajectory(names, [1.0, 2.0], [[0.2, -0.1, -2.3, 2.2, 1.0], final]))
+    sim.step(int(2.5 * 240))
+    q, v = sim.joint_state()
+    assert np.max(np.abs(q[:5] - final)) < 0.01
+    assert abs(q[5] - HOME[5]) < 0.002       # joints the trajectory does not name hold
+    assert sim.trajectory_done
+
+
+@pytest.mark.timeout(120)
+def test_same_seed_gives_bit_identical_frames_and_joints(planner):
+    def run(sim, seed):
+        sim.reset(seed, 'test', 'put red on blue')
+        plan = planner.plan('put red on blue', sim.scene())
+        sim.follow(plan.trajectory())
+        frames, joints = [], []
+        for _ in range(25):
+            frames.append(sim.render())
+            joints.append(sim.joint_state()[0])
+            sim.step(48)
+        return np.array(frames), np.array(joints)
+
+    a, b = ArmSim(), ArmSim()
+    try:
+        fa, ja = run(a, 4)
+        run(b, 9)                  # another history first
+        b.step(100)
+        fb, jb = run(b, 4)
+        assert np.array_equal(fa, fb) and np.array_equal(ja, jb)
+        fc, _ = run(b, 5)
+        assert not np.array_equal(fa, fc)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_unknown_sentence_in_reset_names_the_word(sim):
+    with pytest.raises(ValueError, match='unknown colour "pink"'):
+        sim.reset(0, 'train', 'grasp pink')
+    assert parse('grasp red').sentence == 'grasp red .'

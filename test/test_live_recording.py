@@ -1,0 +1,143 @@
+"""A live recording (sim_node + demonstrator_node + recorder_node) against ``fep dataset``.
+
+One live session performs two demos; the recorded bag must list them in ``fep inspect`` and
+give the same joint trajectory as the offline generator for the same seed: frame for frame,
+the recorded 20 Hz joint states of the episode agree within ``LIVE_TOL`` (radians; metres for
+the finger).  Both runs step the same physics from the same scene with the same plan, so the
+states agree; frames are compared in order, not by time, because live messages are stamped when
+they are published and on this loaded 2-core machine that can be a frame (50 ms) late.
+"""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from fep_language_robot.data import load_bags
+from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
+from fep_sim_bridge import bags
+from test_record_play import ROOT, DOMAIN, start_node, stop
+
+pytestmark = pytest.mark.ros
+
+LIVE_TOL = 1e-3
+# The 20 Hz frames of an episode: (T - 1) / 10 Hz = 4.9 s.
+FRAMES = 99
+DEMOS = [('grasp red .', 0), ('put blue on yellow .', 0)]
+
+
+@pytest.fixture(scope='module')
+def live_bag(tmp_path_factory):
+    """Record DEMOS performed live; return the bag."""
+    import rclpy
+    from std_msgs.msg import String
+    path = tmp_path_factory.mktemp('live') / 'live'
+    procs = []
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN)
+    node = rclpy.create_node('live_test', context=ctx)
+    markers = []
+    node.create_subscription(String, '/task/episode', lambda m: markers.append(m.data), 10)
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+
+    def spin_until(cond, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+            if cond():
+                return True
+        return False
+    try:
+        procs.append(start_node('fep_sim_bridge.sim_node'))
+        procs.append(start_node('fep_sim_bridge.demonstrator_node'))
+        rec = start_node('fep_sim_bridge.recorder_node', f'bag:={path}')
+        procs.append(rec)
+        pub = node.create_publisher(String, '/demo/command', 10)
+        probe = node.create_publisher(String, '/task/episode', 10)
+        assert spin_until(lambda: pub.get_subscription_count() > 0
+                          and probe.get_subscription_count() > 1, 30), 'nodes did not come up'
+        # The recorder must hear the camera and joints before the first demo starts.
+        time.sleep(1.0)
+        for sentence, seed in DEMOS:
+            pub.publish(String(data=json.dumps({'sentence': sentence, 'seed': seed,
+                                                'grid': 'train'})))
+
+        def ended():
+            return sum(json.loads(m)['phase'] == 'end' for m in markers) == len(DEMOS)
+        assert spin_until(ended, 60), f'demos did not end: {markers}'
+        time.sleep(0.5)
+        out = stop(rec)
+        assert rec.returncode == 0, out
+    finally:
+        for p in procs:
+            stop(p, signal.SIGKILL)
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    return path
+
+
+@pytest.mark.timeout(120)
+def test_demonstrator_and_recorder_make_a_bag_fep_inspect_lists(live_bag):
+    out = subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', 'inspect',
+                          str(live_bag), '--json'], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info['complete']
+    assert {'/joint_states', '/camera/image_raw', '/task/episode', '/sim/scene'} \
+        <= set(info['topics'])
+    eps = info['episodes']
+    assert [(e['sentence'], e['seed'], e['success']) for e in eps] == \
+        [(s, seed, True) for s, seed in DEMOS]
+    for e in eps:
+        assert e['duration_s'] == pytest.approx(4.92, abs=0.05)
+        assert 95 <= e['frames'] <= 101  # 20 Hz over 4.9 s
+
+
+def episode_joints(bag, k):
+    """The /joint_states positions (JOINT_NAMES order) recorded within episode k, in order."""
+    markers, joints = [], []
+    for topic, t, msg in bags.read_messages(bag, ['/task/episode', '/joint_states']):
+        if topic == '/task/episode':
+            marker = bags.parse_marker(msg.data)
+            if marker is not None:
+                markers.append((t, marker))
+        else:
+            q = dict(zip(msg.name, msg.position))
+            joints.append((t, [q[n] for n in JOINT_NAMES]))
+    ep = bags.pair_episodes(markers)[k]
+    return np.array([q for t, q in joints if ep.t_start <= t <= ep.t_end])
+
+
+@pytest.mark.timeout(120)
+def test_live_and_offline_give_the_same_joint_trajectory(live_bag, tmp_path):
+    from fep_sim_bridge.dataset import generate
+    for k, (sentence, seed) in enumerate(DEMOS):
+        off_bag = tmp_path / f'offline{k}'
+        summary = generate(off_bag, per_cell=1, cells=[sentence], seed=seed, progress=False)
+        assert summary['demos'] == 1 and summary['rejected'] == 0
+        live, off = episode_joints(live_bag, k), episode_joints(off_bag, 0)
+        assert len(off) == FRAMES and abs(len(live) - FRAMES) <= 1, (len(live), len(off))
+        # Line the two up (a frame at either end may fall outside the live markers) and compare.
+        best = None
+        for shift in (-1, 0, 1):
+            a = live[max(0, -shift):]
+            b = off[max(0, shift):]
+            n = min(len(a), len(b))
+            err = np.abs(a[:n] - b[:n]).max()
+            if best is None or err < best[0]:
+                best = (err, shift, n)
+        err, shift, n = best
+        print(f'{sentence}: live vs offline max error {err:.2e} over {n} frames, shift {shift}')
+        assert n >= FRAMES - 2
+        assert err < LIVE_TOL, f'{sentence}: live and offline differ by {err} (shift {shift})'
+    # The live bag loads like an offline one.
+    data = load_bags(live_bag, joint_ranges=JOINT_LIMITS)
+    assert data.sentences == [s for s, _ in DEMOS] and data.joints.shape == (2, 50, 6)

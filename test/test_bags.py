@@ -313,3 +313,14 @@ def test_inspect_and_load_cut_off_bag(tmp_path):
     assert [e['frames'] for e in eps[:2]] == [60, 60] and 0 < eps[2]['frames'] < 60
     data = load_bags(cut, T=50)  # the unfinished episode is skipped
     assert [m['episode'] for m in data.meta] == [0, 1]
+
+
+@pytest.mark.timeout(60)
+def test_sqlite3_bag_is_read(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    path = tmp_path / 'db'
+    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        conn = w.add_connection('/task/episode', 'std_msgs/msg/String',
+                                typestore=bags.typestore())
+        w.write(conn, 5, bags.serialize(bags.string_msg('{"phase": "start"}')))
+    assert [(t, m.data) for _, t, m in bags.read_messages(path)] == [(5, '{"phase": "start"}')]

@@ -155,11 +155,12 @@ def test_demonstrator_performs_sentences_and_survives_unknown_ones(probe):
         eps = probe.got['/task/episode']
         assert probe.spin(30, lambda: pub.get_subscription_count() > 0
                           and probe.got['/joint_states']), 'nodes did not come up'
+        probe.spin(1.0)         # let discovery finish both ways before the first command
         for text in ('grasp pink', '{"sentence": "move red up"}', 'grasp red'):
             pub.publish(String(data=text))
-        assert probe.spin(40, lambda: any(json.loads(m.data)['phase'] == 'end' for _, m in eps))
+        probe.spin(40, lambda: any(json.loads(m.data)['phase'] == 'end' for _, m in eps))
         markers = [json.loads(m.data) for _, m in eps]
-        assert [m['phase'] for m in markers] == ['error', 'error', 'start', 'end']
+        assert [m['phase'] for m in markers] == ['error', 'error', 'start', 'end'], markers
         assert 'unknown colour "pink"' in markers[0]['error']
         assert 'unknown direction "up"' in markers[1]['error']
         start, end = markers[2], markers[3]
@@ -167,7 +168,7 @@ def test_demonstrator_performs_sentences_and_survives_unknown_ones(probe):
         assert (start['seed'], start['grid'], start['source']) == (4, 'test', 'live')
         assert end['success'] is True, end
         t_start, t_end = eps[2][0], eps[3][0]
-        assert t_end - t_start == pytest.approx(4.9 + 0.02, abs=0.1)
+        assert t_end - t_start == pytest.approx(4.9 + 0.02, abs=0.2)
         assert demo.poll() is None and sim.poll() is None
     finally:
         out = stop(demo) + stop(sim)

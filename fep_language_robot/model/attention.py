@@ -132,17 +132,15 @@ def fuse(cfg, v_net, masks, vwm1, vwm2, tran, att, att_params):
     ``masks`` holds, in order, (g_net, g_vwm2) when VWM-2 is used, then (g_vwm1, g_pred) when VWM-1
     is used.  ``tran`` is TRAN(vwm2) (None without VWM-2).  Absent memories come back as None.
     """
-    m = 0
     if cfg.use_vwm2:
-        g_net, g_vwm2 = masks[:, 0:1], masks[:, 1:2]
+        g_net, g_vwm2, masks = masks.split([1, 1, masks.shape[1] - 2], 1)
         v_att = torch.lerp(tran, v_net, g_net)                     # eq. 21
         vwm2 = torch.lerp(v_att, tran, g_vwm2)                     # eq. 20
-        m = 2
     else:
         v_att = v_net
     if cfg.use_vwm1:
-        back = att.inverse(torch.cat([v_att, masks[:, m:m + 2]], 1), att_params)
-        v_back, g_vwm1, g_pred = back[:, :3], back[:, 3:4], back[:, 4:5]
+        back = att.inverse(torch.cat([v_att, masks], 1), att_params)
+        v_back, g_vwm1, g_pred = back.split([3, 1, 1], 1)
         v_pred = torch.lerp(vwm1, v_back, g_pred)                  # eq. 22
         vwm1 = torch.lerp(vwm1, v_back, g_vwm1)                    # eq. 19
     else:

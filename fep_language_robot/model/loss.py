@@ -38,12 +38,38 @@ def focal_weights(focus, size, alpha, base):
     return base + alpha * (dy.unsqueeze(-1) + dx.unsqueeze(-2))
 
 
+class _WeightedSquaredError(torch.autograd.Function):
+    """sum_{s,h,w} c * mean_channels((pred - target)^2) / (H W) per sequence, in few passes.
+
+    The frames are the largest tensors of a rollout and element-wise passes over them are
+    memory-bound on a CPU; this does two passes forward and one backward (autograd: about eight).
+    """
+
+    @staticmethod
+    def forward(ctx, pred, target, c):
+        diff = pred - target
+        sq = diff.mul(diff).sum(2)  # (B, S, H, W)
+        norm = diff.shape[2] * diff.shape[3] * diff.shape[4]
+        ctx.save_for_backward(diff, sq, c)
+        ctx.norm = norm
+        return (sq * c).sum((1, 2, 3)) / norm
+
+    @staticmethod
+    def backward(ctx, grad):
+        diff, sq, c = ctx.saved_tensors
+        scale = (grad / ctx.norm).view(-1, 1, 1, 1)
+        grad_pred = diff * (2.0 * scale * c).unsqueeze(2) if ctx.needs_input_grad[0] else None
+        grad_c = sq * scale if ctx.needs_input_grad[2] else None
+        return grad_pred, None, grad_c
+
+
 def vision_error(pred, target, focus=None, alpha=0.0, base=1.0):
     """Return L_v per sequence (B,): focal-weighted MSE per step, summed over steps."""
-    err = (pred - target).pow(2).mean(2)  # (B, S, H, W)
     if focus is not None and alpha:
-        err = err * focal_weights(focus, err.shape[-1], alpha, base)
-    return err.mean((-2, -1)).sum(1)
+        c = focal_weights(focus, pred.shape[-1], alpha, base)
+    else:
+        c = pred.new_ones(()).expand(pred.shape[:2] + pred.shape[3:])
+    return _WeightedSquaredError.apply(pred, target.detach(), c)
 
 
 def joint_error(logp, target_codes):

@@ -48,7 +48,7 @@ from fep_language_robot.model.vision import VisionPathway, flat
 
 def to_model_frames(frames):
     """Map uint8 RGB frames (any leading shape, 3, H, W) to float in [-1, 1]."""
-    return frames.float() / 127.5 - 1.0
+    return frames.float().mul_(1.0 / 127.5).sub_(1.0)
 
 
 def to_uint8_frames(frames):
@@ -87,6 +87,8 @@ class Model(nn.Module):
         self.vwm2_tf = VWM2Transform(cfg) if cfg.use_vwm2 else None
         self.associative = Associative(cfg, vision_flat[-1])
         self.language = Linguistic(cfg)
+        self._readout_split = ([cfg.n_joints * cfg.n_ref] + [3] * int(cfg.use_attention)
+                               + [3] * int(cfg.use_vwm2))
         self._step_fn = self._step
         if cfg.compile:
             self._step_fn = torch.compile(self._step, dynamic=False)
@@ -98,7 +100,6 @@ class Model(nn.Module):
     def _step(self, fused, x_img, code_in, z, vh, vc, mh, mc, d, a, att_p, vwm1, vwm2):
         """Advance every pathway by one step; return the new state and this step's outputs."""
         cfg, n_layers = self.cfg, len(vh)
-        jr = cfg.n_joints * cfg.n_ref
         window = self.att.glimpse(x_img, att_p)
         # Visual pathway, bottom-up within the step (eq. 7).
         new_vh, new_vc, inp = [], [], window
@@ -121,14 +122,14 @@ class Model(nn.Module):
         d = self.associative.step(d, torch.cat([a, z, flat(vh[-1]), mh[-1]], 1))
         a = torch.tanh(d)
         # Readouts (eqs. 4-6) and the visual output (eqs. 16-22).
-        r = self.proprio.apply_readout(fused, new_mh[0])
-        logp = F.log_softmax(r[:, :jr].view(-1, cfg.n_joints, cfg.n_ref), -1)
+        r = self.proprio.apply_readout(fused, new_mh[0]).split(self._readout_split, 1)
+        logp = F.log_softmax(r[0].view(-1, cfg.n_joints, cfg.n_ref), -1)
         if cfg.use_attention:
-            att_p = self.att.params(r[:, jr:jr + 3])
+            att_p = self.att.params(r[1])
         v_net, masks = self.vision.decode(new_vh[0])
         tran = None
         if cfg.use_vwm2:
-            tran = self.vwm2_tf(vwm2, self.vwm2_tf.params(r[:, -3:]))
+            tran = self.vwm2_tf(vwm2, self.vwm2_tf.params(r[-1]))
         v_pred, vwm1, vwm2 = fuse(cfg, v_net, masks, vwm1, vwm2, tran, self.att, att_p)
         return new_vh, new_vc, new_mh, new_mc, d, a, att_p, vwm1, vwm2, v_pred, logp
 
@@ -171,9 +172,10 @@ class Model(nn.Module):
         vwm1 = x_img if cfg.use_vwm1 else None
         vwm2 = self.att.glimpse(x_img, att_p) if cfg.use_vwm2 else None
         preds, logps, ds, atts = [], [], [], []
+        zs = z.unbind(1)
         for t in range(steps):  # step t + 1 predicts frame t + 1
             vh, vc, mh, mc, d, a, att_p, vwm1, vwm2, v_pred, logp = self._step_fn(
-                fused, x_img, code_in, z[:, t], vh, vc, mh, mc, d, a, att_p, vwm1, vwm2)
+                fused, x_img, code_in, zs[t], vh, vc, mh, mc, d, a, att_p, vwm1, vwm2)
             preds.append(v_pred)
             logps.append(logp)
             ds.append(d)

@@ -20,9 +20,9 @@ def lstm_update(pre, c, units_dim=1):
     The gates are stacked along ``units_dim`` in the order input, forget, output, candidate.
     """
     n = pre.shape[units_dim] // N_GATES
-    sig = torch.sigmoid(pre.narrow(units_dim, 0, 3 * n))
-    i, f, o = sig.chunk(3, units_dim)
-    g = torch.tanh(pre.narrow(units_dim, 3 * n, n))
+    sig, g = pre.split([3 * n, n], units_dim)  # split, not slices: one cheap backward node
+    i, f, o = torch.sigmoid(sig).chunk(3, units_dim)
+    g = torch.tanh(g)
     c = torch.addcmul(f * c, i, g)
     return o * torch.tanh(c), c
 
@@ -94,8 +94,8 @@ class VisionPathway(nn.Module):
 
     def decode(self, h0):
         """Return the attended image v_net (B, 3, G, G) in [-1, 1] and masks (B, n_masks, G, G)."""
-        out = self.decoder(h0)
-        return torch.tanh(out[:, :3]), torch.sigmoid(out[:, 3:])
+        rgb, masks = self.decoder(h0).split([3, self.n_masks], 1)
+        return torch.tanh(rgb), torch.sigmoid(masks)
 
 
 def flat(x):

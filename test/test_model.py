@@ -1,0 +1,206 @@
+"""The free-energy model: shapes, gradients, ablations, rollout modes and configuration."""
+
+import pytest
+import torch
+
+from fep_language_robot.model.attention import Attention, VWM2Transform
+from fep_language_robot.model.config import ConfigError, load_config, parse_overrides
+from fep_language_robot.model.loss import TERMS, free_energy, gaussian_kl
+from fep_language_robot.model.network import Model, to_model_frames, to_uint8_frames
+
+T = 6
+TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4}
+ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2': False},
+             'no_attention': {'use_attention': False},
+             'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False}}
+
+
+def inputs(cfg, b=2, k=None, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    k = cfg.T if k is None else k
+    frames = to_model_frames(torch.randint(0, 256, (b, k, 3, 64, 64), generator=g,
+                                           dtype=torch.uint8))
+    joints = torch.rand(b, k, cfg.n_joints, generator=g)
+    a_mu = (0.1 * torch.randn(b, cfg.steps, cfg.z_dim, generator=g)).requires_grad_()
+    a_sigma = torch.zeros(b, cfg.steps, cfg.z_dim).requires_grad_()
+    pb = torch.randn(b, cfg.pb_dim, generator=g).requires_grad_()
+    words = torch.randint(0, 14, (b, 5), generator=g)
+    return frames, joints, a_mu, a_sigma, pb, words
+
+
+def loss_of(cfg, model, out, frames, joints, words, pb):
+    codes = model.proprio.code.encode(joints[:, 1:])
+    return free_energy(cfg, out, frames[:, 1:], codes, words, pb)
+
+
+@pytest.mark.timeout(60)
+def test_rollout_shapes_and_ranges():
+    cfg = load_config('cpu', TINY)
+    model = Model(cfg)
+    frames, joints, a_mu, a_sigma, pb, _ = inputs(cfg)
+    out = model.rollout(a_mu, a_sigma, pb, frames, joints)
+    b, s = 2, T - 1
+    assert out.frames.shape == (b, s, 3, 64, 64)
+    assert out.joint_logp.shape == (b, s, 6, cfg.n_ref) and out.joints.shape == (b, s, 6)
+    assert out.d.shape == (b, s, cfg.d_dim) and out.pb_tilde.shape == (b, s, cfg.pb_dim)
+    for x in (out.mu_q, out.sigma_q, out.mu_p, out.sigma_p):
+        assert x.shape == (b, s, cfg.z_dim)
+    assert out.word_logits.shape == (b, 5, 20) and out.attention.shape == (b, s, 3)
+    assert out.frames.abs().max() <= 1.0 + 1e-5
+    assert ((out.joints >= 0) & (out.joints <= 1)).all()
+    assert torch.allclose(out.joint_logp.exp().sum(-1), torch.ones(b, s, 6), atol=1e-5)
+    # Prior at step 1 is N(0, 1), the posterior follows A.
+    assert (out.mu_p[:, 0] == 0).all() and (out.sigma_p[:, 0] == 1).all()
+    assert torch.allclose(out.mu_q, torch.tanh(a_mu))
+    assert torch.allclose(out.sigma_q, a_sigma.exp())
+
+
+def test_module_shapes():
+    cfg = load_config('cpu', TINY)
+    model = Model(cfg)
+    assert model.vision.state_shapes() == [(2, 20, 20), (4, 10, 10), (4, 5, 5)]
+    h, c = model.vision.layers[0](torch.zeros(3, 3, 40, 40), torch.zeros(3, 16),
+                                  torch.zeros(3, 2, 20, 20), torch.zeros(3, 2, 20, 20),
+                                  torch.zeros(3, 4, 10, 10))
+    assert h.shape == c.shape == (3, 2, 20, 20)
+    v, m = model.vision.decode(h)
+    assert v.shape == (3, 3, 40, 40) and m.shape == (3, 4, 40, 40)
+    code = model.proprio.code.encode(torch.tensor([[0.0, 0.35, 1.0, 0.5, 0.2, 0.9]]))
+    assert code.shape == (1, 6, 10)
+    assert torch.allclose(model.proprio.code.decode(code),
+                          torch.tensor([[0.0, 0.35, 1.0, 0.5, 0.2, 0.9]]), atol=0.03)
+    assert model.language(torch.zeros(3, cfg.pb_dim)).shape == (3, 5, 20)
+    att = Attention(cfg)
+    p = att.params(torch.tensor([att.init_bias] * 3))
+    assert torch.allclose(p[:, 0], torch.full((3,), cfg.att_scale_init))
+    img = torch.rand(3, 3, 64, 64)
+    win = att.glimpse(img, p)
+    assert win.shape == (3, 3, 40, 40) and att.inverse(win, p).shape == (3, 3, 64, 64)
+    # The inverse of a full-image window gives the image back (up to resampling blur).
+    full = torch.tensor([[1.0, 0.0, 0.0]]).expand(3, 3)
+    smooth = torch.nn.functional.avg_pool2d(img, 9, 1, 4)
+    assert (att.inverse(att.glimpse(smooth, full), full) - smooth).abs().mean() < 0.02
+    tran = VWM2Transform(cfg)
+    assert torch.allclose(tran(win, tran.params(torch.zeros(3, 3))), win, atol=1e-5)
+
+
+@pytest.mark.timeout(60)
+def test_gradients_reach_every_parameter_and_a_and_pb():
+    cfg = load_config('cpu', TINY)
+    torch.manual_seed(0)
+    model = Model(cfg)
+    frames, joints, a_mu, a_sigma, pb, words = inputs(cfg)
+    # The attention and VWM-2 readouts start with zero last layers (identity transforms), so
+    # their hidden layers get gradients from the second step on: take one step first.
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        for x in (a_mu, a_sigma, pb):
+            x.grad = None
+        out = model(a_mu, a_sigma, pb, frames, joints)
+        loss_of(cfg, model, out, frames, joints, words, pb)['total'].backward()
+        opt.step()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    for x in (a_mu, a_sigma, pb):
+        assert x.grad is not None and x.grad.abs().sum() > 0
+    # A of the last step only reaches the KL and binding terms; A of step 1 reaches the frames.
+    frames2, joints2, a_mu2, a_sigma2, pb2, _ = inputs(cfg)
+    out = model(a_mu2, a_sigma2, pb2, frames2, joints2)
+    out.frames[:, -1].sum().backward()
+    assert a_mu2.grad[:, 0].abs().sum() > 0
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('name', sorted(ABLATIONS))
+def test_each_ablation_builds_and_trains_one_step(name):
+    cfg = load_config('cpu', dict(TINY, **ABLATIONS[name]))
+    torch.manual_seed(0)
+    model = Model(cfg)
+    frames, joints, a_mu, a_sigma, pb, words = inputs(cfg)
+    opt = torch.optim.Adam(list(model.parameters()) + [a_mu, a_sigma, pb], lr=1e-2)
+    losses = []
+    eps = torch.randn(a_mu.shape, generator=torch.Generator().manual_seed(1))
+    for _ in range(2):
+        out = model(a_mu, a_sigma, pb, frames, joints, eps=eps)
+        terms = loss_of(cfg, model, out, frames, joints, words, pb)
+        assert set(terms) == set(TERMS) | {'total'}
+        assert all(torch.isfinite(v) for v in terms.values())
+        opt.zero_grad()
+        terms['total'].backward()
+        opt.step()
+        losses.append(terms['total'].item())
+    assert losses[1] < losses[0]
+    n_masks = 2 * int(cfg.use_vwm1) + 2 * int(cfg.use_vwm2)
+    assert model.vision.decoder.out_channels == 3 + n_masks
+    assert (model.proprio.attention is None) == (not cfg.use_attention)
+    assert (model.proprio.vwm2 is None) == (not cfg.use_vwm2)
+
+
+@pytest.mark.timeout(60)
+def test_rollout_modes_teacher_forcing_generation_and_samples():
+    cfg = load_config('cpu', TINY)
+    torch.manual_seed(0)
+    model = Model(cfg)
+    model.requires_grad_(False)
+    frames, joints, a_mu, a_sigma, pb, _ = inputs(cfg)
+    # Generation uses the first observation only: later frames do not matter.
+    gen = model.rollout(a_mu, a_sigma, pb, frames[:, :1], joints[:, :1], sample=False)
+    other = frames.clone()
+    other[:, 1:] = -other[:, 1:]
+    gen2 = model.rollout(a_mu, a_sigma, pb, other[:, :1], joints[:, :1], sample=False)
+    assert torch.equal(gen.frames, gen2.frames)
+    # With observations, the closed-loop mixing makes later frames matter from step 2 on...
+    tf = model.rollout(a_mu, a_sigma, pb, frames, joints, sample=False)
+    tf2 = model.rollout(a_mu, a_sigma, pb, other, joints, sample=False)
+    assert torch.equal(tf.frames[:, 0], tf2.frames[:, 0])
+    assert not torch.allclose(tf.frames[:, 2:], tf2.frames[:, 2:])
+    # ...and obs_ratio = 0 is generation again.
+    zero = model.rollout(a_mu, a_sigma, pb, frames, joints, obs_ratio=0.0, sample=False)
+    assert torch.allclose(zero.frames, gen.frames, atol=1e-6)
+    # Five samples of one plan are a batch of five with expanded variables; noise differs.
+    a = a_mu[:1].expand(5, -1, -1)
+    s = a_sigma[:1].expand(5, -1, -1)
+    out = model.rollout(a, s, pb[:1].expand(5, -1), frames[:1, :1].expand(5, -1, -1, -1, -1),
+                        joints[:1, :1].expand(5, -1, -1),
+                        generator=torch.Generator().manual_seed(0))
+    assert out.frames.shape[0] == 5 and not torch.allclose(out.d[0], out.d[1])
+    same = model.rollout(a, s, pb[:1].expand(5, -1), frames[:1, :1].expand(5, -1, -1, -1, -1),
+                         joints[:1, :1].expand(5, -1, -1),
+                         generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out.frames, same.frames)
+    with pytest.raises(ValueError, match='frames hold 3 steps'):
+        model.rollout(a_mu, a_sigma, pb, frames[:, :3], joints[:, :3])
+
+
+def test_gaussian_kl_and_frame_conversion():
+    mu_q, s_q = torch.tensor([0.3]), torch.tensor([0.5])
+    mu_p, s_p = torch.tensor([-0.2]), torch.tensor([2.0])
+    q = torch.distributions.Normal(mu_q, s_q)
+    p = torch.distributions.Normal(mu_p, s_p)
+    assert torch.allclose(gaussian_kl(mu_q, s_q, mu_p, s_p),
+                          torch.distributions.kl_divergence(q, p))
+    u8 = torch.arange(256, dtype=torch.uint8).view(1, 1, 16, 16).expand(1, 3, 16, 16)
+    assert torch.equal(to_uint8_frames(to_model_frames(u8)), u8)
+
+
+def test_config_presets_overrides_and_errors():
+    paper = load_config('paper')
+    assert (paper.lr, paper.w, paper.k) == (5e-4, 0.05, 100.0)
+    assert (paper.grad_clip, paper.epochs) == (0.2, 5000)
+    assert (paper.d_dim, paper.z_dim, paper.lang_units, paper.pb_dim) == (256, 20, 40, 10)
+    assert paper.vision_channels == [16, 32, 64] and paper.proprio_units == [256, 128, 64]
+    cfg = load_config('cpu', ['w=0.1', 'vision_channels=[2, 4, 4]', 'use_vwm1=false', 'tau=5'])
+    assert cfg.w == 0.1 and cfg.vision_channels == [2, 4, 4] and cfg.use_vwm1 is False
+    assert isinstance(cfg.tau, float)
+    with pytest.raises(ConfigError, match=r'unknown key bogus .*valid keys: T, image_size'):
+        load_config('cpu', ['bogus=1'])
+    with pytest.raises(ConfigError, match='unknown preset "nope"'):
+        load_config('nope')
+    with pytest.raises(ConfigError, match='d_dim must be of type int'):
+        load_config('cpu', ['d_dim=big'])
+    with pytest.raises(ConfigError, match='key=value'):
+        parse_overrides(['novalue'])
+    with pytest.raises(ConfigError, match='same number of layers'):
+        load_config('cpu', ['vision_channels=[4, 8]'])

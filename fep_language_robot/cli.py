@@ -109,6 +109,24 @@ def cmd_bench_train(args):
     print(json.dumps(r) if args.json else format_bench(r))
 
 
+def cmd_bench_plan(args):
+    """Time whole plans of a random model of a preset; print seconds per plan and memory."""
+    from fep_language_robot.bench_plan import bench, format_result
+    from fep_language_robot.model.config import ConfigError
+    try:
+        r = bench(args.preset, device=args.device, repeats=args.repeats, threads=args.threads,
+                  overrides=args.set or [])
+    except (ConfigError, ValueError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_result(r))
+
+
+def cmd_evaluate(args):
+    """Plan, execute and judge sentences in the simulator; describe the demonstrator's demos."""
+    from fep_language_robot.evaluate import run_from_cli
+    run_from_cli(args, CliError)
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -183,6 +201,38 @@ def build_parser():
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_train)
+
+    p = bench.add_parser('plan', help='seconds per plan (5 samples x 50 iterations)',
+                         description='Plan one goal with a randomly initialised model of a '
+                                     'preset (5 samples x 50 iterations, one batch) and report '
+                                     'seconds per plan and peak memory.')
+    p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
+    p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
+    p.add_argument('--repeats', type=int, default=1, help='timed plans (median; default 1)')
+    p.add_argument('--threads', type=int, help='torch CPU threads (default 1, see README)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_bench_plan)
+
+    p = sub.add_parser('evaluate', help='plan, execute and judge sentences in the simulator',
+                       description='Lay out scenes, plan each sentence from the first '
+                                   'observation, execute the plan in the simulator, apply the '
+                                   'demonstrator\'s success test and report per cell: success, '
+                                   'visual and proprioceptive error against the demonstrator '
+                                   '(and their sum, paper Table S1) and description accuracy.')
+    p.add_argument('--checkpoint', help='checkpoint (default: the one shipped in the package)')
+    p.add_argument('--grid', default='test', choices=('train', 'test'),
+                   help='object positions (default test: positions never trained on)')
+    p.add_argument('--cells', nargs='+', metavar='SENTENCE', help='cells (default: all 40)')
+    p.add_argument('--per-cell', type=int, default=1, help='scenes per cell (default 1)')
+    p.add_argument('--seed', type=int, default=0, help='first scene seed and planner seed')
+    p.add_argument('--iterations', type=int, help='inference iterations (default 50)')
+    p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
+    p.add_argument('--batch', type=int, default=8, help='goals planned together (default 8)')
+    p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
+    p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
+    p.add_argument('--json', action='store_true', help='print the report as one JSON object')
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser('model-info', help='layers and parameter counts of a preset',
                        description='Print every layer of the model of a preset with its size '

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from fep_language_robot.checkpoint import CheckpointError, load_checkpoint
-from fep_language_robot.joints import JOINT_NAMES, denormalise, normalise
+from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES, denormalise, normalise
 from fep_language_robot.language import SentenceError, VOCAB, decode, encode, parse
 from fep_language_robot.model import loss as L
 from fep_language_robot.model.network import to_model_frames, to_uint8_frames
@@ -55,6 +55,11 @@ DEFAULT_ITERATIONS = 50
 DEFAULT_SAMPLES = 5
 # Adam step size for A and PB (the authors' planner uses 0.15).
 DEFAULT_LR = 0.1
+# torch CPU threads for inference (``threads`` option; 0 leaves torch's setting).  Measured on
+# the shared 2-core machine with other jobs running (load 3-5): one paper-preset iteration takes
+# 2.8 s with 1 thread and 40-60 s with 2 (OpenMP threads spinning against the other processes).
+# The process-wide setting (torch.set_num_threads) is applied when a Planner/Describer is built.
+DEFAULT_CPU_THREADS = 1
 CHECKPOINT_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data',
                                'checkpoint.pt')
 
@@ -70,6 +75,7 @@ class Plan:
 
     sentence: str           # canonical goal sentence
     joints: np.ndarray      # (T, J) float64, radians / metres, JOINT_NAMES order; row 0 = start
+    #                         (rows 1.. inside the checkpoint's ranges and the hardware limits)
     frames: np.ndarray      # (T, H, W, 3) uint8 RGB imagined frames; frame 0 = observed frame
     dt: float               # seconds between consecutive points (the training data rate)
     loss: float             # best L^g (mean over the samples of the best iteration)
@@ -130,19 +136,22 @@ class _Inference:
 
     def __init__(self, checkpoint=None, device='auto', iterations=DEFAULT_ITERATIONS,
                  samples=DEFAULT_SAMPLES, seed=0, lr=DEFAULT_LR, threads=None, model=None,
-                 joint_ranges=None, split=None):
+                 joint_ranges=None, split=None, sentences=()):
         if int(iterations) < 1 or int(samples) < 1:
             raise ValueError(f'iterations and samples must be at least 1, got {iterations} '
                              f'and {samples}')
         self.iterations, self.samples, self.seed = int(iterations), int(samples), int(seed)
         self.lr = float(lr)
+        self.device = pick_device(device)
+        if threads is None and self.device.type == 'cpu':
+            threads = DEFAULT_CPU_THREADS
         if threads:
             torch.set_num_threads(int(threads))
-        self.device = pick_device(device)
         if model is None:
             path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
             model, _, extras = _load(path, self.device)
             joint_ranges, split = extras['joint_ranges'], extras.get('split')
+            sentences = extras.get('sentences') or []
             self.checkpoint = path
         else:  # a model in memory (benchmarks, tests): the caller gives its ranges
             if joint_ranges is None:
@@ -152,7 +161,8 @@ class _Inference:
         self.model.requires_grad_(False)
         self.cfg = model.cfg
         self.joint_ranges = np.asarray(torch.as_tensor(joint_ranges).cpu(), dtype=np.float64)
-        self.split = split
+        self.split = split                      # the checkpoint's data split, if recorded
+        self.sentences = tuple(sentences)       # the sentences it was trained on
         self.joint_names = tuple(JOINT_NAMES)
         self.T = int(self.cfg.T)
         self.image_size = int(self.cfg.image_size)
@@ -271,9 +281,9 @@ def _load(path, device):
 class Planner(_Inference):
     """Plan joint trajectories and imagined frames from goal sentences (see the module doc).
 
-    Options: ``lr`` (Adam step size, default ``DEFAULT_LR``), ``threads`` (torch CPU threads;
-    None leaves torch's setting), ``model`` + ``joint_ranges`` (plan with a model in memory
-    instead of a checkpoint).
+    Options: ``lr`` (Adam step size, default ``DEFAULT_LR``), ``threads`` (torch CPU threads,
+    default ``DEFAULT_CPU_THREADS`` on CPU; 0 leaves torch's setting), ``model`` +
+    ``joint_ranges`` (plan with a model in memory instead of a checkpoint).
     """
 
     def plan(self, goals, frames0, joints0, progress=None):
@@ -315,7 +325,10 @@ class Planner(_Inference):
             n, goal_loss, progress)
         with torch.no_grad():
             out = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None], sample=False)
-        q = denormalise(out.joints.double().cpu().numpy(), self.joint_ranges)
+        # Decoded joints lie inside the checkpoint's ranges; the clip to the hardware limits
+        # only matters for ranges wider than the arm (never so for ranges computed from data).
+        q = np.clip(denormalise(out.joints.double().cpu().numpy(), self.joint_ranges),
+                    JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
         imagined = to_uint8_frames(out.frames).movedim(-3, -1).cpu().numpy()
         seconds = time.perf_counter() - started
         return [Plan(sentence=t.sentence,

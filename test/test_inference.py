@@ -1,0 +1,230 @@
+"""Planner and Describer on a tiny model trained here; fep evaluate and fep bench plan.
+
+The model (T = 10, a few hundred units) is trained once per module for about 10 s on synthetic
+sequences of two distinct sentences (``model_synth``); ``fep evaluate`` runs on its checkpoint
+in the simulator.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fep_language_robot.inference import (CheckpointError, Describer, Planner,
+                                          default_checkpoint)
+from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES, denormalise
+from fep_language_robot.language import SentenceError, VOCAB
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from model_synth import make_data  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+T = 10
+SENTENCES = ('grasp red .', 'move green left .')
+TINY = {'T': T, 'vision_channels': [4, 8, 8], 'proprio_units': [16, 16, 8],
+        'readout_hidden': 16, 'd_dim': 16, 'z_dim': 2, 'lang_units': 8, 'pb_dim': 2,
+        'epochs': 60, 'batch_size': 4, 'checkpoint_every': 1000, 'lr': 1e-2, 'lr_table': 1e-1,
+        'num_threads': 1}
+FAST = dict(iterations=4, samples=2, device='cpu')
+
+
+@pytest.fixture(scope='module')
+def trained(tmp_path_factory):
+    """Return (checkpoint path, training data): a tiny model trained on two sentences."""
+    from fep_language_robot.model.config import load_config
+    from fep_language_robot.train import train
+    out = tmp_path_factory.mktemp('inference') / 'run'
+    data = make_data(4, T, seed=0, sentences=SENTENCES)
+    train(data, load_config('paper', TINY), out, seed=0, progress=False, log=lambda *a: None)
+    return str(out / 'last.pt'), data
+
+
+def first_observation(data, size=80):
+    """Return frames0 (B, size, size, 3) uint8 and joints0 (B, J) radians of the data."""
+    import cv2
+    frames = data.frames[:, 0].permute(0, 2, 3, 1).numpy()
+    frames = np.stack([cv2.resize(f, (size, size)) for f in frames])
+    q = denormalise(data.joints[:, 0].double().numpy(), data.joint_ranges.double().numpy())
+    return frames, q
+
+
+@pytest.mark.timeout(120)
+def test_plan_shapes_ranges_and_start(trained):
+    path, data = trained
+    planner = Planner(path, **FAST)
+    frames0, q0 = first_observation(data)
+    plans = planner.plan(list(SENTENCES), frames0[:2], q0[:2])
+    ranges = data.joint_ranges.double().numpy()
+    lo = np.maximum(ranges[:, 0], JOINT_LIMITS[:, 0])
+    hi = np.minimum(ranges[:, 1], JOINT_LIMITS[:, 1])
+    assert planner.joint_names == JOINT_NAMES and planner.T == T and planner.image_size == 64
+    for plan, goal, f0, start in zip(plans, SENTENCES, frames0, q0):
+        assert plan.sentence == goal
+        assert plan.joints.shape == (T, len(JOINT_NAMES)) and plan.joints.dtype == np.float64
+        assert plan.frames.shape == (T, 64, 64, 3) and plan.frames.dtype == np.uint8
+        np.testing.assert_array_equal(plan.joints[0], start)
+        assert np.all(plan.joints[1:] >= lo - 1e-9) and np.all(plan.joints[1:] <= hi + 1e-9)
+        # Frame 0 is the observation, resized as the loader does.
+        import cv2
+        np.testing.assert_array_equal(plan.frames[0], cv2.resize(f0, (64, 64),
+                                                                 interpolation=cv2.INTER_AREA))
+        assert plan.dt == pytest.approx(0.1) and plan.iterations == FAST['iterations']
+        assert set(plan.terms) == {'language', 'binding', 'kl'}
+        assert plan.loss == pytest.approx(sum(plan.terms.values()), rel=1e-5)
+
+
+@pytest.mark.timeout(120)
+def test_planning_sees_only_the_first_observation(trained):
+    """Every rollout of a plan gets exactly one observed frame and joint state per row."""
+    path, data = trained
+    planner = Planner(path, **FAST)
+    seen = []
+    rollout = planner.model.rollout
+
+    def spy(a_mu, a_sigma, pb, frames, joints, *args, **kwargs):
+        seen.append((frames.shape[1], joints.shape[1], kwargs.get('obs_ratio')))
+        return rollout(a_mu, a_sigma, pb, frames, joints, *args, **kwargs)
+    planner.model.rollout = spy
+    frames0, q0 = first_observation(data)
+    planner.plan([SENTENCES[0]], frames0[:1], q0[:1])
+    assert len(seen) == FAST['iterations'] + 1      # every iteration, then the final plan
+    assert all(k_f == 1 and k_j == 1 for k_f, k_j, _ in seen)
+    with pytest.raises(ValueError, match='frames0'):   # a whole sequence is refused
+        planner.plan([SENTENCES[0]], data.frames[:1].permute(0, 1, 3, 4, 2).numpy(), q0[:1])
+
+
+@pytest.mark.timeout(120)
+def test_best_iteration_is_the_smallest_goal_loss(trained):
+    path, data = trained
+    planner = Planner(path, iterations=8, samples=3, device='cpu', seed=1)
+    frames0, q0 = first_observation(data)
+    reports = []
+    plan = planner.plan([SENTENCES[1]], frames0[1:2], q0[1:2],
+                        progress=lambda i, n, best: reports.append((i, n, best[0])))[0]
+    hist = np.array(plan.history)
+    assert len(hist) == 8 and plan.best_iteration == int(np.argmin(hist))
+    assert plan.loss == pytest.approx(hist.min())
+    assert [r[0] for r in reports] == list(range(1, 9)) and all(r[1] == 8 for r in reports)
+    best = [r[2] for r in reports]
+    assert best == [min(hist[:i + 1]) for i in range(8)]
+    assert best[-1] == pytest.approx(plan.loss)
+
+
+@pytest.mark.timeout(120)
+def test_batch_equals_goals_one_by_one_and_seeds_repeat(trained):
+    path, data = trained
+    planner = Planner(path, **FAST)
+    frames0, q0 = first_observation(data)
+    goals = [SENTENCES[0], SENTENCES[1], 'put blue on green']
+    batch = planner.plan(goals, frames0[:3], q0[:3])
+    for i, goal in enumerate(goals):
+        alone = planner.plan([goal], frames0[i:i + 1], q0[i:i + 1])[0]
+        assert alone.best_iteration == batch[i].best_iteration
+        assert alone.loss == pytest.approx(batch[i].loss, rel=1e-4)
+        np.testing.assert_allclose(alone.joints, batch[i].joints, atol=1e-4)
+    again = planner.plan(goals, frames0[:3], q0[:3])
+    for a, b in zip(batch, again):
+        np.testing.assert_array_equal(a.joints, b.joints)
+        np.testing.assert_array_equal(a.frames, b.frames)
+    other = Planner(path, **dict(FAST, seed=7)).plan(goals, frames0[:3], q0[:3])
+    assert any(not np.array_equal(a.joints, b.joints) for a, b in zip(batch, other))
+
+
+@pytest.mark.timeout(180)
+def test_planning_lowers_the_goal_loss_of_a_trained_model(trained):
+    """On the model trained on two sentences, 30 iterations beat the starting point."""
+    path, data = trained
+    planner = Planner(path, iterations=30, samples=5, device='cpu')
+    frames0, q0 = first_observation(data)
+    for plan in planner.plan(list(SENTENCES), frames0[:2], q0[:2]):
+        assert plan.loss < 0.95 * plan.history[0], plan.history
+
+
+def test_bad_sentences_raise_before_any_work(trained):
+    path, data = trained
+    planner = Planner(path, **FAST)
+    frames0, q0 = first_observation(data)
+    calls = []
+    with pytest.raises(SentenceError, match='pink'):
+        planner.plan(['grasp red', 'grasp pink'], frames0[:2], q0[:2],
+                     progress=lambda *a: calls.append(a))
+    with pytest.raises(SentenceError, match='sideways'):
+        planner.plan(['move red sideways'], frames0[:1], q0[:1])
+    assert calls == []
+
+
+@pytest.mark.timeout(120)
+def test_describer_returns_sentences_and_probabilities(trained):
+    path, data = trained
+    describer = Describer(path, **FAST)
+    frames = data.frames.permute(0, 1, 3, 4, 2).numpy()
+    q = denormalise(data.joints.double().numpy(), data.joint_ranges.double().numpy())
+    descs = describer.describe(frames, q, progress=lambda *a: None)
+    assert len(descs) == len(data)
+    for d in descs:
+        assert len(d.words) == 5 and all(w in VOCAB for w in d.words)
+        assert d.word_probs.shape == (5,) and np.all((d.word_probs > 0) & (d.word_probs <= 1))
+        assert d.confidence == pytest.approx(float(np.prod(d.word_probs)))
+        assert d.sentence is None or isinstance(d.sentence, str)
+        assert np.isfinite(d.loss) and d.loss == pytest.approx(min(d.history))
+    with pytest.raises(ValueError, match='T = 10'):
+        describer.describe(frames[:, :5], q[:, :5])
+
+
+def test_checkpoint_errors(trained, tmp_path):
+    path, _ = trained
+    with pytest.raises(CheckpointError, match='no checkpoint'):
+        Planner(tmp_path / 'missing.pt', device='cpu')
+    corrupt = tmp_path / 'corrupt.pt'
+    corrupt.write_bytes(Path(path).read_bytes()[:1000])
+    with pytest.raises(CheckpointError):
+        Describer(corrupt, device='cpu')
+    ckpt = torch.load(path, weights_only=True)
+    ckpt['vocab'] = list(VOCAB[:-1]) + ['banana']
+    foreign = tmp_path / 'foreign.pt'
+    torch.save(ckpt, foreign)
+    with pytest.raises(CheckpointError, match='vocabulary'):
+        Planner(foreign, device='cpu')
+    assert default_checkpoint().endswith('fep_language_robot/data/checkpoint.pt')
+
+
+@pytest.mark.timeout(180)
+def test_fep_evaluate_json_and_markdown(trained, tmp_path):
+    path, _ = trained
+    md = tmp_path / 'eval.md'
+    proc = subprocess.run(
+        [sys.executable, '-m', 'fep_language_robot.cli', 'evaluate', '--checkpoint', path,
+         '--cells', 'grasp red', 'put blue on green', '--iterations', '2', '--samples', '2',
+         '--device', 'cpu', '--json', '--markdown', str(md)],
+        cwd=ROOT, capture_output=True, text=True, timeout=170)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    cells = {c['sentence']: c for c in report['cells']}
+    assert set(cells) == {'grasp red .', 'put blue on green .'}
+    assert cells['grasp red .']['tag'] == 'U-P' and cells['put blue on green .']['tag'] == 'U-C'
+    for c in cells.values():
+        assert c['n'] == 1 and 0 <= c['success'] <= 1 and 0 <= c['description_accuracy'] <= 1
+        assert 0 < c['visual_error'] < 1 and 0 < c['proprio_error'] < 1
+        assert c['vp_error'] == pytest.approx(c['visual_error'] + c['proprio_error'])
+    table = md.read_text()
+    assert '| cell | tag | n | success |' in table and '| grasp red . | U-P | 1 |' in table
+    bad = subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', 'evaluate',
+                          '--checkpoint', path, '--cells', 'grasp pink'],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and 'pink' in bad.stderr
+
+
+@pytest.mark.timeout(120)
+def test_fep_bench_plan_json():
+    proc = subprocess.run(
+        [sys.executable, '-m', 'fep_language_robot.cli', 'bench', 'plan', '--preset', 'cpu',
+         '--set', 'T=5', '--device', 'cpu', '--json'],
+        cwd=ROOT, capture_output=True, text=True, timeout=110)
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(proc.stdout)
+    assert r['preset'] == 'cpu' and r['iterations'] == 50 and r['samples'] == 5
+    assert r['seconds_per_plan'] > 0 and r['peak_memory_mb'] > 0 and r['device'] == 'cpu'

@@ -148,7 +148,9 @@ class Triggers:
             self.episode_start = (t_ns, marker)
             return None
         if self.episode_start is None:
-            return None
+            return self._job('episode', t_ns, t_ns, t_ns, reference=marker.get('sentence'),
+                             error='an end marker without a start marker: the episode\'s '
+                                   'start was missed (the node started during the episode?)')
         t0, start = self.episode_start
         self.episode_start = None
         return self._job('episode', t0, t_ns, t_ns, reference=start.get('sentence'),
@@ -234,11 +236,19 @@ class DescribeWorker:
         """Describe due jobs until stopped."""
         while not self.stopped.is_set():
             job = self.queue.take_due(self.clock_ns(), POLL_S)
-            if job is not None:
+            if job is None:
+                continue
+            try:
                 self.handle(job)
+            except Exception as e:  # the worker must outlive any job
+                if not self.stopped.is_set():
+                    self.publish(error_status(job, f'internal error: {type(e).__name__}: {e}'))
 
     def handle(self, job):
         """Describe one job and publish its status; never raises."""
+        if 'error' in job.info:
+            self.publish(error_status(job, job.info.pop('error')))
+            return
         try:
             frames, joints = self.buffer.window(job.t0_ns, job.t1_ns, self.T,
                                                 self.max_edge_gap_s)
@@ -328,6 +338,8 @@ def make_node():
             self.worker.submit(self.triggers.on_request(self.now_ns()))
 
         def send(self, d):
+            if not self.context.ok():
+                return
             text = json.dumps(d, sort_keys=True, allow_nan=False)
             if d['state'] == 'done':
                 self.get_logger().info(f'{d["trigger"]}: "{d["sentence"]}" (confidence '

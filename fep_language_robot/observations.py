@@ -30,10 +30,9 @@ DEFAULT_MAX_EDGE_GAP_S = 0.25
 class SilentTopicError(RuntimeError):
     """No message (or none recent enough) on a topic; ``topics`` names the silent ones."""
 
-    def __init__(self, topics, since_ns=None):
+    def __init__(self, topics, since=''):
         self.topics = tuple(topics)
-        when = '' if since_ns is None else ' since the previous plan ended'
-        super().__init__(f'no message on {" and ".join(self.topics)}{when}: is the '
+        super().__init__(f'no message on {" and ".join(self.topics)}{since}: is the '
                          f'{"publisher" if len(self.topics) == 1 else "simulator"} running?')
 
 
@@ -89,20 +88,21 @@ class ObservationBuffer:
                 silent.append(topic)
         return silent
 
-    def latest(self, after_ns=None):
+    def latest(self, after_ns=None, since=''):
         """Return (frame, joints, t_frame_ns, t_joints_ns) of the newest messages.
 
         With ``after_ns``, both must have been received at or after it.  Raises
-        ``SilentTopicError`` naming the topics without such a message.
+        ``SilentTopicError`` naming the topics without such a message (``since`` says, in its
+        message, since when: e.g. " in the last 1.0 s").
         """
         with self._cond:
             silent = self._silent(after_ns)
             if silent:
-                raise SilentTopicError(silent, after_ns)
+                raise SilentTopicError(silent, since)
             (tf, frame), (tj, q) = self.frames[-1], self.joints[-1]
             return frame, q.copy(), tf, tj
 
-    def wait_latest(self, after_ns=None, timeout_s=1.0, stop=None):
+    def wait_latest(self, after_ns=None, timeout_s=1.0, stop=None, since=''):
         """Like ``latest`` but wait up to ``timeout_s`` for the messages to arrive.
 
         ``stop`` (a ``threading.Event``) ends the wait early, raising ``SilentTopicError``.
@@ -114,7 +114,7 @@ class ObservationBuffer:
                 if left <= 0 or (stop is not None and stop.is_set()):
                     break
                 self._cond.wait(min(left, 0.1))
-            return self.latest(after_ns)
+            return self.latest(after_ns, since)
 
     def window(self, t0_ns, t1_ns, T, max_edge_gap_s=DEFAULT_MAX_EDGE_GAP_S):
         """Resample the messages received in [t0_ns, t1_ns] to ``T`` frames and joint vectors.

@@ -245,6 +245,10 @@ class PlanWorker:
                 continue
             try:
                 self.handle(goal)
+            except Exception as e:  # the worker must outlive any goal
+                if not self.stopped.is_set():
+                    self.publish_status(status('error', goal, stage='internal',
+                                               reason=f'{type(e).__name__}: {e}'))
             finally:
                 self.queue.done()
 
@@ -258,12 +262,15 @@ class PlanWorker:
         """Plan one goal and publish its plan and statuses; never raises."""
         self.wait_for_execution()
         after = self.clock_ns() - self.max_age_ns
-        if self.busy_until_ns is not None:
-            after = max(after, self.busy_until_ns)
+        since = f' in the last {self.max_age_ns / 1e9:g} s'
+        if self.busy_until_ns is not None and self.busy_until_ns > after:
+            after, since = self.busy_until_ns, ' since the previous plan was executed'
         try:
             frame, q, _, _ = self.observations.wait_latest(after, self.observation_timeout_s,
-                                                           self.stopped)
+                                                           self.stopped, since)
         except SilentTopicError as e:
+            if self.stopped.is_set():   # shutting down: nobody is listening any more
+                return
             self.publish_status(status('error', goal, stage='observation', reason=str(e),
                                        silent=list(e.topics)))
             return
@@ -364,10 +371,13 @@ def make_node():
                                           'or a value is not finite', throttle_duration_sec=5.0)
 
         def send_status(self, d):
+            if not self.context.ok():
+                return
             text = status_json(d)
-            log = self.get_logger().error if d['state'] == 'error' else self.get_logger().info
-            if d['state'] != 'progress':
-                log(text)
+            if d['state'] == 'error':
+                self.get_logger().error(text)
+            elif d['state'] != 'progress':
+                self.get_logger().info(text)
             self.pub_status.publish(String(data=text))
 
         def send_plan(self, plan, t0_ns):

@@ -47,8 +47,8 @@ def test_latest_names_silent_topics():
     buf.add_joint_state(6, JOINT_NAMES, np.arange(6.0))
     f, q, tf, tj = buf.latest()
     assert (tf, tj) == (5, 6) and q.tolist() == list(range(6)) and f[0, 0, 0] == 1
-    with pytest.raises(SilentTopicError, match='/camera/image_raw and /joint_states since'):
-        buf.latest(after_ns=7)
+    with pytest.raises(SilentTopicError, match='/camera/image_raw and /joint_states lately'):
+        buf.latest(after_ns=7, since=' lately')
 
 
 def test_joint_states_by_name_merged_and_checked():
@@ -177,7 +177,8 @@ def test_worker_reports_the_silent_topic_and_waits_for_execution():
     worker.handle(goal(7))
     assert sent[-1]['state'] == 'error' and sent[-1]['stage'] == 'observation'
     assert sent[-1]['silent'] == ['/camera/image_raw', '/joint_states']
-    assert 'no message on /camera/image_raw and /joint_states' in sent[-1]['reason']
+    assert ('no message on /camera/image_raw and /joint_states in the last 1 s'
+            in sent[-1]['reason'])
     # A previous plan still executing: the worker waits until its end, then wants fresh data.
     worker.observations.add_frame(now[0], frame(0))
     worker.observations.add_joint_state(now[0], JOINT_NAMES, np.zeros(6))
@@ -186,7 +187,7 @@ def test_worker_reports_the_silent_topic_and_waits_for_execution():
     t = time.monotonic()
     worker.handle(goal(8))
     assert time.monotonic() - t > 0.15
-    assert 'since the previous plan ended' in sent[-1]['reason']
+    assert 'since the previous plan was executed' in sent[-1]['reason']
 
 
 # -- describer logic -----------------------------------------------------------------------
@@ -197,7 +198,11 @@ def marker(phase, **kw):
 
 def test_triggers_make_windows():
     tr = describer_node.Triggers(50, 0.1, settle_s=0.3)
-    assert tr.on_marker(1, marker('end')) is None          # an end without a start
+    missed = tr.on_marker(1, marker('end', sentence='grasp red .'))   # its start was missed
+    sent = []
+    describer_node.DescribeWorker(None, filled(1), sent.append, lambda: 0, 50).handle(missed)
+    assert sent[0]['state'] == 'error' and 'without a start marker' in sent[0]['reason']
+    assert sent[0]['reference'] == 'grasp red .' and 'error' not in sent[0]
     assert tr.on_marker(2, 'not json') is None
     assert tr.on_marker(10, marker('start', sentence='grasp red .', seed=3)) is None
     job = tr.on_marker(4910, marker('end', success=True))

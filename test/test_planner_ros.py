@@ -1,0 +1,255 @@
+"""planner_node, describer_node and sim_node as separate processes over a private ROS domain.
+
+The checkpoint is the one shipped in the package when it exists; otherwise (a clean clone
+before the model is trained) a tiny model (T = 10, a few hundred parameters per layer) is
+trained for two epochs on four freshly generated demos, once per session.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fep_language_robot.joints import JOINT_NAMES
+
+ROOT = Path(__file__).resolve().parents[1]
+DOMAIN = 100 + (os.getpid() + 50) % 100
+TINY_T = 10
+TINY_CELLS = ['grasp red', 'move blue left', 'put yellow on green', 'grasp green']
+TINY_CONFIG = {'T': TINY_T, 'vision_channels': [4, 8, 8], 'proprio_units': [16, 16, 8],
+               'readout_hidden': 16, 'd_dim': 16, 'z_dim': 2, 'lang_units': 8, 'pb_dim': 2,
+               'epochs': 2, 'batch_size': 4, 'checkpoint_every': 100}
+# Small inference for speed: the nodes' logic, not the model, is under test here.
+FAST = ('iterations:=3', 'samples:=2')
+SHIPPED_DESCRIBE = ('iterations:=20', 'samples:=2')
+# Topics that publishers send best effort (sensor-data QoS); the others are reliable.
+SENSOR_TOPICS = ('/camera/image_raw', '/joint_states')
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope='session')
+def checkpoint(tmp_path_factory):
+    """Return (path, T, shipped): the shipped checkpoint, or a tiny one trained here."""
+    from fep_language_robot.inference import default_checkpoint
+    if os.path.isfile(default_checkpoint()):
+        from fep_language_robot.checkpoint import read_checkpoint
+        T = int(read_checkpoint(default_checkpoint())['config']['T'])
+        return default_checkpoint(), T, True
+    from fep_language_robot.data import load_bags
+    from fep_language_robot.model.config import load_config
+    from fep_language_robot.train import train
+    from fep_sim_bridge.dataset import generate
+    tmp = tmp_path_factory.mktemp('tiny_checkpoint')
+    generate(tmp / 'bag', per_cell=1, cells=TINY_CELLS, grid='train', seed=0, T=TINY_T,
+             progress=False)
+    cfg = load_config('paper', TINY_CONFIG)
+    train(load_bags(tmp / 'bag', T=TINY_T), cfg, tmp / 'run', seed=0, progress=False,
+          log=lambda *a: None)
+    return str(tmp / 'run' / 'last.pt'), TINY_T, False
+
+
+def start_node(module, *params):
+    """Start ``python -m module`` with ``-p`` parameters in the private domain."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    args = [sys.executable, '-m', module, '--ros-args']
+    for p in params:
+        args += ['-p', p]
+    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc, timeout=10):
+    """Stop a process with SIGINT (SIGKILL if it does not end); return its output."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.stdout.read()
+
+
+class Listener:
+    """A test node in its own context that records what arrives on the topics it is given."""
+
+    def __init__(self, topics):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import qos_profile_sensor_data
+        self.rclpy = rclpy
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=DOMAIN)
+        self.node = rclpy.create_node('test_planner_ros', context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.got = {t: [] for t in topics}
+        for topic, cls in topics.items():
+            qos = qos_profile_sensor_data if topic in SENSOR_TOPICS else 100
+            self.node.create_subscription(cls, topic, self.recorder(topic), qos)
+
+    def recorder(self, topic):
+        def cb(msg):
+            self.got[topic].append((self.node.get_clock().now().nanoseconds, msg))
+        return cb
+
+    def spin_until(self, cond, timeout, what, procs=()):
+        end = time.monotonic() + timeout
+        while not cond():
+            for p in procs:
+                assert p.poll() is None, f'a node died while waiting for {what}:\n' + stop(p)
+            assert time.monotonic() < end, f'timed out waiting for {what}'
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def statuses(self, topic):
+        return [json.loads(m.data) for _, m in self.got[topic]]
+
+    def close(self):
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.ctx)
+
+
+@pytest.mark.timeout(150)
+def test_planner_plans_executes_and_survives_bad_input(checkpoint):
+    from sensor_msgs.msg import Image, JointState
+    from std_msgs.msg import String
+    from trajectory_msgs.msg import JointTrajectory
+    path, T, _ = checkpoint
+    topics = {'/planner/status': String, '/planner/joint_trajectory': JointTrajectory,
+              '/planner/imagined/image_raw': Image, '/joint_states': JointState}
+    ros = Listener(topics)
+    planner = start_node('fep_language_robot.planner_node', f'checkpoint:={path}', *FAST)
+    sim = None
+    try:
+        pub = ros.node.create_publisher(String, '/goal', 10)
+        ros.spin_until(lambda: pub.get_subscription_count() > 0, 60, 'the planner', [planner])
+
+        def states():
+            return ros.statuses('/planner/status')
+
+        # No simulator yet: the error names both silent topics.
+        pub.publish(String(data='grasp red .'))
+        ros.spin_until(lambda: any(s['state'] == 'error' for s in states()), 20,
+                       'the silent-topic error', [planner])
+        err = [s for s in states() if s['state'] == 'error'][0]
+        assert err['stage'] == 'observation' and err['goal_id'] == 1
+        assert err['silent'] == ['/camera/image_raw', '/joint_states'], err
+
+        sim = start_node('fep_sim_bridge.sim_node', 'seed:=3')
+        ros.spin_until(lambda: len(ros.got['/joint_states']) > 10, 60, 'the simulator',
+                       [planner, sim])
+        # A bad sentence: an error naming the word, then the next good goal is planned.
+        pub.publish(String(data='grasp pink .'))
+        pub.publish(String(data='move green left'))
+        ros.spin_until(lambda: any(s['state'] == 'done' for s in states()), 60, 'the plan',
+                       [planner, sim])
+        by_id = {}
+        for s in states():
+            by_id.setdefault(s['goal_id'], []).append(s)
+        assert [s['state'] for s in by_id[2]] == ['error'], by_id
+        assert by_id[2][0]['stage'] == 'parse' and 'unknown colour "pink"' in by_id[2][0]['reason']
+        kinds = [s['state'] for s in by_id[3]]
+        assert kinds[0] == 'accepted' and kinds[-1] == 'done' and 'progress' in kinds, kinds
+        done = by_id[3][-1]
+        assert done['sentence'] == 'move green left .' and done['iterations'] == 3
+        assert done['points'] == T and np.isfinite(done['loss']) and done['seconds'] > 0
+        assert set(done['terms']) == {'language', 'binding', 'kl'}
+
+        ros.spin_until(lambda: len(ros.got['/planner/imagined/image_raw']) >= T
+                       and ros.got['/planner/joint_trajectory'], 10, 'the plan messages')
+        traj = ros.got['/planner/joint_trajectory'][0][1]
+        assert list(traj.joint_names) == list(JOINT_NAMES) and len(traj.points) == T
+        tfs = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in traj.points]
+        np.testing.assert_allclose(tfs, np.arange(T) * 0.1, atol=1e-9)
+        t0 = traj.header.stamp.sec * 10**9 + traj.header.stamp.nanosec
+        assert t0 == done['t0_ns']
+        images = [m for _, m in ros.got['/planner/imagined/image_raw']]
+        assert len(images) == T
+        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in images]
+        assert [s - t0 for s in stamps] == [round(t * 1e9) for t in tfs]
+        assert all((m.encoding, m.height, m.width) == ('rgb8', 64, 64) for m in images)
+
+        # Executed on the arm: the joints end at the plan's final point.
+        final = np.array(traj.points[-1].positions)
+        start = np.array(traj.points[0].positions)
+        t_end = t0 + int((tfs[-1] + 1.5) * 1e9)
+        ros.spin_until(lambda: ros.got['/joint_states'][-1][0] > t_end, 30, 'the execution',
+                       [planner, sim])
+        q = np.array(ros.got['/joint_states'][-1][1].position)
+        err = np.abs(q - final)
+        assert np.max(err[:5]) < 0.05, (q, final, start)
+        moved = np.max(np.abs(final - start)[:5])
+        assert moved < 0.05 or np.max(err[:5]) < 0.5 * moved
+    finally:
+        outs = [stop(p) for p in (planner, sim) if p is not None]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs
+
+
+@pytest.mark.timeout(60)
+def test_bad_checkpoint_fails_at_start_up(tmp_path):
+    bad = tmp_path / 'bad.pt'
+    bad.write_bytes(b'not a checkpoint')
+    for module, path in (('fep_language_robot.planner_node', bad),
+                         ('fep_language_robot.describer_node', tmp_path / 'missing.pt')):
+        proc = start_node(module, f'checkpoint:={path}')
+        try:
+            out, _ = proc.communicate(timeout=40)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+        assert proc.returncode == 1, out
+        assert str(path) in out and 'error' in out and 'Traceback' not in out, out
+
+
+@pytest.mark.timeout(120)
+def test_describer_describes_an_episode(checkpoint, tmp_path):
+    from std_msgs.msg import Empty, String
+    from fep_sim_bridge.dataset import generate
+    path, T, shipped = checkpoint
+    generate(tmp_path / 'bag', per_cell=1, cells=['grasp red'], grid='train', seed=5, T=T,
+             progress=False)
+    ros = Listener({'/describer/status': String, '/describer/sentence': String})
+    # The trained model gets enough iterations to find a sentence.
+    describer = start_node('fep_language_robot.describer_node', f'checkpoint:={path}',
+                           *(SHIPPED_DESCRIBE if shipped else FAST))
+    player = None
+    try:
+        req = ros.node.create_publisher(Empty, '/describer/request', 10)
+        ros.spin_until(lambda: req.get_subscription_count() > 0, 60, 'the describer',
+                       [describer])
+        # Nothing seen yet: a request gets an error saying so.
+        req.publish(Empty())
+        ros.spin_until(lambda: ros.got['/describer/status'], 20, 'the request status',
+                       [describer])
+        s = ros.statuses('/describer/status')[0]
+        assert s['state'] == 'error' and s['trigger'] == 'request'
+        assert 'not enough data' in s['reason'] and '/camera/image_raw' in s['reason']
+        player = start_node('fep_sim_bridge.player_node', f'bag:={tmp_path / "bag"}',
+                            'delay_s:=3.0')
+        ros.spin_until(lambda: any(x['trigger'] == 'episode'
+                                   for x in ros.statuses('/describer/status')), 60,
+                       'the description of the episode', [describer])
+        s = [x for x in ros.statuses('/describer/status') if x['trigger'] == 'episode'][0]
+        assert s['state'] in ('done', 'error')
+        assert s['reference'] == 'grasp red .' and s['success'] is True
+        assert s['window']['seconds'] == pytest.approx((T - 1) * 0.1, abs=0.05)
+        assert len(s['words']) == 5 and len(s['word_probs']) == 5
+        assert 0 <= s['confidence'] <= 1 and s['seconds'] > 0
+        if shipped or s['state'] == 'done':
+            assert s['state'] == 'done', s
+            ros.spin_until(lambda: ros.got['/describer/sentence'], 10, 'the sentence')
+            assert ros.got['/describer/sentence'][0][1].data == s['sentence']
+        else:   # the tiny model decodes words that are no sentence
+            assert s['sentence'] is None and 'not a sentence' in s['reason'], s
+    finally:
+        outs = [stop(p) for p in (describer, player) if p is not None]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs

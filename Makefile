@@ -8,8 +8,9 @@ PIP := $(PY) -m pip --disable-pip-version-check -q
 SOURCES := $(shell find fep_language_robot fep_sim_bridge -name '*.py' -o -name '*.pt' 2>/dev/null) \
            setup.py setup.cfg package.xml $(wildcard params/*.yaml) resource/fep_language_robot
 PYTEST_ARGS ?=
+DEMO_ARGS ?=
 
-.PHONY: test venv install clean lint
+.PHONY: test venv install clean lint demo
 
 # Dependencies: reinstalled only when the requirement files change (the stamp is older).
 $(VENV)/.deps: requirements.txt requirements-test.txt
@@ -32,6 +33,10 @@ venv: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# The closed loop: sim, planner and describer nodes, a few goals, a table and PNGs in runs/demo.
+demo: $(VENV)/.installed
+	$(PY) -m fep_language_robot.demo $(DEMO_ARGS)
 
 lint: $(VENV)/.installed
 	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py

@@ -127,6 +127,19 @@ def cmd_evaluate(args):
     run_from_cli(args, CliError)
 
 
+def cmd_demo(args):
+    """Run the closed loop: simulator, planner and describer nodes, a few goals, a table."""
+    from fep_language_robot.demo import DemoError, run_demo
+    from fep_language_robot.inference import CheckpointError
+    from fep_language_robot.language import SentenceError
+    try:
+        run_demo(goals=args.goals, checkpoint=args.checkpoint, seed=args.seed, grid=args.grid,
+                 iterations=args.iterations, samples=args.samples, out=args.out,
+                 domain=args.domain, device=args.device)
+    except (CheckpointError, SentenceError, DemoError) as e:
+        raise CliError(str(e))
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -258,6 +271,26 @@ def build_parser():
     p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser('demo', help='plan, execute and describe a few goals in the simulator',
+                       description='Start sim_node, planner_node and describer_node, send goal '
+                                   'sentences, execute each plan on the simulated arm, judge it '
+                                   'with the demonstrator\'s success test and describe what the '
+                                   'arm did. Prints a table and writes a PNG per goal.')
+    p.add_argument('--goals', nargs='+', metavar='SENTENCE',
+                   help='goal sentences (default: training and held-out cells of the '
+                        'checkpoint\'s split)')
+    p.add_argument('--checkpoint', help='checkpoint (default: the one shipped in the package)')
+    p.add_argument('--seed', type=int, default=0, help='scene seed of the first goal; goal i '
+                   'gets seed + i (default 0)')
+    p.add_argument('--grid', default='test', choices=('train', 'test'),
+                   help='object positions (default test: positions never trained on)')
+    p.add_argument('--iterations', type=int, default=50, help='inference iterations (50)')
+    p.add_argument('--samples', type=int, default=5, help='samples per iteration (5)')
+    p.add_argument('--device', default='auto', help='torch device of the nodes (auto)')
+    p.add_argument('--out', default='runs/demo', help='folder of the PNGs, results and logs')
+    p.add_argument('--domain', type=int, help='ROS domain id (default: $ROS_DOMAIN_ID or 0)')
+    p.set_defaults(func=cmd_demo)
     return parser
 
 

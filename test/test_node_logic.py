@@ -279,3 +279,38 @@ def test_help_exits_0_without_ros(module):
                          text=True, timeout=50)
     assert out.returncode == 0, out.stderr
     assert 'checkpoint (default: \'\')' in out.stdout and 'parameters:' in out.stdout
+
+
+# -- demo helpers ------------------------------------------------------------------------------
+
+def test_demo_default_goals_mix_training_and_held_out_cells():
+    from fep_language_robot.demo import cell_kind, default_goals
+    from fep_language_robot.splits import make_split
+    split = make_split('A1', 0).to_json()
+    goals = default_goals(split)
+    kinds = [cell_kind(g, split) for g in goals]
+    assert len(goals) == 5 and len(set(goals)) == 5
+    assert kinds == ['train', 'held out', 'train', 'held out', 'train']
+    assert default_goals(None) and cell_kind('grasp red .', None) == ''
+
+
+def test_demo_montage_and_table(tmp_path):
+    from fep_language_robot import demo
+    imagined = np.stack([frame(i) for i in range(12)])
+    observed = np.stack([frame(100 + i) for i in range(12)])
+    img = demo.montage(imagined, observed, every=5, scale=2, gap=1)
+    # Instants 0, 5, 10 and the last (11), 8x8 frames upscaled to 16x16.
+    assert img.shape == (2 * 16 + 1, 4 * 16 + 3, 3)
+    assert img[0, 0, 0] == 0 and img[0, 17, 0] == 5 and img[0, -1, 0] == 11
+    assert img[17, 0, 0] == 100 and img[-1, -1, 0] == 111
+    demo.write_png(tmp_path / 'x.png', img)
+    import cv2
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / 'x.png'))[:, :, ::-1], img)
+    assert demo.png_name(0, 'put red on green .') == '01_put_red_on_green.png'
+    results = [demo.GoalResult('grasp red .', 'train', 0, 1.234, 2.0, True, 'held',
+                               'grasp red .', 0.9),
+               demo.GoalResult('grasp blue .', 'held out', 1, error='no message on /goal')]
+    table = demo.format_table(results)
+    assert '| grasp red . | train | 1.23 | yes | grasp red . (0.90) |' in table
+    assert 'error: no message on /goal' in table
+    assert 'task success 1/2, described correctly 1/2' in table

@@ -253,3 +253,27 @@ def test_describer_describes_an_episode(checkpoint, tmp_path):
         outs = [stop(p) for p in (describer, player) if p is not None]
         ros.close()
     assert 'Traceback' not in ''.join(outs), outs
+
+
+@pytest.mark.timeout(150)
+def test_demo_runs_the_closed_loop(checkpoint, tmp_path, capsys):
+    from fep_language_robot.demo import run_demo
+    path, T, _ = checkpoint
+    results = run_demo(goals=['put red on green'], checkpoint=path, seed=2, grid='test',
+                       iterations=3, samples=2, out=tmp_path, domain=DOMAIN)
+    out = capsys.readouterr().out
+    assert len(results) == 1, out
+    r = results[0]
+    assert r.sentence == 'put red on green .' and not r.error, (r, out)
+    assert r.planning_s > 0 and r.success in (True, False) and r.reason
+    assert r.described is not None
+    assert '| put red on green . |' in out and 'task success' in out
+    import cv2
+    img = cv2.imread(r.png)
+    n = len(set(range(0, T, 5)) | {T - 1})     # instants shown
+    assert img.shape == (2 * 64 * 3 + 4, n * 64 * 3 + (n - 1) * 4, 3)
+    assert json.loads((tmp_path / 'results.json').read_text())[0]['png'] == r.png
+    # Every node was stopped cleanly.
+    for name in ('sim_node', 'planner_node', 'describer_node'):
+        log = (tmp_path / 'logs' / f'{name}.log').read_text()
+        assert 'Traceback' not in log, log

@@ -1,0 +1,476 @@
+"""The closed loop on this machine: say a sentence, plan, execute, judge, describe (``make demo``).
+
+Starts ``sim_node``, ``planner_node`` and ``describer_node`` as processes (as a launch file
+would; their logs go to ``OUT/logs/``), then for each goal sentence:
+
+1. lays out a scene for it (``sim_node``'s ``seed``, ``grid`` and ``task`` parameters, then
+   ``/sim/reset``; goal i gets seed ``seed + i``) and waits for the arm at home;
+2. sends the sentence on ``/goal`` and waits for the planner's ``done`` status, its trajectory
+   and its imagined frames; the planner executes the plan on the arm;
+3. records the camera while the arm moves, resampled to the plan's T instants with the loader's
+   rule, and judges the task with the demonstrator's success test (``demonstrator.judge``) on
+   the ``/sim/scene`` before and after;
+4. waits for the describer's sentence for that trajectory.
+
+It prints a table (sentence, whether the cell was trained or held out, planning seconds, task
+success, described sentence), writes ``OUT/NN_<sentence>.png`` per goal (imagined frames above
+the frames the camera saw, every ``FRAME_EVERY``-th instant, upscaled) and ``OUT/results.json``.
+Ctrl-C or an error stops every process it started.
+"""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_OUT = 'runs/demo'
+# Every FRAME_EVERY-th instant goes into the PNG, each frame upscaled UPSCALE times.
+FRAME_EVERY = 5
+UPSCALE = 3
+GAP_PX = 4
+# Default goals: this many training cells and held-out cells of the checkpoint's split.
+N_TRAIN_GOALS = 3
+N_HELD_OUT_GOALS = 2
+# Seconds to wait: for the nodes to come up, for a plan, for a description, for a reset.
+START_TIMEOUT_S = 120.0
+PLAN_TIMEOUT_S = 300.0
+DESCRIBE_TIMEOUT_S = 300.0
+RESET_TIMEOUT_S = 20.0
+# After the trajectory's last point, the arm and the cubes settle this long before judging.
+SETTLE_S = 0.5
+HOME_TOLERANCE = 0.05
+NODES = (('sim_node', 'fep_sim_bridge.sim_node'),
+         ('planner_node', 'fep_language_robot.planner_node'),
+         ('describer_node', 'fep_language_robot.describer_node'))
+
+
+class DemoError(RuntimeError):
+    """The demo cannot go on; the message says why (and where the logs are)."""
+
+
+@dataclass
+class GoalResult:
+    """What happened to one goal."""
+
+    sentence: str
+    cell: str                 # 'train', 'held out' or '' (no split in the checkpoint)
+    seed: int
+    planning_s: float = None
+    loss: float = None
+    success: bool = None
+    reason: str = ''
+    described: str = None
+    confidence: float = None
+    png: str = ''
+    error: str = ''
+
+
+def default_goals(split, n_train=N_TRAIN_GOALS, n_held_out=N_HELD_OUT_GOALS):
+    """Pick goals from a split ({'train': [...], 'test': [...]}): spread over its cells.
+
+    Without a split, one sentence of each verb kind.
+    """
+    if not split or not split.get('train'):
+        return ['grasp red .', 'move blue left .', 'put yellow on green .']
+
+    def spread(cells, n):
+        cells = list(cells)
+        if len(cells) <= n:
+            return cells
+        return [cells[int(i * len(cells) / n)] for i in range(n)]
+    train, test = spread(split['train'], n_train), spread(split.get('test') or [], n_held_out)
+    out = []
+    for i in range(max(len(train), len(test))):
+        out += train[i:i + 1] + test[i:i + 1]
+    return out
+
+
+def cell_kind(sentence, split):
+    """Return 'train', 'held out' or '' for a sentence and a split."""
+    if not split:
+        return ''
+    if sentence in split.get('train', []):
+        return 'train'
+    return 'held out' if sentence in split.get('test', []) else 'not in split'
+
+
+def montage(imagined, observed, every=FRAME_EVERY, scale=UPSCALE, gap=GAP_PX):
+    """Return one RGB image: imagined frames (T, H, W, 3) in a row above the observed ones.
+
+    Every ``every``-th instant (and the last) is shown, each frame upscaled ``scale`` times.
+    """
+    imagined, observed = np.asarray(imagined), np.asarray(observed)
+    idx = sorted(set(range(0, len(imagined), every)) | {len(imagined) - 1})
+
+    def row(frames):
+        tiles = [np.kron(frames[i], np.ones((scale, scale, 1), np.uint8)) for i in idx]
+        h = tiles[0].shape[0]
+        sep = np.full((h, gap, 3), 255, np.uint8)
+        return np.concatenate(sum(([t, sep] for t in tiles), [])[:-1], axis=1)
+    top, bottom = row(imagined), row(observed)
+    sep = np.full((gap, top.shape[1], 3), 255, np.uint8)
+    return np.concatenate([top, sep, bottom], axis=0)
+
+
+def write_png(path, rgb):
+    """Write an RGB uint8 image as PNG atomically (temporary file, then rename)."""
+    import cv2
+    ok, data = cv2.imencode('.png', np.ascontiguousarray(rgb[:, :, ::-1]))
+    if not ok:
+        raise DemoError(f'could not encode {path}')
+    tmp = f'{path}.tmp{os.getpid()}'
+    with open(tmp, 'wb') as f:
+        f.write(data.tobytes())
+    os.replace(tmp, path)
+
+
+def png_name(i, sentence):
+    """Return the PNG file name of goal ``i``: ``01_put_red_on_green.png``."""
+    return f'{i + 1:02d}_' + '_'.join(re.findall(r'[a-z]+', sentence.lower())) + '.png'
+
+
+def format_table(results):
+    """Return the results as a Markdown table."""
+    rows = ['| goal | cell | planning (s) | task success | described as |',
+            '|---|---|---|---|---|']
+    for r in results:
+        plan = f'{r.planning_s:.2f}' if r.planning_s is not None else '-'
+        if r.error:
+            ok = f'error: {r.error}'
+        else:
+            ok = ('yes' if r.success else f'no ({r.reason})') if r.success is not None else '-'
+        said = r.described if r.described is not None else '-'
+        if r.confidence is not None:
+            said += f' ({r.confidence:.2f})'
+        rows.append(f'| {r.sentence} | {r.cell or "-"} | {plan} | {ok} | {said} |')
+    done = [r for r in results if r.success is not None]
+    right = [r for r in results if r.described == r.sentence]
+    rows.append('')
+    rows.append(f'task success {sum(r.success for r in done)}/{len(results)}, described '
+                f'correctly {len(right)}/{len(results)}')
+    return '\n'.join(rows)
+
+
+class Processes:
+    """Child processes of the demo, stopped together (SIGINT, then SIGKILL)."""
+
+    def __init__(self, log_dir, env):
+        self.log_dir, self.env = Path(log_dir), env
+        self.procs = {}
+
+    def start(self, name, module, params):
+        """Start ``python -m module --ros-args -p k:=v ...`` with its log in ``log_dir``."""
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        args = [sys.executable, '-m', module, '--ros-args']
+        for k, v in params.items():
+            args += ['-p', f'{k}:={json.dumps(v) if isinstance(v, bool) else v}']
+        log = open(self.log_dir / f'{name}.log', 'w')
+        self.procs[name] = (subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT,
+                                             env=self.env, start_new_session=True), log)
+
+    def log_tail(self, name, lines=15):
+        """Return the last lines of a process's log."""
+        path = self.log_dir / f'{name}.log'
+        text = path.read_text(errors='replace') if path.exists() else ''
+        return '\n'.join(text.splitlines()[-lines:])
+
+    def check(self):
+        """Raise DemoError if a process has ended."""
+        for name, (p, _) in self.procs.items():
+            if p.poll() is not None:
+                raise DemoError(f'{name} exited with status {p.returncode}; its log '
+                                f'({self.log_dir / (name + ".log")}) ends with:\n'
+                                + self.log_tail(name))
+
+    def stop(self, timeout_s=10.0):
+        """Stop every process: SIGINT, wait, then SIGKILL what is left."""
+        for p, _ in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        end = time.monotonic() + timeout_s
+        for p, log in self.procs.values():
+            try:
+                p.wait(max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+            log.close()
+
+
+class DemoClient:
+    """The demo's own ROS node: talks to the simulator, planner and describer."""
+
+    def __init__(self, domain):
+        import rclpy
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import Image, JointState
+        from std_msgs.msg import String
+        from std_srvs.srv import Trigger
+        from trajectory_msgs.msg import JointTrajectory
+
+        from fep_language_robot.observations import ObservationBuffer
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node('demo', context=self.ctx)
+        n = self.node
+        self.lock = threading.Condition()
+        self.camera = ObservationBuffer(2000)
+        self.scene = None
+        self.joints = None
+        self.planner_status, self.describer_status = [], []
+        self.trajectories, self.imagined = [], []
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        n.create_subscription(Image, '/camera/image_raw', self.on_image, qos_profile_sensor_data)
+        n.create_subscription(JointState, '/joint_states', self.on_joints,
+                              qos_profile_sensor_data)
+        n.create_subscription(String, '/sim/scene', self.on_scene, latched)
+        n.create_subscription(String, '/planner/status',
+                              lambda m: self.add(self.planner_status, json.loads(m.data)), 100)
+        n.create_subscription(String, '/describer/status',
+                              lambda m: self.add(self.describer_status, json.loads(m.data)), 100)
+        n.create_subscription(JointTrajectory, '/planner/joint_trajectory',
+                              lambda m: self.add(self.trajectories, m), 10)
+        n.create_subscription(Image, '/planner/imagined/image_raw',
+                              lambda m: self.add(self.imagined, m), 100)
+        self.pub_goal = n.create_publisher(String, '/goal', 10)
+        self.set_params = n.create_client(SetParameters, '/sim_node/set_parameters')
+        self.reset_srv = n.create_client(Trigger, '/sim/reset')
+        self.String, self.Trigger, self.SetParameters = String, Trigger, SetParameters
+        self.executor = MultiThreadedExecutor(num_threads=2, context=self.ctx)
+        self.executor.add_node(n)
+        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self.spinner.start()
+
+    def close(self):
+        """Stop spinning and shut the node's context down."""
+        import rclpy
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+    def now_ns(self):
+        return self.node.get_clock().now().nanoseconds
+
+    def add(self, items, item):
+        with self.lock:
+            items.append(item)
+            self.lock.notify_all()
+
+    def on_image(self, msg):
+        from fep_language_robot.data import image_to_rgb
+        self.camera.add_frame(self.now_ns(), image_to_rgb(msg))
+
+    def on_joints(self, msg):
+        self.camera.add_joint_state(self.now_ns(), msg.name, msg.position)
+        pos = dict(zip(msg.name, msg.position))
+        from fep_language_robot.joints import JOINT_NAMES
+        if all(k in pos for k in JOINT_NAMES):
+            with self.lock:
+                self.joints = np.array([pos[k] for k in JOINT_NAMES])
+                self.lock.notify_all()
+
+    def on_scene(self, msg):
+        with self.lock:
+            self.scene = json.loads(msg.data)
+            self.lock.notify_all()
+
+    def wait(self, cond, timeout_s, what, procs=None):
+        """Wait until ``cond()`` (called under the lock) is true; DemoError after timeout_s."""
+        end = time.monotonic() + timeout_s
+        with self.lock:
+            while True:
+                value = cond()
+                if value:
+                    return value
+                if procs is not None:
+                    procs.check()
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise DemoError(f'timed out after {timeout_s:.0f} s waiting for {what}')
+                self.lock.wait(min(left, 0.2))
+
+    def call(self, client, request, what, timeout_s=RESET_TIMEOUT_S):
+        if not client.wait_for_service(timeout_sec=timeout_s):
+            raise DemoError(f'{what}: service {client.srv_name} is not available')
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda f: done.set())
+        if not done.wait(timeout_s):
+            raise DemoError(f'{what}: no answer from {client.srv_name} in {timeout_s:.0f} s')
+        return future.result()
+
+    def lay_out(self, seed, grid, sentence):
+        """Set sim_node's layout parameters, reset it, wait for the scene and the arm at home."""
+        from rclpy.parameter import Parameter
+
+        from fep_sim_bridge.sim import HOME
+        req = self.SetParameters.Request()
+        req.parameters = [Parameter('seed', value=int(seed)).to_parameter_msg(),
+                          Parameter('grid', value=str(grid)).to_parameter_msg(),
+                          Parameter('task', value=sentence).to_parameter_msg()]
+        res = self.call(self.set_params, req, 'setting the scene parameters')
+        bad = [r.reason for r in res.results if not r.successful]
+        if bad:
+            raise DemoError(f'sim_node refused the parameters: {bad}')
+        with self.lock:
+            self.scene, self.joints = None, None
+        res = self.call(self.reset_srv, self.Trigger.Request(), 'resetting the simulator')
+        if not res.success:
+            raise DemoError(res.message)
+        t_reset = self.now_ns()
+        scene = self.wait(lambda: self.scene if self.scene is not None and (
+            self.scene['seed'], self.scene['grid'], self.scene['task']) == (seed, grid, sentence)
+            else None, RESET_TIMEOUT_S, 'the new /sim/scene')
+        self.wait(lambda: self.joints is not None
+                  and np.max(np.abs(self.joints - np.array(HOME))) <= HOME_TOLERANCE,
+                  RESET_TIMEOUT_S, 'the arm at its home pose')
+        self.camera.wait_latest(t_reset, RESET_TIMEOUT_S)
+        return scene
+
+
+def load_split(checkpoint):
+    """Return the split a checkpoint was trained on ({'train': [...], 'test': [...]}) or None."""
+    from fep_language_robot.checkpoint import read_checkpoint
+    from fep_language_robot.splits import make_split
+    split = read_checkpoint(checkpoint).get('split')
+    if not isinstance(split, dict) or 'group' not in split:
+        return None
+    return make_split(split['group'], int(split.get('seed', 0))).to_json()
+
+
+def run_goal(client, procs, i, sentence, seed, grid, split, out):
+    """Plan, execute, judge and describe one goal; return its GoalResult."""
+    from fep_language_robot.observations import WindowError
+    from fep_sim_bridge.demonstrator import PlanError, Planner, judge
+    result = GoalResult(sentence=sentence, cell=cell_kind(sentence, split), seed=seed)
+    scene0 = client.lay_out(seed, grid, sentence)
+    reference = Planner()   # the demonstrator's plan of this scene says what success means
+    try:
+        demo_plan = reference.plan(sentence, scene0)
+    except PlanError as e:
+        result.error = f'no reference for the success test: {e}'
+        return result
+    finally:
+        reference.close()
+    with client.lock:
+        n_status, n_desc = len(client.planner_status), len(client.describer_status)
+        n_traj, n_img = len(client.trajectories), len(client.imagined)
+    client.pub_goal.publish(client.String(data=sentence))
+    print(f'[{i + 1}] "{sentence}" (seed {seed}): planning ...', flush=True)
+
+    def final_status():
+        for s in client.planner_status[n_status:]:
+            if s.get('sentence') == sentence and s['state'] in ('done', 'error'):
+                return s
+    status = client.wait(final_status, PLAN_TIMEOUT_S, f'the plan of "{sentence}"', procs)
+    if status['state'] == 'error':
+        result.error = status['reason']
+        return result
+    result.planning_s, result.loss = status['seconds'], status['loss']
+    T = status['points']
+    client.wait(lambda: len(client.trajectories) > n_traj
+                and len(client.imagined) >= n_img + T, 10.0, 'the plan\'s messages', procs)
+    with client.lock:
+        imagined = client.imagined[n_img:n_img + T]
+    from fep_language_robot.data import image_to_rgb
+    imagined = np.stack([image_to_rgb(m) for m in imagined])
+    t0, duration = status['t0_ns'], status['duration']
+    end = t0 + int((duration + SETTLE_S) * 1e9)
+    print(f'[{i + 1}] planned in {status["seconds"]:.2f} s (L^g {status["loss"]:.3f}); '
+          f'executing {duration:.1f} s ...', flush=True)
+    client.wait(lambda: client.now_ns() >= end, duration + 30.0, 'the end of the execution',
+                procs)
+    with client.lock:
+        scene1 = client.scene
+    result.success, result.reason = judge(demo_plan, scene1)
+    try:
+        observed, _ = client.camera.window(t0, t0 + int(duration * 1e9), T)
+    except WindowError as e:
+        observed = np.zeros_like(imagined)
+        result.reason += f' (camera: {e})'
+
+    def description():
+        for s in client.describer_status[n_desc:]:
+            if s.get('trigger') == 'trajectory' and s['window']['start_ns'] >= t0 - 10**9:
+                return s
+    d = client.wait(description, DESCRIBE_TIMEOUT_S, 'the description', procs)
+    if d['state'] == 'done':
+        result.described, result.confidence = d['sentence'], d['confidence']
+    else:
+        result.described = f'({d["reason"]})'
+    path = Path(out) / png_name(i, sentence)
+    write_png(path, montage(imagined, observed))
+    result.png = str(path)
+    print(f'[{i + 1}] success: {result.success} ({result.reason}); described as '
+          f'"{result.described}"', flush=True)
+    return result
+
+
+def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=50, samples=5,
+             out=DEFAULT_OUT, domain=None, device='auto'):
+    """Run the demo (see the module docstring); return the list of GoalResults."""
+    from fep_language_robot.inference import default_checkpoint
+    from fep_language_robot.language import parse
+    checkpoint = checkpoint or default_checkpoint()
+    split = load_split(checkpoint)
+    goals = [parse(g).sentence for g in (goals or default_goals(split))]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if domain is None:
+        domain = int(os.environ.get('ROS_DOMAIN_ID', '0'))
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    env['PYTHONPATH'] = os.pathsep.join(
+        [str(Path(__file__).resolve().parents[1])] + env.get('PYTHONPATH', '').split(os.pathsep))
+    procs = Processes(out / 'logs', env)
+    client = None
+    results = []
+    t_start = time.monotonic()
+    try:
+        model = {'checkpoint': str(checkpoint), 'iterations': iterations, 'samples': samples,
+                 'device': device}
+        procs.start('sim_node', NODES[0][1], {'seed': seed, 'grid': grid})
+        procs.start('planner_node', NODES[1][1], dict(model, execute=True))
+        procs.start('describer_node', NODES[2][1], dict(model, triggers='[trajectory]'))
+        print(f'started {", ".join(n for n, _ in NODES)} (ROS domain {domain}, logs in '
+              f'{out / "logs"}); checkpoint {checkpoint}', flush=True)
+        client = DemoClient(domain)
+        client.wait(lambda: client.pub_goal.get_subscription_count() > 0
+                    and client.node.count_publishers('/describer/status') > 0
+                    and client.joints is not None, START_TIMEOUT_S, 'the nodes to start', procs)
+        print(f'nodes up after {time.monotonic() - t_start:.1f} s', flush=True)
+        for i, sentence in enumerate(goals):
+            results.append(run_goal(client, procs, i, sentence, seed + i, grid, split, out))
+    finally:
+        if client is not None:
+            client.close()
+        procs.stop()
+    tmp = out / f'results.json.tmp{os.getpid()}'
+    tmp.write_text(json.dumps([asdict(r) for r in results], indent=1))
+    os.replace(tmp, out / 'results.json')
+    print()
+    print(format_table(results))
+    print(f'\n{len(results)} goals in {time.monotonic() - t_start:.0f} s; imagined (top) and '
+          f'camera (bottom) frames: {out}/*.png; results: {out / "results.json"}')
+    return results
+
+
+def main(argv=None):
+    """Run ``fep demo`` with its default arguments."""
+    from fep_language_robot.cli import main as cli_main
+    return cli_main(['demo'] + list(sys.argv[1:] if argv is None else argv))
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,10 +1,30 @@
-# A small model of the paper's structure for this 2-core CPU (provisional sizing; see README).
+# A small model of the paper's structure for this 2-core CPU.  Keys: see
+# fep_language_robot/model/config.py; override any of them with --set key=value.
+#
+# Sized by measurement on the shared 2-core CPU (torch 2.13 CPU build, 1 thread, load 2-3 from
+# other jobs), `fep bench train --preset cpu --batch 20`:
+#   training: ~0.11-0.14 s per sequence at batch 20 (0.19 s at batch 5: per-op overhead), so a
+#   400-sequence epoch takes ~50-55 s and the 60 epochs below about an hour;
+#   1.5 M parameters.
+#   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): ~0.7-1.0 s,
+#   about 10x the planner goal of 0.1 s: the floor is set by the image-size work of every step
+#   (attention warps at 64x64/40x40, VWM fusion, ~4 convolutions) and its backward, not by the
+#   layer sizes (vision [2, 2, 2] / proprio [16, 16, 16] is only ~1.3x faster).
+# Choices against the paper preset, each measured:
+#   conv_mode fused: one conv per ConvLSTM layer instead of three (17% faster per step);
+#   kernel 3 / deconv 4 instead of 5 / 6; 4/8/8 maps, LSTMs 64/64/32, d 64, z 10;
+#   k = 1: with k = 100 the binding term pulls every PB onto the (still sentence-blind) PB-tilde
+#   early in training and the language term stalls (toy run: language error 2.2 vs 0.11 after
+#   200 epochs, vision and joint errors alike);
+#   tau 10 (the authors' 50 barely moves d within a 49-step sequence at this size);
+#   lr 2e-3 and batch 20 (fewer, larger steps per epoch are cheaper per sequence).
 T: 50
 image_size: 64
 glimpse_size: 40
 vision_channels: [4, 8, 8]
 kernel: 3
 deconv_kernel: 4
+conv_mode: fused
 proprio_units: [64, 64, 32]
 n_ref: 10
 readout_hidden: 64
@@ -14,7 +34,7 @@ tau: 10.0
 lang_units: 40
 pb_dim: 10
 w: 0.05
-k: 100.0
+k: 1.0
 epochs: 60
 batch_size: 20
 lr: 2.0e-3

@@ -23,18 +23,6 @@ import math
 
 import torch
 from torch import nn
-import torch.nn.functional as F
-
-# theta (B, 6) = params (B, 3) @ _AFFINE: (s, x, y) -> [[s, 0, x], [0, s, y]].
-_AFFINE = torch.tensor([[1., 0., 0., 0., 1., 0.],
-                        [0., 0., 1., 0., 0., 0.],
-                        [0., 0., 0., 0., 0., 1.]])
-ALIGN = False  # grid convention of affine_grid / grid_sample
-
-
-def affine_theta(params):
-    """Turn (scale, x, y) rows (B, 3) into affine matrices (B, 2, 3)."""
-    return (params @ _AFFINE.to(params)).view(-1, 2, 3)
 
 
 def inverse_params(params):
@@ -44,10 +32,30 @@ def inverse_params(params):
 
 
 def warp(img, params, size):
-    """Sample ``img`` (B, C, H, W) through the affine map of ``params`` into (B, C, size, size)."""
-    grid = F.affine_grid(affine_theta(params), (img.shape[0], img.shape[1], size, size),
-                         align_corners=ALIGN)
-    return F.grid_sample(img, grid, align_corners=ALIGN)
+    """Sample ``img`` (B, C, N, N) through the map of ``params`` into (B, C, size, size).
+
+    ``params`` (B, 3) = (s, x, y): output pixel centre u in [-1, 1] samples the input at s u + x
+    (columns) and s u + y (rows), bilinearly, zero outside the input: exactly what
+    ``affine_grid`` + ``grid_sample(align_corners=False)`` compute for the matrix
+    [[s, 0, x], [0, s, y]].  The map is separable, so it is done as two small matrix products
+    with 1-D hat-function interpolation matrices, which is several times faster on a CPU.
+    """
+    n = img.shape[-1]
+    u = (torch.arange(size, device=img.device, dtype=img.dtype) * 2 + 1) / size - 1
+    scale, shift = params.split([1, 2], 1)
+    # Source pixel coordinates (B, 2, size) of the output columns (row 0) and rows (row 1).
+    pix = torch.addcmul(shift.unsqueeze(-1) * (n / 2) + (n - 1) / 2, scale.unsqueeze(-1),
+                        u * (n / 2))
+    # Bilinear weights: (1 - f) on tap floor(p), f on floor(p) + 1 (grid_sample's gradient
+    # convention: one-sided at integer positions, so an identity map still has a gradient).
+    left = pix.detach().floor().unsqueeze(-1)
+    frac = pix.unsqueeze(-1) - left
+    taps = torch.arange(n, device=img.device, dtype=img.dtype)
+    weights = torch.where(taps == left, 1 - frac, torch.where(taps == left + 1, frac, 0.0))
+    cols, rows = weights.unbind(1)                       # (B, size, n) each
+    b, c = img.shape[:2]
+    out = (img.reshape(b, c * n, n) @ cols.transpose(1, 2)).view(b, c, n, size)
+    return rows.unsqueeze(1) @ out
 
 
 class Attention(nn.Module):

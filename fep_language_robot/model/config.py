@@ -18,6 +18,9 @@ PARAMS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(
 _SHARE_PARAMS = os.path.join('share', 'fep_language_robot', 'params')
 
 
+CONV_MODES = ('paper', 'fused')
+
+
 class ConfigError(ValueError):
     """A configuration problem: unknown preset, unknown key or a value of the wrong type."""
 
@@ -37,6 +40,11 @@ class Config:
     vision_channels: list = field(default_factory=lambda: [16, 32, 64])
     kernel: int = 5                  # conv kernel (stride 2 up, padding kernel // 2)
     deconv_kernel: int = 6           # transposed conv kernel (stride 2 down, padding 2)
+    # 'paper': per layer a stride-2 conv (bottom-up), a conv (recurrent) and a transposed conv
+    # (top-down), as the paper.  'fused': one conv per layer over [space-to-depth(bottom-up),
+    # h, nearest-upsampled top-down] and a conv + pixel shuffle decoder: the same connectivity
+    # with 4 instead of 10 convolutions per step (a CPU speed choice, see params/cpu.yaml).
+    conv_mode: str = 'paper'
     # --- proprioception (LSTM) ---
     proprio_units: list = field(default_factory=lambda: [256, 128, 64])
     n_ref: int = 10                  # softmax code: reference points per joint on [0, 1]
@@ -103,6 +111,9 @@ class Config:
                 raise ConfigError(f'glimpse_size {self.glimpse_size} must stay even through '
                                   f'{len(self.vision_channels)} stride-2 layers')
             size //= 2
+        if self.conv_mode not in CONV_MODES:
+            raise ConfigError(f'conv_mode must be one of {", ".join(CONV_MODES)}, '
+                              f'got {self.conv_mode!r}')
         if self.T < 2:
             raise ConfigError(f'T must be at least 2, got {self.T}')
         if not 0.0 <= self.obs_ratio <= 1.0:
@@ -123,6 +134,8 @@ def _coerce(key, value):
     elif isinstance(default, float):
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         value = float(value) if ok else value
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
     elif isinstance(default, list):
         ok = isinstance(value, list) and all(isinstance(v, int) for v in value)
     else:  # pragma: no cover

@@ -10,6 +10,7 @@ the whole map (the paper: "kernel sizes selected to match the feature dimensiona
 
 import torch
 from torch import nn
+import torch.nn.functional as F
 
 N_GATES = 4  # input, forget, output, candidate
 
@@ -42,21 +43,32 @@ class ConvLSTMLayer(nn.Module):
     """
 
     def __init__(self, in_channels, channels, size, kernel, deconv_kernel, topdown_channels,
-                 vec_dim):
+                 vec_dim, fused=False):
         super().__init__()
-        self.channels, self.size = channels, size
+        self.channels, self.size, self.fused = channels, size, fused
         gates = N_GATES * channels
+        self.vec = nn.Linear(vec_dim, gates * size * size, bias=False)
+        # Layer normalisation of each gate's pre-activation over (channels, height, width).
+        self.norm = nn.GroupNorm(N_GATES, gates)
+        if fused:  # one conv over [space-to-depth(x), h, upsampled top-down]
+            self.conv = nn.Conv2d(4 * in_channels + channels + topdown_channels, gates, kernel,
+                                  padding=kernel // 2)
+            return
         self.conv_in = nn.Conv2d(in_channels, gates, kernel, stride=2, padding=kernel // 2)
         self.conv_h = nn.Conv2d(channels, gates, kernel, padding=kernel // 2, bias=False)
         self.topdown = (nn.ConvTranspose2d(topdown_channels, gates, deconv_kernel, stride=2,
                                            padding=deconv_padding(deconv_kernel), bias=False)
                         if topdown_channels else None)
-        self.vec = nn.Linear(vec_dim, gates * size * size, bias=False)
-        # Layer normalisation of each gate's pre-activation over (channels, height, width).
-        self.norm = nn.GroupNorm(N_GATES, gates)
 
     def forward(self, x, vec, h, c, topdown=None):
         """Return (h, c) at this step from the bottom-up input and the previous-step inputs."""
+        if self.fused:
+            parts = [F.pixel_unshuffle(x, 2), h]
+            if topdown is not None:
+                parts.append(F.interpolate(topdown, scale_factor=2.0, mode='nearest'))
+            pre = self.conv(torch.cat(parts, 1)) + self.vec(vec).view(
+                -1, N_GATES * self.channels, self.size, self.size)
+            return lstm_update(self.norm(pre), c)
         pre = self.conv_in(x) + self.conv_h(h)
         pre = pre + self.vec(vec).view(-1, N_GATES * self.channels, self.size, self.size)
         if self.topdown is not None:
@@ -82,11 +94,17 @@ class VisionPathway(nn.Module):
             vec_dim = cfg.proprio_units[i] + (cfg.d_dim if top else 0)
             layers.append(ConvLSTMLayer(3 if i == 0 else chans[i - 1], ch, self.sizes[i],
                                         cfg.kernel, cfg.deconv_kernel,
-                                        0 if top else chans[i + 1], vec_dim))
+                                        0 if top else chans[i + 1], vec_dim,
+                                        cfg.conv_mode == 'fused'))
         self.layers = nn.ModuleList(layers)
         self.n_masks = n_masks
-        self.decoder = nn.ConvTranspose2d(chans[0], 3 + n_masks, cfg.deconv_kernel, stride=2,
-                                          padding=deconv_padding(cfg.deconv_kernel))
+        self.fused = cfg.conv_mode == 'fused'
+        if self.fused:  # conv to 4x the channels at the low resolution, then pixel shuffle
+            self.decoder = nn.Conv2d(chans[0], 4 * (3 + n_masks), cfg.kernel,
+                                     padding=cfg.kernel // 2)
+        else:
+            self.decoder = nn.ConvTranspose2d(chans[0], 3 + n_masks, cfg.deconv_kernel,
+                                              stride=2, padding=deconv_padding(cfg.deconv_kernel))
 
     def state_shapes(self):
         """Return the (channels, size, size) of each layer's state."""
@@ -94,7 +112,10 @@ class VisionPathway(nn.Module):
 
     def decode(self, h0):
         """Return the attended image v_net (B, 3, G, G) in [-1, 1] and masks (B, n_masks, G, G)."""
-        rgb, masks = self.decoder(h0).split([3, self.n_masks], 1)
+        out = self.decoder(h0)
+        if self.fused:
+            out = F.pixel_shuffle(out, 2)
+        rgb, masks = out.split([3, self.n_masks], 1)
         return torch.tanh(rgb), torch.sigmoid(masks)
 
 

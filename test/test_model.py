@@ -13,7 +13,8 @@ TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_di
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4}
 ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2': False},
              'no_attention': {'use_attention': False},
-             'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False}}
+             'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False},
+             'paper_convs': {'conv_mode': 'paper'}}
 
 
 def inputs(cfg, b=2, k=None, seed=0):
@@ -56,8 +57,9 @@ def test_rollout_shapes_and_ranges():
     assert torch.allclose(out.sigma_q, a_sigma.exp())
 
 
-def test_module_shapes():
-    cfg = load_config('cpu', TINY)
+@pytest.mark.parametrize('conv_mode', ['paper', 'fused'])
+def test_module_shapes(conv_mode):
+    cfg = load_config('cpu', dict(TINY, conv_mode=conv_mode))
     model = Model(cfg)
     assert model.vision.state_shapes() == [(2, 20, 20), (4, 10, 10), (4, 5, 5)]
     h, c = model.vision.layers[0](torch.zeros(3, 3, 40, 40), torch.zeros(3, 16),
@@ -133,7 +135,8 @@ def test_each_ablation_builds_and_trains_one_step(name):
         losses.append(terms['total'].item())
     assert losses[1] < losses[0]
     n_masks = 2 * int(cfg.use_vwm1) + 2 * int(cfg.use_vwm2)
-    assert model.vision.decoder.out_channels == 3 + n_masks
+    v, m = model.vision.decode(torch.zeros(1, 2, 20, 20))
+    assert v.shape == (1, 3, 40, 40) and m.shape == (1, n_masks, 40, 40)
     assert (model.proprio.attention is None) == (not cfg.use_attention)
     assert (model.proprio.vwm2 is None) == (not cfg.use_vwm2)
 
@@ -172,6 +175,20 @@ def test_rollout_modes_teacher_forcing_generation_and_samples():
     assert torch.equal(out.frames, same.frames)
     with pytest.raises(ValueError, match='frames hold 3 steps'):
         model.rollout(a_mu, a_sigma, pb, frames[:, :3], joints[:, :3])
+
+
+def test_separable_warp_is_grid_sample():
+    from fep_language_robot.model.attention import inverse_params, warp
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(4, 3, 64, 64, generator=g)
+    params = torch.tensor([[1.0, 0, 0], [0.5, 0.2, -0.3], [0.8, -0.19, 0.1], [0.3, 0.6, 0.6]])
+    for size, src, p in ((40, img, params), (64, img[:, :, :40, :40], inverse_params(params))):
+        theta = torch.zeros(4, 2, 3)
+        theta[:, 0, 0] = theta[:, 1, 1] = p[:, 0]
+        theta[:, :, 2] = p[:, 1:]
+        grid = torch.nn.functional.affine_grid(theta, (4, 3, size, size), align_corners=False)
+        ref = torch.nn.functional.grid_sample(src, grid, align_corners=False)
+        assert torch.allclose(warp(src, p, size), ref, atol=1e-5)
 
 
 def test_gaussian_kl_and_frame_conversion():

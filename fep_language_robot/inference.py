@@ -53,7 +53,8 @@ __all__ = ['CheckpointError', 'Plan', 'Planner', 'Description', 'Describer',
 
 DEFAULT_ITERATIONS = 50
 DEFAULT_SAMPLES = 5
-# Adam step size for A and PB (the authors' planner uses 0.15).
+# Adam step size for A and PB (the authors' planner uses 0.15; on the test model of
+# test/test_inference.py 0.02 .. 0.15 reach the same best L^g in 50 iterations, 0.3 a worse one).
 DEFAULT_LR = 0.1
 # torch CPU threads for inference (``threads`` option; 0 leaves torch's setting).  Measured on
 # the shared 2-core machine with other jobs running (load 3-5): one paper-preset iteration takes

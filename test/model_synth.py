@@ -27,7 +27,7 @@ def make_data(n, T, seed=0, size=64, sentences=SENTENCES):
         k = sentences.index(s)
         colour = torch.tensor(COLOURS[[w for w in s.split() if w in COLOURS][0]],
                               dtype=torch.uint8)
-        start = torch.randint(16, size - 16 - SQUARE, (2,), generator=g)
+        start = torch.randint(size // 4, size - size // 4 - SQUARE, (2,), generator=g)
         direction = torch.tensor([[1, 0], [0, 1], [-1, 0], [0, -1]][k])
         q0 = 0.2 + 0.6 * torch.rand(6, generator=g)
         target = torch.linspace(0.1, 0.9, 6).roll(k)

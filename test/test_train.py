@@ -1,0 +1,189 @@
+"""Training: learning on a tiny set, checkpoints and resume, bad input, CLI, DDP."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from model_synth import make_data
+
+from fep_language_robot.checkpoint import load_checkpoint, read_checkpoint
+from fep_language_robot.model.config import load_config
+from fep_language_robot.train import TrainError, check_data, train
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / 'bags' / 'sample'
+TINY = {'T': 5, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 3,
+        'num_threads': 1}
+
+
+def metrics(out):
+    with open(os.path.join(out, 'metrics.jsonl')) as f:
+        return [json.loads(line) for line in f]
+
+
+def fep(*args, timeout=300):
+    return subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', *map(str, args)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.timeout(300)
+def test_cpu_preset_overfits_four_sequences_and_separates_pbs(tmp_path):
+    """The cpu preset learns 4 short sequences: errors fall 10x, each PB decodes its sentence."""
+    cfg = load_config('cpu', {'T': 10, 'batch_size': 4, 'checkpoint_every': 1000})
+    data = make_data(4, cfg.T)
+    out = tmp_path / 'run'
+    train(data, cfg, str(out), epochs=200, progress=False)
+    rows = metrics(out)
+    first, last = rows[0], rows[-1]
+    assert last['vision'] < first['vision'] / 10, (first, last)
+    assert last['joints'] < first['joints'] / 10, (first, last)
+    assert last['language'] < first['language'] / 4, (first, last)
+    model, cfg2, extras = load_checkpoint(str(out))
+    pb = extras['table']['pb']
+    with torch.no_grad():
+        words = model.language(pb).argmax(-1)
+    assert torch.equal(words, data.words)
+    dist = torch.cdist(pb, pb) + 1e3 * torch.eye(4)
+    assert dist.min() > 0.2, dist
+
+
+@pytest.mark.timeout(120)
+def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path):
+    data = make_data(6, 5, seed=1)
+    cfg = load_config('cpu', dict(TINY, checkpoint_every=2))
+    train(data, cfg, str(tmp_path / 'full'), seed=3, epochs=4, progress=False)
+    cfg = load_config('cpu', dict(TINY, checkpoint_every=2))
+    train(data, cfg, str(tmp_path / 'cut'), seed=3, epochs=2, progress=False)
+    # A run killed after epoch 3 leaves a metrics line beyond its last checkpoint (epoch 2).
+    with open(tmp_path / 'cut' / 'metrics.jsonl', 'a') as f:
+        f.write('{"epoch": 3, "vision": 1.0}\n{"epo')
+    train(data, load_config('cpu', TINY), str(tmp_path / 'cut'), epochs=4, resume=True,
+          progress=False)
+    a = read_checkpoint(str(tmp_path / 'full'))
+    b = read_checkpoint(str(tmp_path / 'cut'))
+    assert a['epoch'] == b['epoch'] == 4
+    for k in a['model']:
+        assert torch.equal(a['model'][k], b['model'][k]), k
+    for k in a['table']:
+        assert torch.equal(a['table'][k], b['table'][k]), k
+    ra, rb = metrics(tmp_path / 'full'), metrics(tmp_path / 'cut')
+    assert [r['epoch'] for r in rb] == [1, 2, 3, 4]
+    assert [r['total'] for r in ra] == [r['total'] for r in rb]
+    assert (tmp_path / 'cut' / 'loss_curves.png').stat().st_size > 1000
+
+
+@pytest.mark.timeout(60)
+def test_checkpoint_holds_everything_and_loads_weights_only(tmp_path):
+    data = make_data(3, 5)
+    cfg = load_config('cpu', TINY)
+    train(data, cfg, str(tmp_path / 'r'), epochs=1, progress=False, split={'group': 'A1'})
+    ckpt = torch.load(tmp_path / 'r' / 'last.pt', weights_only=True)
+    for key in ('config', 'model', 'table', 'optimizer', 'table_optimizer', 'joint_ranges',
+                'vocab', 'sentences', 'words', 'epoch', 'rng', 'seed', 'split'):
+        assert key in ckpt, key
+    model, cfg2, extras = load_checkpoint(str(tmp_path / 'r' / 'last.pt'))
+    assert cfg2.to_dict() == dict(cfg.to_dict(), epochs=1)
+    assert extras['sentences'] == data.sentences and len(extras['vocab']) == 20
+    assert torch.equal(extras['joint_ranges'], data.joint_ranges)
+    assert extras['table']['a_mu'].shape == (3, 4, 3) and extras['split'] == {'group': 'A1'}
+    assert not model.training
+    with pytest.raises(ValueError, match='no checkpoint'):
+        load_checkpoint(str(tmp_path / 'nothing'))
+    (tmp_path / 'bad.pt').write_bytes(b'not a checkpoint')
+    with pytest.raises(ValueError, match='not a readable checkpoint'):
+        load_checkpoint(str(tmp_path / 'bad.pt'))
+
+
+def test_bad_data_is_refused_before_writing(tmp_path):
+    cfg = load_config('cpu', TINY)
+    good = make_data(3, 5)
+    bad = make_data(3, 5)
+    bad.joints[1, 2, 3] = float('nan')
+    with pytest.raises(TrainError, match=r'NaN .* sequence\(s\) \[1\]'):
+        check_data(bad, cfg)
+    with pytest.raises(TrainError, match='shorter than T = 5'):
+        check_data(make_data(3, 4), cfg)
+    with pytest.raises(TrainError, match='32x32'):
+        check_data(make_data(3, 5, size=32), cfg)
+    out = tmp_path / 'run'
+    with pytest.raises(TrainError, match='NaN'):
+        train(bad, cfg, str(out), epochs=1, progress=False)
+    assert not out.exists()
+    with pytest.raises(TrainError, match='no checkpoint'):
+        train(good, cfg, str(out), epochs=1, resume=True, progress=False)
+    assert not out.exists()
+    train(good, cfg, str(out), epochs=1, progress=False)
+    with pytest.raises(TrainError, match='already holds a run'):
+        train(good, cfg, str(out), epochs=1, progress=False)
+
+
+@pytest.mark.timeout(300)
+def test_fep_train_on_bags_and_its_errors(tmp_path):
+    out = tmp_path / 'run'
+    small = ['--set', 'T=5', '--set', 'vision_channels=[2, 4, 4]', '--set', 'd_dim=8']
+    r = fep('train', '--preset', 'cpu', '--bags', SAMPLE, '--split', 'D3', '--epochs', '1',
+            *small, '--out', out, '--no-progress')
+    assert r.returncode == 0, r.stderr
+    assert 'training on 3 sequences of 3 sentences (split D3, seed 0)' in r.stdout
+    assert {p.name for p in out.iterdir()} == {'last.pt', 'metrics.jsonl', 'loss_curves.png'}
+    _, cfg, extras = load_checkpoint(str(out))
+    assert cfg.T == 5 and extras['split']['group'] == 'D3' and len(extras['sentences']) == 3
+    # Unknown key, bag without the needed topics: exit 2, named problem, nothing written.
+    r = fep('train', '--bags', SAMPLE, '--set', 'bogus=1', '--out', tmp_path / 'x')
+    assert r.returncode == 2 and 'unknown key bogus' in r.stderr and not (tmp_path / 'x').exists()
+    from fep_sim_bridge import bags
+    with bags.BagWriter(tmp_path / 'nocam', topics={'/task/episode': 'std_msgs/msg/String'}) as w:
+        w.write('/task/episode', 1, bags.string_msg('{"phase": "start"}'))
+    r = fep('train', '--bags', tmp_path / 'nocam', '--out', tmp_path / 'y')
+    assert r.returncode == 2 and 'missing topic' in r.stderr, r.stderr
+    assert not (tmp_path / 'y').exists()
+
+
+@pytest.mark.timeout(120)
+def test_model_info_and_bench_train():
+    r = fep('model-info', '--preset', 'paper', '--json')
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert 21_000_000 < info['total_params'] < 22_000_000
+    names = {layer['name'] for layer in info['layers']}
+    assert {'vision.layers.0.conv_h', 'proprio.layers.0.gates', 'associative.input',
+            'language.pb_in', 'proprio.attention.out'} <= names
+    assert sum(layer['params'] for layer in info['layers']) == info['total_params']
+    r = fep('model-info', '--preset', 'cpu', '--set', 'use_vwm1=false')
+    assert r.returncode == 0 and 'ablation: use_vwm1 = False' in r.stdout
+    r = fep('bench', 'train', '--preset', 'cpu', '--batch', '2', '--steps', '1', '--set', 'T=4',
+            '--json')
+    assert r.returncode == 0, r.stderr
+    bench = json.loads(r.stdout)
+    assert bench['batch'] == 2 and bench['seconds_per_sequence'] > 0
+    assert bench['peak_memory_mb'] > 0
+
+
+@pytest.mark.timeout(240)
+def test_ddp_two_processes_match_one_process(tmp_path):
+    """torchrun with gloo and 2 CPU processes gives the loss curve of one process."""
+    worker = str(ROOT / 'test' / 'model_ddp_worker.py')
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    single = subprocess.run([sys.executable, worker, str(tmp_path / 'one')], cwd=ROOT, env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert single.returncode == 0, single.stderr
+    ddp = subprocess.run([sys.executable, '-m', 'torch.distributed.run', '--standalone',
+                          '--nproc_per_node', '2', worker, str(tmp_path / 'two')], cwd=ROOT,
+                         env=env, capture_output=True, text=True, timeout=180)
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    one, two = metrics(tmp_path / 'one'), metrics(tmp_path / 'two')
+    assert len(one) == len(two) == 3
+    for a, b in zip(one, two):
+        for k in ('vision', 'joints', 'language', 'binding', 'kl', 'total'):
+            assert b[k] == pytest.approx(a[k], rel=1e-3, abs=1e-5), (k, a, b)
+    wa = read_checkpoint(str(tmp_path / 'one'))
+    wb = read_checkpoint(str(tmp_path / 'two'))
+    for k in wa['model']:
+        assert torch.allclose(wa['model'][k], wb['model'][k], atol=1e-4), k
+    assert torch.allclose(wa['table']['pb'], wb['table']['pb'], atol=1e-4)

@@ -285,7 +285,9 @@ def build_parser():
                    'gets seed + i (default 0)')
     p.add_argument('--grid', default='test', choices=('train', 'test'),
                    help='object positions (default test: positions never trained on)')
-    p.add_argument('--iterations', type=int, default=50, help='inference iterations (50)')
+    p.add_argument('--iterations', type=int, default=20,
+                   help='iterations of each plan and description (default 20, not the '
+                        'library\'s 50, so that the demo ends in a few minutes on a CPU)')
     p.add_argument('--samples', type=int, default=5, help='samples per iteration (5)')
     p.add_argument('--device', default='auto', help='torch device of the nodes (auto)')
     p.add_argument('--out', default='runs/demo', help='folder of the PNGs, results and logs')

@@ -15,7 +15,9 @@ would; their logs go to ``OUT/logs/``), then for each goal sentence:
 It prints a table (sentence, whether the cell was trained or held out, planning seconds, task
 success, described sentence), writes ``OUT/NN_<sentence>.png`` per goal (imagined frames above
 the frames the camera saw, every ``FRAME_EVERY``-th instant, upscaled) and ``OUT/results.json``.
-Ctrl-C or an error stops every process it started.
+Plans and descriptions default to 20 iterations x 5 samples (the library's default is 50) so
+that the demo ends in a few minutes on a CPU.  Ctrl-C, SIGTERM or an error stops every process
+it started.
 """
 
 import json
@@ -37,7 +39,7 @@ FRAME_EVERY = 5
 UPSCALE = 3
 GAP_PX = 4
 # Default goals: this many training cells and held-out cells of the checkpoint's split.
-N_TRAIN_GOALS = 3
+N_TRAIN_GOALS = 2
 N_HELD_OUT_GOALS = 2
 # Seconds to wait: for the nodes to come up, for a plan, for a description, for a reset.
 START_TIMEOUT_S = 120.0
@@ -418,7 +420,11 @@ def run_goal(client, procs, i, sentence, seed, grid, split, out):
     return result
 
 
-def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=50, samples=5,
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=20, samples=5,
              out=DEFAULT_OUT, domain=None, device='auto'):
     """Run the demo (see the module docstring); return the list of GoalResults."""
     from fep_language_robot.inference import default_checkpoint
@@ -437,6 +443,9 @@ def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=50, sa
     client = None
     results = []
     t_start = time.monotonic()
+    # SIGTERM (e.g. from timeout or CI) stops the nodes as Ctrl-C does.
+    main_thread = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
     try:
         model = {'checkpoint': str(checkpoint), 'iterations': iterations, 'samples': samples,
                  'device': device}
@@ -456,6 +465,8 @@ def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=50, sa
         if client is not None:
             client.close()
         procs.stop()
+        if main_thread:
+            signal.signal(signal.SIGTERM, old_term)
     tmp = out / f'results.json.tmp{os.getpid()}'
     tmp.write_text(json.dumps([asdict(r) for r in results], indent=1))
     os.replace(tmp, out / 'results.json')

@@ -289,8 +289,9 @@ def test_demo_default_goals_mix_training_and_held_out_cells():
     split = make_split('A1', 0).to_json()
     goals = default_goals(split)
     kinds = [cell_kind(g, split) for g in goals]
-    assert len(goals) == 5 and len(set(goals)) == 5
-    assert kinds == ['train', 'held out', 'train', 'held out', 'train']
+    assert len(goals) == 4 and len(set(goals)) == 4
+    assert kinds == ['train', 'held out', 'train', 'held out']
+    assert len({g.split()[0] for g in goals}) > 1      # not all of one verb
     assert default_goals(None) and cell_kind('grasp red .', None) == ''
 
 

@@ -181,7 +181,10 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                      'vp_error': vis + prop, 'plan_loss': plan.loss,
                      'plan_seconds': plan.seconds, 'described': d.sentence,
                      'described_ok': d.sentence == c['sentence'],
-                     'confidence': d.confidence})
+                     'confidence': d.confidence,
+                     # The planner's observation is the demonstrator's first frame and state.
+                     'same_start': bool(np.array_equal(c['frame0'], c['frames'][0])
+                                        and np.allclose(c['q0'], c['joints'][0]))})
     return {'checkpoint': path, 'grid': grid, 'seed': int(seed), 'per_cell': int(per_cell),
             'iterations': planner.iterations, 'samples': planner.samples,
             'device': str(planner.device), 'split': planner.split,

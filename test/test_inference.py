@@ -130,8 +130,9 @@ def test_batch_equals_goals_one_by_one_and_seeds_repeat(trained):
     for a, b in zip(batch, again):
         np.testing.assert_array_equal(a.joints, b.joints)
         np.testing.assert_array_equal(a.frames, b.frames)
+    # Another seed draws other posterior samples, so other losses along the way.
     other = Planner(path, **dict(FAST, seed=7)).plan(goals, frames0[:3], q0[:3])
-    assert any(not np.array_equal(a.joints, b.joints) for a, b in zip(batch, other))
+    assert all(a.history != b.history for a, b in zip(batch, other))
 
 
 @pytest.mark.timeout(180)
@@ -210,6 +211,7 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
         assert c['n'] == 1 and 0 <= c['success'] <= 1 and 0 <= c['description_accuracy'] <= 1
         assert 0 < c['visual_error'] < 1 and 0 < c['proprio_error'] < 1
         assert c['vp_error'] == pytest.approx(c['visual_error'] + c['proprio_error'])
+    assert all(s['same_start'] for s in report['scenes'])
     table = md.read_text()
     assert '| cell | tag | n | success |' in table and '| grasp red . | U-P | 1 |' in table
     bad = subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', 'evaluate',

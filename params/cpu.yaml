@@ -3,8 +3,9 @@
 #
 # Sized by measurement on the shared 2-core CPU (torch 2.13 CPU build, 1 thread, load 2-3 from
 # other jobs), `fep bench train --preset cpu --batch 20`:
-#   training: ~0.11-0.14 s per sequence at batch 20 (0.19 s at batch 5: per-op overhead), so a
-#   400-sequence epoch takes ~50-55 s and the 60 epochs below about an hour;
+#   training: ~0.11-0.14 s per sequence at batch 20 at load 2-3 (0.21 s at load 5; batch 5:
+#   0.19-0.33 s, per-op overhead), so a 400-sequence epoch takes ~50-85 s and the 50 epochs
+#   below 40-70 minutes;
 #   1.5 M parameters.
 #   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): ~0.7-1.0 s,
 #   about 10x the planner goal of 0.1 s: the floor is set by the image-size work of every step
@@ -35,7 +36,7 @@ lang_units: 40
 pb_dim: 10
 w: 0.05
 k: 1.0
-epochs: 60
+epochs: 50
 batch_size: 20
 lr: 2.0e-3
 lr_table: 3.0e-2

@@ -1,8 +1,9 @@
 """planner_node, describer_node and sim_node as separate processes over a private ROS domain.
 
-The checkpoint is the one shipped in the package when it exists; otherwise (a clean clone
-before the model is trained) a tiny model (T = 10, a few hundred parameters per layer) is
-trained for two epochs on four freshly generated demos, once per session.
+The checkpoint is ``$FEP_TEST_CHECKPOINT`` if set, else the one shipped in the package when it
+exists; otherwise (a clean clone before the model is trained) a tiny model (T = 10, a few
+hundred parameters per layer) is trained for two epochs on four freshly generated demos, once
+per session.  A trained checkpoint must describe the test episode with a sentence.
 """
 
 import json
@@ -35,12 +36,12 @@ pytestmark = pytest.mark.ros
 
 @pytest.fixture(scope='session')
 def checkpoint(tmp_path_factory):
-    """Return (path, T, shipped): the shipped checkpoint, or a tiny one trained here."""
+    """Return (path, T, trained): $FEP_TEST_CHECKPOINT, the shipped one or a tiny one."""
     from fep_language_robot.inference import default_checkpoint
-    if os.path.isfile(default_checkpoint()):
+    path = os.environ.get('FEP_TEST_CHECKPOINT') or default_checkpoint()
+    if os.path.isfile(path):
         from fep_language_robot.checkpoint import read_checkpoint
-        T = int(read_checkpoint(default_checkpoint())['config']['T'])
-        return default_checkpoint(), T, True
+        return path, int(read_checkpoint(path)['config']['T']), True
     from fep_language_robot.data import load_bags
     from fep_language_robot.model.config import load_config
     from fep_language_robot.train import train

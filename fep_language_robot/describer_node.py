@@ -21,7 +21,6 @@ window).  Descriptions run one at a time on a worker thread; at most ``queue_siz
 are rejected with an ``error`` status.  A bad checkpoint stops the node at start-up (exit 1).
 """
 
-import json
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -31,7 +30,7 @@ import numpy as np
 from fep_language_robot.node_main import Param, declare_params, run_node
 from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
                                              WindowError)
-from fep_language_robot.planner_node import finite
+from fep_language_robot.ros_msgs import finite, status_json, subscribe_observations
 
 NAME = 'describer_node'
 TRIGGERS = ('episode', 'trajectory', 'request')
@@ -274,12 +273,8 @@ def load_describer(p):
 def make_node():
     """Build the describer node (rclpy must be initialised)."""
     from rclpy.node import Node
-    from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import Image, JointState
     from std_msgs.msg import Empty, String
     from trajectory_msgs.msg import JointTrajectory
-
-    from fep_language_robot.data import DatasetError, image_to_rgb
 
     class DescriberNode(Node):
         def __init__(self):
@@ -295,10 +290,8 @@ def make_node():
             self.pub_status = self.create_publisher(String, p['status_topic'], STATUS_DEPTH)
             self.worker = DescribeWorker(self.describer, self.buffer, self.send, self.now_ns, T,
                                          p['queue_size'], p['max_edge_gap_s'])
-            self.create_subscription(Image, p['image_topic'], self.on_image,
-                                     qos_profile_sensor_data)
-            self.create_subscription(JointState, p['joint_topic'], self.on_joints,
-                                     qos_profile_sensor_data)
+            subscribe_observations(self, self.buffer, p['image_topic'], p['joint_topic'],
+                                   self.image_size)
             self.create_subscription(String, p['episode_topic'], self.on_marker, 10)
             self.create_subscription(JointTrajectory, p['command_topic'], self.on_trajectory,
                                      10)
@@ -311,18 +304,6 @@ def make_node():
 
         def now_ns(self):
             return self.get_clock().now().nanoseconds
-
-        def on_image(self, msg):
-            try:
-                self.buffer.add_frame(self.now_ns(), image_to_rgb(msg, self.image_size))
-            except DatasetError as e:
-                self.get_logger().warning(f'camera frame ignored: {e}',
-                                          throttle_duration_sec=5.0)
-
-        def on_joints(self, msg):
-            if not self.buffer.add_joint_state(self.now_ns(), msg.name, msg.position):
-                self.get_logger().warning('joint state ignored: names and positions differ '
-                                          'or a value is not finite', throttle_duration_sec=5.0)
 
         def on_marker(self, msg):
             self.worker.submit(self.triggers.on_marker(self.now_ns(), msg.data))
@@ -340,7 +321,7 @@ def make_node():
         def send(self, d):
             if not self.context.ok():
                 return
-            text = json.dumps(d, sort_keys=True, allow_nan=False)
+            text = status_json(d)
             if d['state'] == 'done':
                 self.get_logger().info(f'{d["trigger"]}: "{d["sentence"]}" (confidence '
                                        f'{d["confidence"]:.2f})')
@@ -357,14 +338,8 @@ def make_node():
 
 def main(argv=None):
     """Run the describer node; exit status 1 with a clear message for a bad checkpoint."""
-    try:
-        return run_node(make_node, NAME, __doc__, PARAMS, argv)
-    except Exception as e:
-        from fep_language_robot.inference import CheckpointError
-        if not isinstance(e, CheckpointError):
-            raise
-        print(f'{NAME}: error: {e}', file=sys.stderr)
-        return 1
+    from fep_language_robot.checkpoint import CheckpointError
+    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(CheckpointError,))
 
 
 if __name__ == '__main__':

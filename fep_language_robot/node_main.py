@@ -32,11 +32,12 @@ def help_text(name, doc, params):
     return '\n'.join(lines)
 
 
-def run_node(node_factory, name, doc, params, argv=None, executor=None):
+def run_node(node_factory, name, doc, params, argv=None, executor=None, fatal=()):
     """Init rclpy, spin the node made by ``node_factory()``, and shut down on Ctrl-C or SIGTERM.
 
     ``-h``/``--help`` (before ``--ros-args``) prints the node's parameters and exits 0 without
-    touching ROS.
+    touching ROS.  An exception of a type in ``fatal`` raised while building the node (a bad
+    checkpoint, say) is a user error: ``name: error: message`` on stderr and exit status 1.
     """
     argv = list(sys.argv if argv is None else argv)
     own = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
@@ -48,7 +49,11 @@ def run_node(node_factory, name, doc, params, argv=None, executor=None):
     rclpy.init(args=argv)
     node = None
     try:
-        node = node_factory()
+        try:
+            node = node_factory()
+        except tuple(fatal) as e:
+            print(f'{name}: error: {e}', file=sys.stderr)
+            return 1
         ex = executor() if executor else MultiThreadedExecutor(num_threads=4)
         ex.add_node(node)
         ex.spin()

@@ -25,7 +25,6 @@ joint topic gets an ``error`` naming it.  A checkpoint that is missing, corrupt 
 vocabulary stops the node at start-up with a clear message and exit status 1.
 """
 
-import json
 import sys
 import threading
 import time
@@ -37,6 +36,8 @@ import numpy as np
 from fep_language_robot.language import SentenceError, parse
 from fep_language_robot.node_main import Param, declare_params, run_node
 from fep_language_robot.observations import ObservationBuffer, SilentTopicError
+from fep_language_robot.ros_msgs import (finite, image_fields, seconds_ns, status_json,
+                                         subscribe_observations, time_fields)
 
 NAME = 'planner_node'
 PARAMS = {
@@ -137,41 +138,9 @@ def status(state, goal=None, **fields):
     return out
 
 
-def status_json(d):
-    """Serialise a status dict to the text of a ``std_msgs/String``."""
-    return json.dumps(d, sort_keys=True, allow_nan=False)
-
-
 def plan_points(plan):
     """Return [(time_from_start seconds, positions list)] of a plan: point k at k * dt."""
     return [(k * float(plan.dt), [float(q) for q in row]) for k, row in enumerate(plan.joints)]
-
-
-def time_fields(ns):
-    """Split nanoseconds into (sec, nanosec), as a ``builtin_interfaces`` Time or Duration."""
-    ns = int(ns)
-    return ns // 1_000_000_000, ns % 1_000_000_000
-
-
-def seconds_ns(seconds):
-    """Return seconds as integer nanoseconds."""
-    return int(round(float(seconds) * 1e9))
-
-
-def image_fields(rgb):
-    """Return the fields of an rgb8 ``sensor_msgs/Image`` holding uint8 (H, W, 3) ``rgb``."""
-    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f'an image must be (H, W, 3), got {rgb.shape}')
-    h, w, _ = rgb.shape
-    return {'height': h, 'width': w, 'encoding': 'rgb8', 'is_bigendian': 0, 'step': 3 * w,
-            'data': rgb.tobytes()}
-
-
-def finite(x):
-    """Return a float, or None for NaN and infinities (JSON has no NaN); shared by the nodes."""
-    x = float(x)
-    return x if np.isfinite(x) else None
 
 
 class GoalIntake:
@@ -318,12 +287,9 @@ def make_node():
     """Build the planner node (rclpy must be initialised)."""
     from builtin_interfaces.msg import Duration
     from rclpy.node import Node
-    from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import Image, JointState
+    from sensor_msgs.msg import Image
     from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-    from fep_language_robot.data import DatasetError, image_to_rgb
 
     class PlannerNode(Node):
         def __init__(self):
@@ -345,10 +311,7 @@ def make_node():
                 progress_every=p['progress_every'])
             self.create_subscription(String, p['goal_topic'],
                                      lambda m: self.intake.receive(m.data), 10)
-            self.create_subscription(Image, p['image_topic'], self.on_image,
-                                     qos_profile_sensor_data)
-            self.create_subscription(JointState, p['joint_topic'], self.on_joints,
-                                     qos_profile_sensor_data)
+            subscribe_observations(self, self.observations, p['image_topic'], p['joint_topic'])
             self.worker.start()
             ckpt = p['checkpoint'] or 'the shipped checkpoint'
             self.get_logger().info(
@@ -357,18 +320,6 @@ def make_node():
 
         def now_ns(self):
             return self.get_clock().now().nanoseconds
-
-        def on_image(self, msg):
-            try:
-                self.observations.add_frame(self.now_ns(), image_to_rgb(msg))
-            except DatasetError as e:
-                self.get_logger().warning(f'camera frame ignored: {e}',
-                                          throttle_duration_sec=5.0)
-
-        def on_joints(self, msg):
-            if not self.observations.add_joint_state(self.now_ns(), msg.name, msg.position):
-                self.get_logger().warning('joint state ignored: names and positions differ '
-                                          'or a value is not finite', throttle_duration_sec=5.0)
 
         def send_status(self, d):
             if not self.context.ok():
@@ -405,14 +356,8 @@ def make_node():
 
 def main(argv=None):
     """Run the planner node; exit status 1 with a clear message for a bad checkpoint."""
-    try:
-        return run_node(make_node, NAME, __doc__, PARAMS, argv)
-    except Exception as e:
-        from fep_language_robot.inference import CheckpointError
-        if not isinstance(e, CheckpointError):
-            raise
-        print(f'{NAME}: error: {e}', file=sys.stderr)
-        return 1
+    from fep_language_robot.checkpoint import CheckpointError
+    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(CheckpointError,))
 
 
 if __name__ == '__main__':

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from fep_language_robot import describer_node, planner_node
+from fep_language_robot import describer_node, planner_node, ros_msgs
 from fep_language_robot.joints import JOINT_NAMES
 from fep_language_robot.observations import ObservationBuffer, SilentTopicError, WindowError
 
@@ -147,7 +147,7 @@ def test_goal_intake_statuses():
     assert intake.receive('grasp green') is None
     assert sent[-1]['stage'] == 'queue' and 'rejected' in sent[-1]['reason']
     assert [s['goal_id'] for s in sent] == [1, 2, 3, 4]
-    json.loads(planner_node.status_json(sent[-1]))
+    json.loads(ros_msgs.status_json(sent[-1]))
 
 
 def test_plan_points_and_message_fields():
@@ -157,15 +157,15 @@ def test_plan_points_and_message_fields():
     assert len(points) == 50 and points[0] == (0.0, joints[0].tolist())
     times = [t for t, _ in points]
     assert times[-1] == pytest.approx(4.9) and np.all(np.diff(times) > 0)
-    ns = [planner_node.seconds_ns(t) for t in times]
+    ns = [ros_msgs.seconds_ns(t) for t in times]
     assert ns[:3] == [0, 100 * MS, 200 * MS] and ns[-1] == 4900 * MS
-    assert planner_node.time_fields(1_700_000_000_123_456_789) == (1_700_000_000, 123_456_789)
+    assert ros_msgs.time_fields(1_700_000_000_123_456_789) == (1_700_000_000, 123_456_789)
     img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
-    f = planner_node.image_fields(img)
+    f = ros_msgs.image_fields(img)
     assert (f['height'], f['width'], f['step'], f['encoding']) == (4, 5, 15, 'rgb8')
     assert f['data'] == img.tobytes()
     with pytest.raises(ValueError):
-        planner_node.image_fields(np.zeros((4, 4), np.uint8))
+        ros_msgs.image_fields(np.zeros((4, 4), np.uint8))
 
 
 def test_worker_reports_the_silent_topic_and_waits_for_execution():
@@ -315,3 +315,15 @@ def test_demo_montage_and_table(tmp_path):
     assert '| grasp red . | train | 1.23 | yes | grasp red . (0.90) |' in table
     assert 'error: no message on /goal' in table
     assert 'task success 1/2, described correctly 1/2' in table
+
+
+@pytest.mark.timeout(60)
+def test_run_node_reports_fatal_errors_with_exit_status_1(capsys):
+    from fep_language_robot.node_main import run_node
+
+    def bad_node():
+        raise FileNotFoundError('no checkpoint at x.pt')
+    assert run_node(bad_node, 'x_node', 'doc', {}, ['x_node'], fatal=(FileNotFoundError,)) == 1
+    assert capsys.readouterr().err == 'x_node: error: no checkpoint at x.pt\n'
+    with pytest.raises(FileNotFoundError):
+        run_node(bad_node, 'x_node', 'doc', {}, ['x_node'])

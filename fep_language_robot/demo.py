@@ -249,7 +249,7 @@ class DemoClient:
         self.pub_goal = n.create_publisher(String, '/goal', 10)
         self.set_params = n.create_client(SetParameters, '/sim_node/set_parameters')
         self.reset_srv = n.create_client(Trigger, '/sim/reset')
-        self.String, self.Trigger, self.SetParameters = String, Trigger, SetParameters
+        self.String = String
         self.executor = MultiThreadedExecutor(num_threads=2, context=self.ctx)
         self.executor.add_node(n)
         self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
@@ -303,38 +303,17 @@ class DemoClient:
                     raise DemoError(f'timed out after {timeout_s:.0f} s waiting for {what}')
                 self.lock.wait(min(left, 0.2))
 
-    def call(self, client, request, what, timeout_s=RESET_TIMEOUT_S):
-        if not client.wait_for_service(timeout_sec=timeout_s):
-            raise DemoError(f'{what}: service {client.srv_name} is not available')
-        done = threading.Event()
-        future = client.call_async(request)
-        future.add_done_callback(lambda f: done.set())
-        if not done.wait(timeout_s):
-            raise DemoError(f'{what}: no answer from {client.srv_name} in {timeout_s:.0f} s')
-        return future.result()
-
     def lay_out(self, seed, grid, sentence):
         """Set sim_node's layout parameters, reset it, wait for the scene and the arm at home."""
-        from rclpy.parameter import Parameter
-
         from fep_sim_bridge.sim import HOME
-        req = self.SetParameters.Request()
-        req.parameters = [Parameter('seed', value=int(seed)).to_parameter_msg(),
-                          Parameter('grid', value=str(grid)).to_parameter_msg(),
-                          Parameter('task', value=sentence).to_parameter_msg()]
-        res = self.call(self.set_params, req, 'setting the scene parameters')
-        bad = [r.reason for r in res.results if not r.successful]
-        if bad:
-            raise DemoError(f'sim_node refused the parameters: {bad}')
+        from fep_sim_bridge.sim_client import reset_sim, scene_matches, set_layout
+        set_layout(self.set_params, seed, grid, sentence, RESET_TIMEOUT_S, DemoError)
         with self.lock:
             self.scene, self.joints = None, None
-        res = self.call(self.reset_srv, self.Trigger.Request(), 'resetting the simulator')
-        if not res.success:
-            raise DemoError(res.message)
+        reset_sim(self.reset_srv, RESET_TIMEOUT_S, DemoError)
         t_reset = self.now_ns()
-        scene = self.wait(lambda: self.scene if self.scene is not None and (
-            self.scene['seed'], self.scene['grid'], self.scene['task']) == (seed, grid, sentence)
-            else None, RESET_TIMEOUT_S, 'the new /sim/scene')
+        scene = self.wait(lambda: self.scene if scene_matches(self.scene, seed, grid, sentence)
+                          else None, RESET_TIMEOUT_S, 'the new /sim/scene')
         self.wait(lambda: self.joints is not None
                   and np.max(np.abs(self.joints - np.array(HOME))) <= HOME_TOLERANCE,
                   RESET_TIMEOUT_S, 'the arm at its home pose')

@@ -88,7 +88,6 @@ def make_node():
     from rcl_interfaces.srv import SetParameters
     from rclpy.callback_groups import ReentrantCallbackGroup
     from rclpy.node import Node
-    from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.time import Time
     from sensor_msgs.msg import JointState
@@ -101,6 +100,7 @@ def make_node():
     from fep_sim_bridge.demonstrator import PlanError, judge
     from fep_sim_bridge.episode import episode_duration, episode_marker, marker_json
     from fep_sim_bridge.sim import HOME
+    from fep_sim_bridge.sim_client import reset_sim, scene_matches, set_layout
 
     class DemonstratorNode(Node):
         def __init__(self):
@@ -190,34 +190,14 @@ def make_node():
             finally:
                 planner.close()
 
-        def call(self, client, request, what):
-            timeout = float(self.p['timeout_s'])
-            if not client.wait_for_service(timeout_sec=timeout):
-                raise CommandError(f'{what}: service {client.srv_name} is not available')
-            done = threading.Event()
-            future = client.call_async(request)
-            future.add_done_callback(lambda f: done.set())
-            if not done.wait(timeout):
-                raise CommandError(f'{what}: no answer from {client.srv_name} in {timeout} s')
-            return future.result()
-
         def lay_out(self, sentence, seed, grid):
             """Set the simulator's layout parameters, reset it and return the new scene."""
-            req = SetParameters.Request()
-            req.parameters = [Parameter('seed', value=int(seed)).to_parameter_msg(),
-                              Parameter('grid', value=str(grid)).to_parameter_msg(),
-                              Parameter('task', value=sentence).to_parameter_msg()]
-            res = self.call(self.set_params, req, 'setting the scene parameters')
-            bad = [r.reason for r in res.results if not r.successful]
-            if bad:
-                raise CommandError(f'sim_node refused the parameters: {bad}')
+            timeout = float(self.p['timeout_s'])
+            set_layout(self.set_params, seed, grid, sentence, timeout, CommandError)
             with self.lock:
                 self.scene, self.joints = None, None
-            res = self.call(self.reset, Trigger.Request(), 'resetting the simulator')
-            if not res.success:
-                raise CommandError(res.message)
-            return self.wait_scene(lambda s: (s['seed'], s['grid'], s['task'])
-                                   == (seed, grid, sentence))
+            reset_sim(self.reset, timeout, CommandError)
+            return self.wait_scene(lambda s: scene_matches(s, seed, grid, sentence))
 
         def wait_scene(self, ok):
             timeout = float(self.p['timeout_s'])

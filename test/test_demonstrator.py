@@ -8,21 +8,7 @@ from fep_language_robot.language import ALL_TASKS
 from fep_sim_bridge.demonstrator import (GRASP_MIN_Z, PlanError, Planner, judge, phase_table,
                                          run_offline)
 from fep_sim_bridge.episode import episode_duration
-from fep_sim_bridge.sim import HOME, ArmSim
-
-
-@pytest.fixture(scope='module')
-def sim():
-    s = ArmSim()
-    yield s
-    s.close()
-
-
-@pytest.fixture(scope='module')
-def planner():
-    p = Planner()
-    yield p
-    p.close()
+from fep_sim_bridge.sim import HOME
 
 
 @pytest.mark.slow

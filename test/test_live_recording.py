@@ -20,7 +20,7 @@ import pytest
 from fep_language_robot.data import load_bags
 from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
 from fep_sim_bridge import bags
-from test_record_play import ROOT, DOMAIN, start_node, stop
+from ros_helpers import ROOT, Probe, start_node, stop
 
 pytestmark = pytest.mark.ros
 
@@ -33,26 +33,13 @@ DEMOS = [('grasp red .', 0), ('put blue on yellow .', 0)]
 @pytest.fixture(scope='module')
 def live_bag(tmp_path_factory):
     """Record DEMOS performed live; return the bag."""
-    import rclpy
     from std_msgs.msg import String
     path = tmp_path_factory.mktemp('live') / 'live'
     procs = []
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
-    node = rclpy.create_node('live_test', context=ctx)
+    ros = Probe('live_test')
+    node = ros.node
     markers = []
     node.create_subscription(String, '/task/episode', lambda m: markers.append(m.data), 10)
-    from rclpy.executors import SingleThreadedExecutor
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-
-    def spin_until(cond, timeout):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.05)
-            if cond():
-                return True
-        return False
     try:
         procs.append(start_node('fep_sim_bridge.sim_node'))
         procs.append(start_node('fep_sim_bridge.demonstrator_node'))
@@ -60,8 +47,8 @@ def live_bag(tmp_path_factory):
         procs.append(rec)
         pub = node.create_publisher(String, '/demo/command', 10)
         probe = node.create_publisher(String, '/task/episode', 10)
-        assert spin_until(lambda: pub.get_subscription_count() > 0
-                          and probe.get_subscription_count() > 1, 30), 'nodes did not come up'
+        assert ros.spin(30, lambda: pub.get_subscription_count() > 0
+                        and probe.get_subscription_count() > 1), 'nodes did not come up'
         # The recorder must hear the camera and joints before the first demo starts.
         time.sleep(1.0)
         for sentence, seed in DEMOS:
@@ -70,16 +57,14 @@ def live_bag(tmp_path_factory):
 
         def ended():
             return sum(json.loads(m)['phase'] == 'end' for m in markers) == len(DEMOS)
-        assert spin_until(ended, 60), f'demos did not end: {markers}'
+        assert ros.spin(60, ended), f'demos did not end: {markers}'
         time.sleep(0.5)
         out = stop(rec)
         assert rec.returncode == 0, out
     finally:
         for p in procs:
             stop(p, signal.SIGKILL)
-        ex.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        ros.close()
     return path
 
 

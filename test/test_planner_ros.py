@@ -8,19 +8,13 @@ per session.  A trained checkpoint must describe the test episode with a sentenc
 
 import json
 import os
-import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fep_language_robot.joints import JOINT_NAMES
+from ros_helpers import DOMAIN, Probe, start_node, stop
 
-ROOT = Path(__file__).resolve().parents[1]
-DOMAIN = 100 + (os.getpid() + 50) % 100
 TINY_T = 10
 TINY_CELLS = ['grasp red', 'move blue left', 'put yellow on green', 'grasp green']
 TINY_CONFIG = {'T': TINY_T, 'vision_channels': [4, 8, 8], 'proprio_units': [16, 16, 8],
@@ -55,65 +49,17 @@ def checkpoint(tmp_path_factory):
     return str(tmp / 'run' / 'last.pt'), TINY_T, False
 
 
-def start_node(module, *params):
-    """Start ``python -m module`` with ``-p`` parameters in the private domain."""
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
-    args = [sys.executable, '-m', module, '--ros-args']
-    for p in params:
-        args += ['-p', p]
-    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def stop(proc, timeout=10):
-    """Stop a process with SIGINT (SIGKILL if it does not end); return its output."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.stdout.read()
-
-
-class Listener:
-    """A test node in its own context that records what arrives on the topics it is given."""
+class Listener(Probe):
+    """A probe node that records what arrives on the topics it is given."""
 
     def __init__(self, topics):
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import qos_profile_sensor_data
-        self.rclpy = rclpy
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=DOMAIN)
-        self.node = rclpy.create_node('test_planner_ros', context=self.ctx)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self.got = {t: [] for t in topics}
+        super().__init__('test_planner_ros')
         for topic, cls in topics.items():
-            qos = qos_profile_sensor_data if topic in SENSOR_TOPICS else 100
-            self.node.create_subscription(cls, topic, self.recorder(topic), qos)
-
-    def recorder(self, topic):
-        def cb(msg):
-            self.got[topic].append((self.node.get_clock().now().nanoseconds, msg))
-        return cb
-
-    def spin_until(self, cond, timeout, what, procs=()):
-        end = time.monotonic() + timeout
-        while not cond():
-            for p in procs:
-                assert p.poll() is None, f'a node died while waiting for {what}:\n' + stop(p)
-            assert time.monotonic() < end, f'timed out waiting for {what}'
-            self.executor.spin_once(timeout_sec=0.05)
+            self.listen(cls, topic, qos_profile_sensor_data if topic in SENSOR_TOPICS else 100)
 
     def statuses(self, topic):
         return [json.loads(m.data) for _, m in self.got[topic]]
-
-    def close(self):
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.ctx)
 
 
 @pytest.mark.timeout(150)

@@ -1,63 +1,15 @@
 """recorder_node and player_node as separate processes, talking over a private ROS domain."""
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fep_language_robot.joints import JOINT_NAMES
 from fep_sim_bridge import bags
-
-ROOT = Path(__file__).resolve().parents[1]
-# A domain of our own, so that tests running at the same time do not hear each other.
-DOMAIN = 100 + os.getpid() % 100
-
-
-def start_node(module, *params):
-    """Start ``python -m module`` with ``-p`` parameters in the private domain."""
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
-    args = [sys.executable, '-m', module, '--ros-args']
-    for p in params:
-        args += ['-p', p]
-    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def stop(proc, sig=signal.SIGINT, timeout=10):
-    """Send ``sig`` and wait; kill if it does not end.  Return its output."""
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.stdout.read()
-
-
-@pytest.fixture
-def ros():
-    import rclpy
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
-    node = rclpy.create_node('test_record_play', context=ctx)
-    yield node
-    node.destroy_node()
-    rclpy.try_shutdown(context=ctx)
-
-
-def wait_for(cond, timeout, what):
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f'timed out waiting for {what}')
-        time.sleep(0.05)
+from ros_helpers import start_node, stop
 
 
 def frame(i):
@@ -67,18 +19,20 @@ def frame(i):
 
 
 @pytest.mark.timeout(60)
-def test_recorder_records_and_survives_sigkill(ros, tmp_path):
+def test_recorder_records_and_survives_sigkill(probe, tmp_path):
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image, JointState
     from std_msgs.msg import String
     path = tmp_path / 'live'
     rec = start_node('fep_sim_bridge.recorder_node', f'bag:={path}', 'flush_s:=0.2')
     try:
-        pub_js = ros.create_publisher(JointState, '/joint_states', 10)
-        pub_img = ros.create_publisher(Image, '/camera/image_raw', qos_profile_sensor_data)
-        pub_ep = ros.create_publisher(String, '/task/episode', 10)
-        wait_for(lambda: all(p.get_subscription_count() for p in (pub_js, pub_img, pub_ep)),
-                 20, 'the recorder to subscribe')
+        pub_js = probe.node.create_publisher(JointState, '/joint_states', 10)
+        pub_img = probe.node.create_publisher(Image, '/camera/image_raw',
+                                              qos_profile_sensor_data)
+        pub_ep = probe.node.create_publisher(String, '/task/episode', 10)
+        probe.spin_until(lambda: all(p.get_subscription_count()
+                                     for p in (pub_js, pub_img, pub_ep)),
+                         20, 'the recorder to subscribe')
         marker = {'sentence': 'grasp red .', 'seed': 3}
         pub_ep.publish(String(data=json.dumps(dict(marker, phase='start'))))
         for i in range(40):

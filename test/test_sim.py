@@ -5,24 +5,9 @@ import pytest
 
 from fep_language_robot.joints import JOINT_NAMES
 from fep_language_robot.language import ALL_TASKS, parse
-from fep_sim_bridge.demonstrator import Planner
 from fep_sim_bridge.sim import (CUBE_SIZE, GRIDS, HOME, IMAGE_SIZE, MIN_SPACING, ArmSim,
                                 Trajectory, TrajectoryError, grid_positions, in_workspace,
                                 layout, move_target)
-
-
-@pytest.fixture(scope='module')
-def sim():
-    s = ArmSim()
-    yield s
-    s.close()
-
-
-@pytest.fixture(scope='module')
-def planner():
-    p = Planner()
-    yield p
-    p.close()
 
 
 def test_train_and_test_grids_share_the_workspace_but_no_position():

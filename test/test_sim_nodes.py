@@ -2,83 +2,14 @@
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fep_language_robot.joints import JOINT_NAMES
+from ros_helpers import start_node, stop
 
-ROOT = Path(__file__).resolve().parents[1]
-# A domain of our own, so that tests running at the same time do not hear each other.
-DOMAIN = 200 + os.getpid() % 30
 pytestmark = pytest.mark.ros
-
-
-def start_node(module, *params):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
-    args = [sys.executable, '-m', module, '--ros-args']
-    for p in params:
-        args += ['-p', p]
-    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def stop(proc, timeout=10):
-    """Stop a node with SIGINT (kill if it hangs) and return its output."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.stdout.read()
-
-
-class Probe:
-    """A test node whose subscriptions collect (receive time, message); spun by ``spin``."""
-
-    def __init__(self):
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=DOMAIN)
-        self.node = rclpy.create_node('probe', context=self.ctx)
-        self.ex = SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.got = {}
-
-    def listen(self, msg_type, topic, qos=10):
-        self.got[topic] = []
-        self.node.create_subscription(
-            msg_type, topic, lambda m: self.got[topic].append((time.monotonic(), m)), qos)
-
-    def spin(self, seconds, until=None):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.ex.spin_once(timeout_sec=0.02)
-            if until is not None and until():
-                return True
-        return until is None
-
-    def close(self):
-        import rclpy
-        self.ex.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-
-
-@pytest.fixture
-def probe():
-    p = Probe()
-    yield p
-    p.close()
 
 
 def trajectory(names, points, stamp_ns=0):
@@ -93,8 +24,8 @@ def trajectory(names, points, stamp_ns=0):
     return msg
 
 
-def rate(stamps):
-    return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+def rate(stamps_ns):
+    return (len(stamps_ns) - 1) / ((stamps_ns[-1] - stamps_ns[0]) / 1e9)
 
 
 @pytest.mark.timeout(90)
@@ -167,7 +98,7 @@ def test_demonstrator_performs_sentences_and_survives_unknown_ones(probe):
         assert start['sentence'] == end['sentence'] == 'grasp red .'
         assert (start['seed'], start['grid'], start['source']) == (4, 'test', 'live')
         assert end['success'] is True, end
-        t_start, t_end = eps[2][0], eps[3][0]
+        t_start, t_end = eps[2][0] / 1e9, eps[3][0] / 1e9
         assert t_end - t_start == pytest.approx(4.9 + 0.02, abs=0.2)
         assert demo.poll() is None and sim.poll() is None
     finally:

@@ -1,0 +1,30 @@
+"""Fixtures shared by the tests: a simulator, a demonstrator planner, a ROS probe node."""
+
+import pytest
+
+
+@pytest.fixture(scope='module')
+def sim():
+    """Return a headless ``ArmSim``, shared by the tests of a module."""
+    from fep_sim_bridge.sim import ArmSim
+    s = ArmSim()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope='module')
+def planner():
+    """Return a demonstrator ``Planner``, shared by the tests of a module."""
+    from fep_sim_bridge.demonstrator import Planner
+    p = Planner()
+    yield p
+    p.close()
+
+
+@pytest.fixture
+def probe():
+    """Return a ``ros_helpers.Probe`` test node in a private context, closed afterwards."""
+    from ros_helpers import Probe
+    p = Probe()
+    yield p
+    p.close()

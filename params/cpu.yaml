@@ -4,11 +4,11 @@
 # Sized by measurement on the shared 2-core CPU (torch 2.13 CPU build, 1 thread, load 2-3 from
 # other jobs), `fep bench train --preset cpu --batch 20`:
 #   training: ~0.11-0.14 s per sequence at batch 20 at load 2-3 (0.21 s at load 5; batch 5:
-#   0.19-0.33 s, per-op overhead), so a 400-sequence epoch takes ~50-85 s and the 50 epochs
-#   below 40-70 minutes;
+#   0.19-0.33 s, per-op overhead), so a 400-sequence epoch takes ~45-85 s and the 50 epochs
+#   below 36-70 minutes;
 #   1.5 M parameters.
-#   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): ~0.7-1.0 s,
-#   about 10x the planner goal of 0.1 s: the floor is set by the image-size work of every step
+#   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): ~0.5 s (min
+#   of 6 at load 2; up to 1 s under load), 5-10x the planner goal of 0.1 s: the floor is set by the image-size work of every step
 #   (attention warps at 64x64/40x40, VWM fusion, ~4 convolutions) and its backward, not by the
 #   layer sizes (vision [2, 2, 2] / proprio [16, 16, 16] is only ~1.3x faster).
 # Choices against the paper preset, each measured:

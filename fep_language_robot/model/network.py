@@ -154,9 +154,10 @@ class Model(nn.Module):
         if joints.shape[1] != k_obs:
             raise ValueError(f'frames hold {k_obs} steps but joints {joints.shape[1]}')
         ratio = cfg.obs_ratio if obs_ratio is None else float(obs_ratio)
-        if sample and eps is None:
-            eps = torch.randn(a_mu.shape, generator=generator, device=a_mu.device,
-                              dtype=a_mu.dtype)
+        if sample and eps is None:  # drawn on the generator's device, then moved
+            where = generator.device if generator is not None else a_mu.device
+            eps = torch.randn(a_mu.shape, generator=generator, device=where,
+                              dtype=a_mu.dtype).to(a_mu.device)
         mu_q, sigma_q, z = self.associative.posterior(a_mu, a_sigma, eps if sample else None)
         codes = self.proprio.code.encode(joints[:, :k_obs]).flatten(2)
         fused = self.proprio.fused_readout()

@@ -2,7 +2,7 @@
 
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 PACKAGE = 'fep_language_robot'
 
@@ -20,8 +20,9 @@ EXECUTABLES = {
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=['fep_language_robot', 'fep_sim_bridge'],
-    package_data={'fep_language_robot': ['data/*']},
+    packages=find_packages(include=['fep_language_robot', 'fep_language_robot.*',
+                                    'fep_sim_bridge', 'fep_sim_bridge.*']),
+    package_data={'fep_language_robot': ['pretrained/*.pt']},
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),

@@ -61,7 +61,7 @@ DEFAULT_LR = 0.1
 # 2.8 s with 1 thread and 40-60 s with 2 (OpenMP threads spinning against the other processes).
 # The process-wide setting (torch.set_num_threads) is applied when a Planner/Describer is built.
 DEFAULT_CPU_THREADS = 1
-CHECKPOINT_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data',
+CHECKPOINT_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'pretrained',
                                'checkpoint.pt')
 
 

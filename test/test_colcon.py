@@ -1,6 +1,7 @@
 """Build the package with colcon in a temporary workspace, as a ROS 2 user would."""
 
 import ast
+import json
 import os
 import shutil
 import subprocess
@@ -50,3 +51,8 @@ def test_colcon_build_installs_every_executable(tmp_path):
                              timeout=120)
         assert out.returncode == 0, f'{exe} --help failed:\n{out.stdout}{out.stderr}'
         assert 'usage' in out.stdout.lower(), exe
+    # The installed tree is complete: the model, its presets (from share/) and the CLI work.
+    out = subprocess.run([str(lib / 'fep'), 'model-info', '--preset', 'cpu', '--json'],
+                         env=run_env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert json.loads(out.stdout)['total_params'] > 0

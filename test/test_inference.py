@@ -190,7 +190,7 @@ def test_checkpoint_errors(trained, tmp_path):
     torch.save(ckpt, foreign)
     with pytest.raises(CheckpointError, match='vocabulary'):
         Planner(foreign, device='cpu')
-    assert default_checkpoint().endswith('fep_language_robot/data/checkpoint.pt')
+    assert default_checkpoint().endswith('fep_language_robot/pretrained/checkpoint.pt')
 
 
 @pytest.mark.timeout(180)

@@ -57,6 +57,19 @@ def make_checkpoint(cfg, model, table, joint_ranges, sentences, words, epoch, se
     }
 
 
+def export_checkpoint(src, dst):
+    """Write ``src`` without its optimiser states to ``dst`` (atomically); return ``dst``.
+
+    An export plans, describes and can be inspected like the run's checkpoint, at about a third
+    of its size (the shipped checkpoint is one); ``--resume`` needs the run's own ``last.pt``.
+    """
+    ckpt = read_checkpoint(src)
+    ckpt['optimizer'] = ckpt['table_optimizer'] = None
+    os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
+    atomic_save(ckpt, dst)
+    return dst
+
+
 def read_checkpoint(path, device='cpu'):
     """Load a checkpoint dict with ``weights_only=True``; raise CheckpointError if unusable."""
     if os.path.isdir(path):

@@ -96,6 +96,15 @@ def cmd_model_info(args):
         print(format_table(cfg, rows, total))
 
 
+def cmd_export(args):
+    """Write a checkpoint without optimiser states (for shipping)."""
+    from fep_language_robot.checkpoint import CheckpointError, export_checkpoint
+    try:
+        print(export_checkpoint(args.checkpoint, args.out))
+    except CheckpointError as e:
+        raise CliError(str(e))
+
+
 def cmd_train(args):
     """Train the model on bags (see fep_language_robot.train)."""
     from fep_language_robot.train import run_from_cli
@@ -271,6 +280,14 @@ def build_parser():
     p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser('export', help='write a checkpoint without optimiser states',
+                       description='Write CHECKPOINT (a file or run folder) without its '
+                                   'optimiser states to OUT: enough to plan and describe, a '
+                                   'third of the size; --resume needs the run\'s last.pt.')
+    p.add_argument('checkpoint', help='checkpoint file or run folder')
+    p.add_argument('out', help='output file, e.g. fep_language_robot/pretrained/checkpoint.pt')
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser('demo', help='plan, execute and describe a few goals in the simulator',
                        description='Start sim_node, planner_node and describer_node, send goal '

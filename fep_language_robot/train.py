@@ -344,6 +344,9 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
         model.load_state_dict(ckpt['model'])
         for k in table:
             table[k].copy_(ckpt['table'][k])
+        if ckpt['optimizer'] is None or ckpt['table_optimizer'] is None:
+            raise TrainError('--resume: the checkpoint holds no optimiser state (an export); '
+                             'resume from the run\'s own last.pt')
         optimizer.load_state_dict(ckpt['optimizer'])
         table_opt.load_state_dict(ckpt['table_optimizer'])
     ddp_model = model

@@ -11,7 +11,7 @@ import torch
 
 from model_synth import make_data
 
-from fep_language_robot.checkpoint import load_checkpoint, read_checkpoint
+from fep_language_robot.checkpoint import export_checkpoint, load_checkpoint, read_checkpoint
 from fep_language_robot.model.config import load_config
 from fep_language_robot.train import TrainError, check_data, train
 
@@ -98,6 +98,25 @@ def test_checkpoint_holds_everything_and_loads_weights_only(tmp_path):
     (tmp_path / 'bad.pt').write_bytes(b'not a checkpoint')
     with pytest.raises(ValueError, match='not a readable checkpoint'):
         load_checkpoint(str(tmp_path / 'bad.pt'))
+
+
+@pytest.mark.timeout(60)
+def test_export_drops_optimiser_states_and_keeps_the_model(tmp_path):
+    data = make_data(3, 5)
+    train(data, load_config('cpu', TINY), str(tmp_path / 'r'), epochs=1, progress=False)
+    out = export_checkpoint(str(tmp_path / 'r'), str(tmp_path / 'x' / 'ck.pt'))
+    full, small = read_checkpoint(str(tmp_path / 'r')), read_checkpoint(out)
+    assert small['optimizer'] is None and small['table_optimizer'] is None
+    assert os.path.getsize(out) < os.path.getsize(tmp_path / 'r' / 'last.pt')
+    for k, v in full['model'].items():
+        assert torch.equal(small['model'][k], v), k
+    assert torch.equal(small['table']['pb'], full['table']['pb'])
+    load_checkpoint(out)
+    # An export cannot be resumed from: the optimiser moments are gone.
+    os.replace(out, tmp_path / 'r' / 'last.pt')
+    with pytest.raises(TrainError, match='no optimiser state'):
+        train(data, load_config('cpu', TINY), str(tmp_path / 'r'), epochs=2, resume=True,
+              progress=False)
 
 
 def test_bad_data_is_refused_before_writing(tmp_path):

@@ -17,6 +17,7 @@ import os
 
 import torch
 
+from fep_language_robot.atomic import atomic_path
 from fep_language_robot.joints import JOINT_NAMES
 from fep_language_robot.language import VOCAB
 from fep_language_robot.model.config import from_dict
@@ -32,15 +33,8 @@ class CheckpointError(ValueError):
 
 def atomic_save(obj, path):
     """torch.save ``obj`` to ``path`` through a temporary file in the same folder and a rename."""
-    tmp = f'{path}.tmp{os.getpid()}'
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        with open(tmp, 'rb') as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def make_checkpoint(cfg, model, table, joint_ranges, sentences, words, epoch, seed, split=None,

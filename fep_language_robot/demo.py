@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fep_language_robot.atomic import write_bytes, write_text
+
 DEFAULT_OUT = 'runs/demo'
 # Every FRAME_EVERY-th instant goes into the PNG, each frame upscaled UPSCALE times.
 FRAME_EVERY = 5
@@ -128,10 +130,7 @@ def write_png(path, rgb):
     ok, data = cv2.imencode('.png', np.ascontiguousarray(rgb[:, :, ::-1]))
     if not ok:
         raise DemoError(f'could not encode {path}')
-    tmp = f'{path}.tmp{os.getpid()}'
-    with open(tmp, 'wb') as f:
-        f.write(data.tobytes())
-    os.replace(tmp, path)
+    write_bytes(path, data.tobytes())
 
 
 def png_name(i, sentence):
@@ -446,9 +445,7 @@ def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=20, sa
         procs.stop()
         if main_thread:
             signal.signal(signal.SIGTERM, old_term)
-    tmp = out / f'results.json.tmp{os.getpid()}'
-    tmp.write_text(json.dumps([asdict(r) for r in results], indent=1))
-    os.replace(tmp, out / 'results.json')
+    write_text(out / 'results.json', json.dumps([asdict(r) for r in results], indent=1))
     print()
     print(format_table(results))
     print(f'\n{len(results)} goals in {time.monotonic() - t_start:.0f} s; imagined (top) and '

@@ -32,6 +32,7 @@ import time
 
 import numpy as np
 
+from fep_language_robot.atomic import write_text
 from fep_language_robot.joints import normalise
 
 # Scenes tried per cell beyond ``per_cell`` when demonstrator demos fail.
@@ -224,14 +225,6 @@ def markdown(report):
                      f'| {r["vp_error"]:.4f} | {r["description_accuracy"]:.2f} '
                      f'| {r["plan_seconds"]:.1f} |')
     return '\n'.join(lines) + '\n'
-
-
-def write_text(path, text):
-    """Write ``text`` to ``path`` atomically (temporary file, then rename)."""
-    tmp = f'{path}.tmp{os.getpid()}'
-    with open(tmp, 'w') as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def run_from_cli(args, error):

@@ -28,6 +28,7 @@ import time
 import torch
 import torch.distributed as dist
 
+from fep_language_robot.atomic import atomic_path, write_text
 from fep_language_robot.checkpoint import (LAST, CheckpointError, atomic_save, make_checkpoint,
                                            read_checkpoint)
 from fep_language_robot.language import N_VOCAB, T_WORDS, parse
@@ -226,14 +227,6 @@ def read_metrics(out, upto):
     return rows
 
 
-def write_text_atomic(path, text):
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    tmp = f'{path}.tmp{os.getpid()}'
-    with open(tmp, 'w') as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def plot_curves(rows, path):
     """Write a PNG of the loss terms per epoch (log scale), atomically."""
     if not rows:
@@ -252,10 +245,9 @@ def plot_curves(rows, path):
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = f'{path}.tmp{os.getpid()}.png'
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path, '.png') as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -362,7 +354,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
     if writer:
         os.makedirs(out, exist_ok=True)
         rows = read_metrics(out, start)
-        write_text_atomic(os.path.join(out, METRICS), ''.join(json.dumps(r) + '\n' for r in rows))
+        write_text(os.path.join(out, METRICS), ''.join(json.dumps(r) + '\n' for r in rows))
         metrics_file = open(os.path.join(out, METRICS), 'a')
 
     def save(epoch):

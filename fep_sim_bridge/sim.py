@@ -70,6 +70,7 @@ with quiet_stdout((1, 2)):
 import pybullet_data  # noqa: E402
 from pybullet_utils import bullet_client  # noqa: E402
 
+from fep_language_robot.atomic import write_text  # noqa: E402
 from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
 from fep_language_robot.language import ALL_TASKS, NOUNS, parse  # noqa: E402
 
@@ -148,9 +149,7 @@ def panda_urdf():
     path = URDF_CACHE / f'panda_5dof_{digest}.urdf'
     if not path.exists():
         URDF_CACHE.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f'.tmp{os.getpid()}')
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        write_text(path, text)
     return str(path)
 
 

@@ -30,6 +30,7 @@ import numpy as np
 from fep_language_robot.node_main import Param, declare_params, run_node
 from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
                                              WindowError)
+from fep_language_robot.worker import WorkerThread
 from fep_language_robot.ros_msgs import finite, status_json, subscribe_observations
 
 NAME = 'describer_node'
@@ -191,12 +192,14 @@ def error_status(job, reason):
     return out
 
 
-class DescribeWorker:
+class DescribeWorker(WorkerThread):
     """Describe due jobs one at a time on a thread of its own.
 
     ``describer``: an ``inference.Describer``; ``publish(status_dict)`` sends the status (and the
     sentence when there is one); ``clock_ns()`` is the node's clock.
     """
+
+    name = 'describer'
 
     def __init__(self, describer, buffer, publish, clock_ns, T, queue_size=4,
                  max_edge_gap_s=DEFAULT_MAX_EDGE_GAP_S):
@@ -204,8 +207,7 @@ class DescribeWorker:
                                                                     clock_ns)
         self.T, self.max_edge_gap_s = int(T), float(max_edge_gap_s)
         self.queue = JobQueue(queue_size)
-        self.stopped = threading.Event()
-        self.thread = None
+        super().__init__()
 
     def submit(self, job):
         """Queue a job (None is ignored); a full queue gives an ``error`` status."""
@@ -220,28 +222,13 @@ class DescribeWorker:
         except OverflowError as e:
             self.publish(error_status(job, f'rejected: {e}'))
 
-    def start(self):
-        """Start the worker thread."""
-        self.thread = threading.Thread(target=self.run, name='describer', daemon=True)
-        self.thread.start()
+    def next_item(self):
+        """Return the next job that is due, or None after a short wait."""
+        return self.queue.take_due(self.clock_ns(), POLL_S)
 
-    def stop(self, timeout_s=5.0):
-        """Stop the worker (a description in progress finishes first)."""
-        self.stopped.set()
-        if self.thread is not None:
-            self.thread.join(timeout_s)
-
-    def run(self):
-        """Describe due jobs until stopped."""
-        while not self.stopped.is_set():
-            job = self.queue.take_due(self.clock_ns(), POLL_S)
-            if job is None:
-                continue
-            try:
-                self.handle(job)
-            except Exception as e:  # the worker must outlive any job
-                if not self.stopped.is_set():
-                    self.publish(error_status(job, f'internal error: {type(e).__name__}: {e}'))
+    def on_error(self, job, e):
+        """Report an unexpected failure of a job as an ``error`` status."""
+        self.publish(error_status(job, f'internal error: {type(e).__name__}: {e}'))
 
     def handle(self, job):
         """Describe one job and publish its status; never raises."""

@@ -36,6 +36,7 @@ import numpy as np
 from fep_language_robot.language import SentenceError, parse
 from fep_language_robot.node_main import Param, declare_params, run_node
 from fep_language_robot.observations import ObservationBuffer, SilentTopicError
+from fep_language_robot.worker import WorkerThread
 from fep_language_robot.ros_msgs import (finite, image_fields, seconds_ns, status_json,
                                          subscribe_observations, time_fields)
 
@@ -173,13 +174,15 @@ class GoalIntake:
         return goal
 
 
-class PlanWorker:
+class PlanWorker(WorkerThread):
     """Plan the queued goals one at a time on a thread of its own.
 
     ``planner``: an ``inference.Planner``.  ``publish_plan(plan, t0_ns)`` sends the messages of
     a plan; ``publish_status(dict)`` a status; ``clock_ns()`` is the node's clock.  With
     ``execute``, the next goal waits until the previous plan has been executed.
     """
+
+    name = 'planner'
 
     def __init__(self, planner, queue, observations, publish_plan, publish_status, clock_ns,
                  execute=True, settle_s=0.3, max_age_s=1.0, observation_timeout_s=3.0,
@@ -192,34 +195,20 @@ class PlanWorker:
         self.observation_timeout_s = float(observation_timeout_s)
         self.progress_every = max(1, int(progress_every))
         self.busy_until_ns = None
-        self.stopped = threading.Event()
-        self.thread = None
+        super().__init__()
 
-    def start(self):
-        """Start the worker thread."""
-        self.thread = threading.Thread(target=self.run, name='planner', daemon=True)
-        self.thread.start()
+    def next_item(self):
+        """Return the next queued goal, or None after a short wait."""
+        return self.queue.get(POLL_S * 4)
 
-    def stop(self, timeout_s=5.0):
-        """Ask the worker to stop and wait for it (a plan in progress finishes first)."""
-        self.stopped.set()
-        if self.thread is not None:
-            self.thread.join(timeout_s)
+    def on_error(self, goal, e):
+        """Report an unexpected failure of a goal as an ``error`` status."""
+        self.publish_status(status('error', goal, stage='internal',
+                                   reason=f'{type(e).__name__}: {e}'))
 
-    def run(self):
-        """Plan goals until stopped."""
-        while not self.stopped.is_set():
-            goal = self.queue.get(POLL_S * 4)
-            if goal is None:
-                continue
-            try:
-                self.handle(goal)
-            except Exception as e:  # the worker must outlive any goal
-                if not self.stopped.is_set():
-                    self.publish_status(status('error', goal, stage='internal',
-                                               reason=f'{type(e).__name__}: {e}'))
-            finally:
-                self.queue.done()
+    def item_done(self, goal):
+        """Free the goal's place in the queue."""
+        self.queue.done()
 
     def wait_for_execution(self):
         """Sleep until the previous plan's execution (plus ``settle_s``) is over."""

@@ -45,7 +45,17 @@ def test_recorder_records_and_survives_sigkill(probe, tmp_path):
             pub_img.publish(img)
             time.sleep(0.05)
         pub_ep.publish(String(data=json.dumps(dict(marker, phase='end', success=True))))
-        time.sleep(1.0)  # several flush periods
+        # Wait (a loaded machine may delay the recorder) until a flush has put the end marker on
+        # disk, then kill the recorder: everything flushed must survive SIGKILL.
+
+        def on_disk():
+            topics = [topic for topic, _, _ in bags.read_messages(
+                path, topics=['/joint_states', '/task/episode'])]
+            return topics.count('/joint_states') == 40 and topics.count('/task/episode') == 2
+
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and not on_disk():
+            time.sleep(0.2)
         out = stop(rec, signal.SIGKILL)
     finally:
         stop(rec, signal.SIGKILL)

@@ -1,11 +1,24 @@
-"""``fep bench plan``: seconds per plan and peak memory of the active-inference planner.
+"""``fep bench plan``: seconds per plan and peak memory of the planner, and a quality check.
 
-A randomly initialised model of a preset (no checkpoint needed: the cost of a plan does not
-depend on the weights) plans one goal from a synthetic first observation with the planner's
-defaults (5 samples x 50 iterations, one batch).  One short warm-up plan (1 iteration) runs
-first, so that one-off allocations and kernel selection are not counted; then ``repeats`` whole
-plans are timed.  Peak memory: the process's peak resident set on CPU (``ru_maxrss``, which
-includes the model and the Python runtime), the peak CUDA allocation on a GPU.
+Timing (``bench``): a randomly initialised model of a preset (or a checkpoint's model with
+``checkpoint``) plans one goal from a synthetic first observation, 5 samples per iteration in one
+batch, with the planner's defaults (``inference``: start from the model's prior and the trained
+PBs, stop when L^g has stopped improving, at most 50 iterations).  ``compare`` also times the
+settings of the planner before issue 9 (``OLD``: A = 0, PB = 0, all 50 iterations), each
+timed plan of one alternating with one of the other in the same process, so that both see the
+same load.  One short warm-up plan (1 iteration) runs first, so that one-off allocations and
+kernel selection are not counted.  Peak memory: the process's peak resident set on CPU
+(``ru_maxrss``, which includes the model and the Python runtime), the peak CUDA allocation on a
+GPU.
+
+Quality (``quality``): a fixed set of scenes, the first observation of every ``stride``-th demo
+of a bag (default ``bags/sample``: 40 demos, one per cell), planned with a trained checkpoint
+(default the shipped one) with the old and the new settings, all goals of a setting in one
+batch; for each setting the mean best L^g, its terms, the proprioceptive error of the plan
+against the demonstrator's joints of the same scene (mean absolute error of normalised joints,
+steps 1..T-1, as ``fep evaluate``), the iterations run and the seconds; optionally the same for
+descriptions of those demos (accuracy of the inferred sentence).  Task success needs the
+simulator: ``fep evaluate`` measures it.
 """
 
 import os
@@ -18,43 +31,62 @@ import numpy as np
 
 BENCH_GOAL = 'put red on green .'
 BENCH_SEED = 0
+# The planner's settings before issue 9: zeros to start, every iteration run.
+OLD = {'start': 'zero', 'patience': 0}
+SETTINGS = {'new': {}, 'old': OLD}
+QUALITY_BAGS = os.path.join('bags', 'sample')
+QUALITY_STRIDE = 5
+
+
+def _opts(device, samples, threads, seed=BENCH_SEED):
+    from fep_language_robot.inference import DEFAULT_SAMPLES
+    return dict(device=device, samples=samples or DEFAULT_SAMPLES, seed=seed, threads=threads)
 
 
 def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1, threads=None,
-          overrides=None):
-    """Time whole plans of a random model of ``preset``; return the figures as a dict."""
+          overrides=None, compare=False, checkpoint=None):
+    """Time whole plans of a model of ``preset`` (or ``checkpoint``); return a dict of figures."""
     import torch
 
-    from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Planner,
-                                              pick_device)
+    from fep_language_robot.inference import DEFAULT_ITERATIONS, Planner, pick_device
     from fep_language_robot.joints import JOINT_LIMITS
     from fep_language_robot.model.config import load_config
     from fep_language_robot.model.network import Model
 
-    cfg = load_config(preset, overrides)
-    torch.manual_seed(BENCH_SEED)
-    model = Model(cfg)
     dev = pick_device(device)
     iterations = iterations or DEFAULT_ITERATIONS
-    samples = samples or DEFAULT_SAMPLES
-    opts = dict(model=model, joint_ranges=JOINT_LIMITS, device=str(dev), samples=samples,
-                seed=BENCH_SEED, threads=threads)
+    opts = _opts(str(dev), samples, threads)
+    if checkpoint is None:
+        cfg = load_config(preset, overrides)
+        torch.manual_seed(BENCH_SEED)
+        model = Model(cfg)
+        opts.update(model=model, joint_ranges=JOINT_LIMITS)
+        warm = Planner(iterations=1, **opts)
+    else:
+        warm = Planner(checkpoint, iterations=1, **opts)
+        model, cfg, preset = warm.model, warm.cfg, os.fspath(checkpoint)
+        opts.update(model=model, joint_ranges=warm.joint_ranges)
     rng = np.random.default_rng(BENCH_SEED)
     frame0 = rng.integers(0, 256, (1, cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
     q0 = JOINT_LIMITS.mean(axis=1)[None]
-    Planner(iterations=1, **opts).plan([BENCH_GOAL], frame0, q0)
-    planner = Planner(iterations=iterations, **opts)
+    warm.plan([BENCH_GOAL], frame0, q0)
+    names = list(SETTINGS) if compare else ['new']
+    planners = {name: Planner(iterations=iterations, **opts, **SETTINGS[name]) for name in names}
+    if checkpoint is not None:  # the trained PBs of the checkpoint's table
+        for p in planners.values():
+            p.trained_pb = warm.trained_pb
     if dev.type == 'cuda':
         torch.cuda.synchronize(dev)
         torch.cuda.reset_peak_memory_stats(dev)
-    times = []
+    times = {name: [] for name in names}
+    plans = {}
     for _ in range(int(repeats)):
-        t = time.perf_counter()
-        plan = planner.plan([BENCH_GOAL], frame0, q0)[0]
-        if dev.type == 'cuda':
-            torch.cuda.synchronize(dev)
-        times.append(time.perf_counter() - t)
-    seconds = float(np.median(times))
+        for name in names:  # interleaved: old and new see the same load
+            t = time.perf_counter()
+            plans[name] = planners[name].plan([BENCH_GOAL], frame0, q0)[0]
+            if dev.type == 'cuda':
+                torch.cuda.synchronize(dev)
+            times[name].append(time.perf_counter() - t)
     if dev.type == 'cuda':
         peak_mb = torch.cuda.max_memory_allocated(dev) / 2 ** 20
         memory = 'peak CUDA allocation'
@@ -63,24 +95,129 @@ def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1,
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         memory = 'peak resident set of the process'
         name = platform.processor() or platform.machine()
-    return {'preset': preset, 'device': str(dev), 'device_name': name,
-            'threads': torch.get_num_threads() if dev.type == 'cpu' else None,
-            'parameters': sum(p.numel() for p in model.parameters()),
-            'iterations': iterations, 'samples': samples, 'goals': 1, 'repeats': int(repeats),
-            'seconds_per_plan': round(seconds, 3),
-            'seconds_per_iteration': round(seconds / iterations, 4),
-            'all_seconds': [round(s, 3) for s in times],
-            'peak_memory_mb': round(peak_mb, 1), 'memory': memory,
-            'loss': round(plan.loss, 4), 'torch': torch.__version__,
-            'python': sys.version.split()[0], 'cpus': os.cpu_count(),
-            'load_average': [round(x, 2) for x in os.getloadavg()]}
+
+    def figures(key):
+        seconds = float(np.median(times[key]))
+        plan = plans[key]
+        return {'seconds_per_plan': round(seconds, 3), 'iterations_run': plan.iterations,
+                'seconds_per_iteration': round(seconds / plan.iterations, 4),
+                'all_seconds': [round(s, 3) for s in times[key]], 'loss': round(plan.loss, 4)}
+    r = {'preset': preset, 'device': str(dev), 'device_name': name,
+         'threads': torch.get_num_threads() if dev.type == 'cpu' else None,
+         'parameters': sum(p.numel() for p in model.parameters()),
+         'iterations': iterations, 'samples': planners['new'].samples, 'goals': 1,
+         'repeats': int(repeats), **figures('new'),
+         'peak_memory_mb': round(peak_mb, 1), 'memory': memory, 'torch': torch.__version__,
+         'python': sys.version.split()[0], 'cpus': os.cpu_count(),
+         'load_average': [round(x, 2) for x in os.getloadavg()]}
+    if compare:
+        r['old'] = figures('old')
+        r['speedup'] = round(r['old']['seconds_per_plan'] / r['seconds_per_plan'], 2)
+    return r
+
+
+def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='auto',
+            iterations=None, samples=None, threads=None, describe=False):
+    """Plan fixed scenes of ``bags`` with the old and the new settings; return the figures.
+
+    ``describe``: also describe the demos of those scenes with both settings (accuracy, free
+    energy, iterations, seconds).
+    """
+    from fep_language_robot.data import load_bags
+    from fep_language_robot.inference import DEFAULT_ITERATIONS, Describer, Planner
+    from fep_language_robot.joints import denormalise, normalise
+
+    if not os.path.exists(bags):
+        raise ValueError(f'quality check: no bags at {bags} (run from the repository root or '
+                         'pass --bags)')
+    if int(stride) < 1:
+        raise ValueError(f'--stride must be at least 1, got {stride}')
+    opts = _opts(device, samples, threads)
+    iterations = iterations or DEFAULT_ITERATIONS
+    planners = {'new': Planner(checkpoint, iterations=iterations, **opts)}
+    first = planners['new']
+    planners['old'] = Planner(model=first.model, joint_ranges=first.joint_ranges,
+                              iterations=iterations, **opts, **OLD)
+    data = load_bags(bags, T=first.T, image_size=first.image_size,
+                     joint_ranges=first.joint_ranges)
+    idx = list(range(0, len(data), int(stride)))
+    goals = [data.sentences[i] for i in idx]
+    frames0 = data.frames[idx, 0].permute(0, 2, 3, 1).numpy()
+    q0 = denormalise(data.joints[idx, 0].double().numpy(), first.joint_ranges)
+    out = {'checkpoint': first.checkpoint, 'bags': bags, 'scenes': len(idx),
+           'goals': goals, 'iterations': iterations, 'samples': first.samples,
+           'load_average': [round(x, 2) for x in os.getloadavg()]}
+    for name in ('old', 'new'):
+        planner = planners[name]
+        t = time.perf_counter()
+        plans = planner.plan(goals, frames0, q0)
+        seconds = time.perf_counter() - t
+        prop = [float(np.mean(np.abs(normalise(p.joints[1:], planner.joint_ranges)
+                                     - data.joints[i, 1:].double().numpy())))
+                for p, i in zip(plans, idx)]
+        out[name] = {
+            'settings': {'start': planner.start, 'patience': planner.patience},
+            'seconds': round(seconds, 2), 'seconds_per_goal': round(seconds / len(idx), 2),
+            'loss': round(float(np.mean([p.loss for p in plans])), 4),
+            'terms': {k: round(float(np.mean([p.terms[k] for p in plans])), 4)
+                      for k in plans[0].terms},
+            'proprio_error': round(float(np.mean(prop)), 4),
+            'iterations_run': round(float(np.mean([p.iterations for p in plans])), 1),
+            'per_scene': [{'sentence': g, 'loss': round(p.loss, 4), 'proprio_error': round(e, 4),
+                           'iterations': p.iterations}
+                          for g, p, e in zip(goals, plans, prop)]}
+    if describe:
+        frames = data.frames[idx].permute(0, 1, 3, 4, 2).numpy()
+        joints = denormalise(data.joints[idx].double().numpy(), first.joint_ranges)
+        for name in ('old', 'new'):
+            describer = Describer(model=first.model, joint_ranges=first.joint_ranges,
+                                  iterations=iterations, **opts, **SETTINGS[name])
+            t = time.perf_counter()
+            descs = describer.describe(frames, joints)
+            seconds = time.perf_counter() - t
+            out[name]['describe'] = {
+                'seconds_per_sequence': round(seconds / len(idx), 2),
+                'loss': round(float(np.mean([d.loss for d in descs])), 4),
+                'accuracy': round(float(np.mean([d.sentence == g
+                                                 for d, g in zip(descs, goals)])), 3),
+                'iterations_run': round(float(np.mean([len(d.history) for d in descs])), 1),
+                'sentences': [d.sentence for d in descs]}
+    out['load_average_end'] = [round(x, 2) for x in os.getloadavg()]
+    return out
 
 
 def format_result(r):
-    """Return the one-line summary printed by ``fep bench plan``."""
-    return (f'{r["preset"]} preset ({r["parameters"] / 1e6:.2f} M parameters) on '
+    """Return the summary printed by ``fep bench plan``."""
+    line = (f'{r["preset"]} ({r["parameters"] / 1e6:.2f} M parameters) on '
             f'{r["device"]} ({r["device_name"]}, threads {r["threads"]}): '
             f'{r["seconds_per_plan"]:.2f} s per plan ({r["samples"]} samples x '
-            f'{r["iterations"]} iterations, {r["seconds_per_iteration"] * 1000:.1f} ms per '
-            f'iteration), {r["memory"]} {r["peak_memory_mb"]:.0f} MB; load average '
-            f'{r["load_average"][0]}')
+            f'{r["iterations_run"]} of at most {r["iterations"]} iterations, '
+            f'{r["seconds_per_iteration"] * 1000:.1f} ms per iteration), {r["memory"]} '
+            f'{r["peak_memory_mb"]:.0f} MB; load average {r["load_average"][0]}')
+    if 'old' in r:
+        o = r['old']
+        line += (f'\nold settings (A = 0, PB = 0, all iterations): {o["seconds_per_plan"]:.2f} s '
+                 f'per plan ({o["iterations_run"]} iterations); speed-up {r["speedup"]}x')
+    return line
+
+
+def format_quality(q):
+    """Return the quality check as a small text table."""
+    rows = [f'quality check: {q["scenes"]} scenes of {q["bags"]}, {q["checkpoint"]}, '
+            f'{q["samples"]} samples, at most {q["iterations"]} iterations, load '
+            f'{q["load_average"][0]}-{q["load_average_end"][0]}',
+            f'{"settings":<9}{"L^g":>8}{"language":>10}{"binding":>9}{"kl":>8}'
+            f'{"proprio":>9}{"iters":>7}{"s/goal":>8}']
+    for name in ('old', 'new'):
+        s = q[name]
+        t = s['terms']
+        rows.append(f'{name:<9}{s["loss"]:>8.3f}{t["language"]:>10.3f}{t["binding"]:>9.3f}'
+                    f'{t["kl"]:>8.4f}{s["proprio_error"]:>9.4f}{s["iterations_run"]:>7.1f}'
+                    f'{s["seconds_per_goal"]:>8.2f}')
+    if 'describe' in q['new']:
+        rows.append(f'{"describe":<9}{"F":>8}{"accuracy":>10}{"iters":>9}{"s/seq":>8}')
+        for name in ('old', 'new'):
+            d = q[name]['describe']
+            rows.append(f'{name:<9}{d["loss"]:>8.3f}{d["accuracy"]:>10.3f}'
+                        f'{d["iterations_run"]:>9.1f}{d["seconds_per_sequence"]:>8.2f}')
+    return '\n'.join(rows)

@@ -119,15 +119,27 @@ def cmd_bench_train(args):
 
 
 def cmd_bench_plan(args):
-    """Time whole plans of a random model of a preset; print seconds per plan and memory."""
-    from fep_language_robot.bench_plan import bench, format_result
+    """Time plans (new and, with --compare, old settings); with --quality, the quality check."""
+    from fep_language_robot.bench_plan import bench, format_quality, format_result, quality
+    from fep_language_robot.checkpoint import CheckpointError
     from fep_language_robot.model.config import ConfigError
     try:
-        r = bench(args.preset, device=args.device, repeats=args.repeats, threads=args.threads,
-                  overrides=args.set or [])
-    except (ConfigError, ValueError) as e:
+        r = bench(args.preset, device=args.device, iterations=args.iterations,
+                  samples=args.samples, repeats=args.repeats, threads=args.threads,
+                  overrides=args.set or [], compare=args.compare, checkpoint=args.checkpoint)
+        if args.quality:
+            r['quality'] = quality(args.quality_checkpoint, bags=args.bags, stride=args.stride,
+                                   device=args.device, iterations=args.iterations,
+                                   samples=args.samples, threads=args.threads,
+                                   describe=args.describe)
+    except (ConfigError, CheckpointError, ValueError) as e:
         raise CliError(str(e))
-    print(json.dumps(r) if args.json else format_result(r))
+    if args.json:
+        print(json.dumps(r))
+        return
+    print(format_result(r))
+    if args.quality:
+        print(format_quality(r['quality']))
 
 
 def cmd_evaluate(args):
@@ -224,15 +236,33 @@ def build_parser():
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_train)
 
-    p = bench.add_parser('plan', help='seconds per plan (5 samples x 50 iterations)',
+    p = bench.add_parser('plan', help='seconds per plan, old and new settings, quality check',
                          description='Plan one goal with a randomly initialised model of a '
-                                     'preset (5 samples x 50 iterations, one batch) and report '
-                                     'seconds per plan and peak memory.')
+                                     'preset (5 samples per iteration, one batch, at most 50 '
+                                     'iterations) and report seconds per plan and peak '
+                                     'memory; optionally the old settings alongside and a '
+                                     'quality check on fixed scenes.')
     p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
     p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
     p.add_argument('--repeats', type=int, default=1, help='timed plans (median; default 1)')
     p.add_argument('--threads', type=int, help='torch CPU threads (default 1, see README)')
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--iterations', type=int, help='most iterations per plan (default 50)')
+    p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
+    p.add_argument('--checkpoint', help='time this checkpoint\'s model instead of a random one')
+    p.add_argument('--compare', action='store_true',
+                   help='also time the old settings (A = 0, PB = 0, every iteration), '
+                        'interleaved with the new')
+    p.add_argument('--quality', action='store_true',
+                   help='also plan fixed scenes of --bags with old and new settings and '
+                        'report L^g and proprioceptive error side by side')
+    p.add_argument('--describe', action='store_true',
+                   help='quality check: also describe the demos of its scenes, old and new')
+    p.add_argument('--quality-checkpoint', help='checkpoint of the quality check (default: '
+                                                'the shipped one)')
+    p.add_argument('--bags', default='bags/sample', help='bags of the quality check')
+    p.add_argument('--stride', type=int, default=5,
+                   help='quality check: every N-th demo of the bags (default 5: 8 scenes)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_plan)
 

@@ -29,9 +29,23 @@ best iteration is the one with the smallest of that loss (the sentence is never 
 sentence is decoded from the language LSTM with the best PB: the most probable word at each of
 the 5 steps; ``confidence`` is the product of the 5 word probabilities.
 
-Variables start at A = 0 (posterior mean 0), A_sigma = the checkpoint's ``a_sigma_init`` and
-PB = 0 (a choice: no information from the training table enters).  Seeds: the same seed, inputs
-and options give the same result on the same machine.
+Where the variables start (``start``):
+
+- ``'model'`` (the default): from what the model knows.  PB starts at the mean of the trained PBs
+  of the goal sentence in the checkpoint's table (zeros for a sentence it was not trained on).
+  One rollout with the posterior means (no gradient) gives the prior of every step, and A starts
+  at it: ``a_mu = atanh(mu_p)``, ``a_sigma = log(sigma_p)`` (posterior = prior, so the KL starts
+  near zero); a second such rollout from that A gives PB-tilde.  Then PB alone is fitted to the
+  goal terms that need no rollout, ``language_weight * L_S(PB) + k * |PB-tilde - PB|^2`` with
+  PB-tilde held fixed (``PB_STEPS`` Adam steps of the 5-word language LSTM).  A description's PB
+  starts at the mean PB-tilde (the minimiser of its binding term; no sentence is known).
+- ``'zero'``: A = 0 (posterior mean 0), A_sigma = the checkpoint's ``a_sigma_init``, PB = 0.
+
+Stopping (``patience``): a sequence stops once its best loss has not improved by more than
+``tol`` (relative) for ``patience`` iterations in a row (its best is kept; the loop ends when
+all have stopped); ``patience=0`` runs all ``iterations``.  The old settings
+(``start='zero', patience=0``) reproduce the earlier planner exactly.  Seeds: the same seed,
+inputs and options give the same result on the same machine.
 """
 
 import os
@@ -56,6 +70,14 @@ DEFAULT_SAMPLES = 5
 # Adam step size for A and PB (the authors' planner uses 0.15; on the test model of
 # test/test_inference.py 0.02 .. 0.15 reach the same best L^g in 50 iterations, 0.3 a worse one).
 DEFAULT_LR = 0.1
+# Where A and PB start and when the loop stops (see the module doc); measured by the quality
+# check of ``fep bench plan --quality`` (README, "Planning cost").
+DEFAULT_START = 'model'
+STARTS = ('model', 'zero')
+DEFAULT_PATIENCE = 3
+DEFAULT_TOL = 1e-3
+PB_STEPS = 100       # Adam steps of the PB-only fit (the language LSTM alone, no rollout)
+PB_LR = 0.1
 # torch CPU threads for inference (``threads`` option; 0 leaves torch's setting).  Measured on
 # the shared 2-core machine with other jobs running (load 3-5): one paper-preset iteration takes
 # 2.8 s with 1 thread and 40-60 s with 2 (OpenMP threads spinning against the other processes).
@@ -137,12 +159,18 @@ class _Inference:
 
     def __init__(self, checkpoint=None, device='auto', iterations=DEFAULT_ITERATIONS,
                  samples=DEFAULT_SAMPLES, seed=0, lr=DEFAULT_LR, threads=None, model=None,
-                 joint_ranges=None, split=None, sentences=()):
+                 joint_ranges=None, split=None, sentences=(), start=DEFAULT_START,
+                 patience=DEFAULT_PATIENCE, tol=DEFAULT_TOL, table=None):
         if int(iterations) < 1 or int(samples) < 1:
             raise ValueError(f'iterations and samples must be at least 1, got {iterations} '
                              f'and {samples}')
+        if start not in STARTS:
+            raise ValueError(f'start must be one of {", ".join(STARTS)}, got {start!r}')
+        if int(patience) < 0 or float(tol) < 0:
+            raise ValueError(f'patience and tol must not be negative, got {patience} and {tol}')
         self.iterations, self.samples, self.seed = int(iterations), int(samples), int(seed)
         self.lr = float(lr)
+        self.start, self.patience, self.tol = start, int(patience), float(tol)
         self.device = pick_device(device)
         if threads is None and self.device.type == 'cpu':
             threads = DEFAULT_CPU_THREADS
@@ -153,6 +181,7 @@ class _Inference:
             model, _, extras = _load(path, self.device)
             joint_ranges, split = extras['joint_ranges'], extras.get('split')
             sentences = extras.get('sentences') or []
+            table = extras.get('table')
             self.checkpoint = path
         else:  # a model in memory (benchmarks, tests): the caller gives its ranges
             if joint_ranges is None:
@@ -164,6 +193,7 @@ class _Inference:
         self.joint_ranges = np.asarray(torch.as_tensor(joint_ranges).cpu(), dtype=np.float64)
         self.split = split                      # the checkpoint's data split, if recorded
         self.sentences = tuple(sentences)       # the sentences it was trained on
+        self.trained_pb = _sentence_means(table, sentences, self.device)
         self.joint_names = tuple(JOINT_NAMES)
         self.T = int(self.cfg.T)
         self.image_size = int(self.cfg.image_size)
@@ -199,22 +229,40 @@ class _Inference:
         pb = torch.zeros(n, cfg.pb_dim, device=dev, requires_grad=True)
         return a_mu, a_sigma, pb
 
-    def _optimise(self, n, loss_fn, progress):
-        """Minimise ``loss_fn`` over fresh A and PB of ``n`` sequences; keep each one's best.
+    def _prior_start(self, rollout, a_mu, a_sigma):
+        """Return A (a_mu, a_sigma) at the prior of a posterior-mean ``rollout(a_mu, a_sigma)``.
 
-        ``loss_fn(a_mu, a_sigma, pb, eps)`` gets the variables expanded over the samples
-        ((n * samples, ...), sample-major within a sequence) and returns per-sequence losses
-        (n,) and a dict of per-sequence terms.  Return the best variables, losses, terms, the
-        best iteration of each sequence and the loss history (iterations, n).
+        The prior of step t depends on d_{t-1} and so on A; two rollouts (the first from the
+        given A, the second from its prior) bring the posterior close to the prior.
+        """
+        with torch.no_grad():
+            for _ in range(2):
+                out = rollout(a_mu, a_sigma)
+                a_mu = torch.atanh(out.mu_p.clamp(-0.999, 0.999))
+                a_sigma = torch.log(out.sigma_p)
+            return a_mu, a_sigma, rollout(a_mu, a_sigma).pb_tilde
+
+    def _optimise(self, start, loss_fn, progress):
+        """Minimise ``loss_fn`` over A and PB from ``start``; keep each sequence's best.
+
+        ``start``: the initial (a_mu, a_sigma, pb) of the ``n`` sequences.  ``loss_fn(a_mu,
+        a_sigma, pb, eps)`` gets the variables expanded over the samples ((n * samples, ...),
+        sample-major within a sequence) and returns per-sequence losses (n,) and a dict of
+        per-sequence terms.  Return the best variables, losses, terms, the best iteration of
+        each sequence and each one's loss history (a list per sequence: the iterations it ran;
+        with ``patience`` a sequence stops on its own, so a batch equals its goals alone).
         """
         k = self.samples
-        a_mu, a_sigma, pb = self._variables(n)
+        n = start[0].shape[0]
+        a_mu, a_sigma, pb = (v.detach().clone().requires_grad_(True) for v in start)
         opt = torch.optim.Adam([a_mu, a_sigma, pb], lr=self.lr)
         gen = torch.Generator().manual_seed(self.seed)
         best = [v.detach().clone() for v in (a_mu, a_sigma, pb)]
         best_loss = torch.full((n,), float('inf'), device=self.device)
         best_terms, best_iter = None, torch.zeros(n, dtype=torch.long, device=self.device)
         history = []
+        stalled = torch.zeros(n, dtype=torch.long, device=self.device)
+        runs = torch.zeros(n, dtype=torch.long, device=self.device)
         shape = (k, self.cfg.steps, self.cfg.z_dim)
         for it in range(self.iterations):
             # The same noise for every sequence: a batch equals its sequences planned alone.
@@ -225,7 +273,14 @@ class _Inference:
             opt.zero_grad(set_to_none=True)
             losses.sum().backward()
             with torch.no_grad():
-                better = losses < best_loss
+                # A sequence that has stopped keeps its best (the batch goes on for the others).
+                active = stalled < self.patience if self.patience else torch.ones_like(
+                    stalled, dtype=torch.bool)
+                runs += active
+                better = (losses < best_loss) & active
+                gained = torch.isinf(best_loss) | (losses < best_loss
+                                                   - self.tol * best_loss.abs())
+                stalled = torch.where(gained, 0, stalled + 1)
                 best_loss = torch.where(better, losses, best_loss)
                 best_iter = torch.where(better, torch.full_like(best_iter, it), best_iter)
                 for b, v in zip(best, (a_mu, a_sigma, pb)):
@@ -235,18 +290,32 @@ class _Inference:
                 else:
                     for key, t in terms.items():
                         best_terms[key] = torch.where(better, t, best_terms[key])
-            opt.step()
             history.append(losses.detach())
             if progress is not None:
                 progress(it + 1, self.iterations, best_loss.tolist())
+            if self.patience and bool((stalled >= self.patience).all()):
+                break
+            opt.step()
         hist = torch.stack(history).cpu().numpy()
+        runs = runs.cpu().numpy()
         return (best, best_loss.cpu().numpy(), {key: t.cpu().numpy() for key, t in
                                                 best_terms.items()},
-                best_iter.cpu().numpy(), hist)
+                best_iter.cpu().numpy(), [hist[:r, i].tolist() for i, r in enumerate(runs)])
 
     def _mean_over_samples(self, per_row):
         """Average per-row values (n * samples,) over each sequence's samples: (n,)."""
         return per_row.view(-1, self.samples).mean(1)
+
+
+def _sentence_means(table, sentences, device):
+    """Return {sentence: mean trained PB (pb_dim,)} of a checkpoint's table ({} without one)."""
+    if not table or 'pb' not in table or len(sentences) != len(table['pb']):
+        return {}
+    pbs = torch.as_tensor(table['pb'], dtype=torch.float32)
+    rows = {}
+    for i, sentence in enumerate(sentences):
+        rows.setdefault(sentence, []).append(i)
+    return {s: pbs[idx].mean(0).to(device) for s, idx in rows.items()}
 
 
 def _load(path, device):
@@ -283,8 +352,10 @@ class Planner(_Inference):
     """Plan joint trajectories and imagined frames from goal sentences (see the module doc).
 
     Options: ``lr`` (Adam step size, default ``DEFAULT_LR``), ``threads`` (torch CPU threads,
-    default ``DEFAULT_CPU_THREADS`` on CPU; 0 leaves torch's setting), ``model`` +
-    ``joint_ranges`` (plan with a model in memory instead of a checkpoint).
+    default ``DEFAULT_CPU_THREADS`` on CPU; 0 leaves torch's setting), ``start``, ``patience``
+    and ``tol`` (where the variables start and when the loop stops, see the module doc),
+    ``model`` + ``joint_ranges`` (plan with a model in memory instead of a checkpoint; ``table``
+    and ``sentences``, a training table and its sentences, then give the trained PBs).
     """
 
     def plan(self, goals, frames0, joints0, progress=None):
@@ -323,7 +394,7 @@ class Planner(_Inference):
             return terms['language'] + terms['binding'] + terms['kl'], terms
 
         (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
-            n, goal_loss, progress)
+            self._plan_start(tasks, x0, j0, words), goal_loss, progress)
         with torch.no_grad():
             out = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None], sample=False)
         # Decoded joints lie inside the checkpoint's ranges; the clip to the hardware limits
@@ -337,9 +408,30 @@ class Planner(_Inference):
                      frames=np.concatenate([rgb0[i:i + 1], imagined[i]]),
                      dt=self.dt, loss=float(losses[i]),
                      terms={key: float(v[i]) for key, v in terms.items()},
-                     iterations=self.iterations, seconds=seconds,
-                     best_iteration=int(best_iter[i]), history=hist[:, i].tolist())
+                     iterations=len(hist[i]), seconds=seconds,
+                     best_iteration=int(best_iter[i]), history=hist[i])
                 for i, t in enumerate(tasks)]
+
+    def _plan_start(self, tasks, x0, j0, words):
+        """Return the initial (a_mu, a_sigma, pb) of the goals (``start``, see the module doc)."""
+        a_mu, a_sigma, pb = self._variables(len(tasks))
+        if self.start == 'zero':
+            return a_mu, a_sigma, pb
+        cfg = self.cfg
+        pb = torch.stack([self.trained_pb.get(t.sentence, pb[i].detach())
+                          for i, t in enumerate(tasks)])
+        a_mu, a_sigma, pb_tilde = self._prior_start(
+            lambda m, s: self.model.rollout(m, s, pb, x0[:, None], j0[:, None], sample=False),
+            a_mu.detach(), a_sigma.detach())
+        pb = pb.clone().requires_grad_(True)
+        opt = torch.optim.Adam([pb], lr=PB_LR)
+        for _ in range(PB_STEPS):  # the goal terms that need no rollout
+            loss = (cfg.language_weight * L.language_error(self.model.language(pb), words)
+                    + cfg.k * L.binding_error(pb_tilde, pb)).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        return a_mu, a_sigma, pb.detach()
 
 
 class Describer(_Inference):
@@ -385,7 +477,14 @@ class Describer(_Inference):
             terms = {key: self._mean_over_samples(v) for key, v in terms.items()}
             return sum(terms.values()), terms
 
-        (_, _, pb), losses, terms, best_iter, hist = self._optimise(n, obs_loss, progress)
+        start = self._variables(n)
+        if self.start == 'model':
+            a_mu, a_sigma, pb_tilde = self._prior_start(
+                lambda m, s: self.model.rollout(m, s, start[2], x, j, obs_ratio=self.obs_ratio,
+                                                sample=False),
+                start[0].detach(), start[1].detach())
+            start = a_mu, a_sigma, pb_tilde.mean(1)
+        (_, _, pb), losses, terms, best_iter, hist = self._optimise(start, obs_loss, progress)
         with torch.no_grad():
             probs = torch.softmax(self.model.language(pb), -1).cpu().numpy()
         seconds = time.perf_counter() - started
@@ -403,5 +502,5 @@ class Describer(_Inference):
                                    loss=float(losses[i]), seconds=seconds,
                                    terms={key: float(v[i]) for key, v in terms.items()},
                                    best_iteration=int(best_iter[i]),
-                                   history=hist[:, i].tolist()))
+                                   history=hist[i]))
         return out

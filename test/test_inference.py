@@ -91,7 +91,8 @@ def test_planning_sees_only_the_first_observation(trained):
     planner.model.rollout = spy
     frames0, q0 = first_observation(data)
     planner.plan([SENTENCES[0]], frames0[:1], q0[:1])
-    assert len(seen) == FAST['iterations'] + 1      # every iteration, then the final plan
+    # 3 posterior-mean rollouts of the start, every iteration, then the final plan.
+    assert len(seen) == 3 + FAST['iterations'] + 1
     assert all(k_f == 1 and k_j == 1 for k_f, k_j, _ in seen)
     with pytest.raises(ValueError, match='frames0'):   # a whole sequence is refused
         planner.plan([SENTENCES[0]], data.frames[:1].permute(0, 1, 3, 4, 2).numpy(), q0[:1])
@@ -100,7 +101,7 @@ def test_planning_sees_only_the_first_observation(trained):
 @pytest.mark.timeout(120)
 def test_best_iteration_is_the_smallest_goal_loss(trained):
     path, data = trained
-    planner = Planner(path, iterations=8, samples=3, device='cpu', seed=1)
+    planner = Planner(path, iterations=8, samples=3, device='cpu', seed=1, patience=0)
     frames0, q0 = first_observation(data)
     reports = []
     plan = planner.plan([SENTENCES[1]], frames0[1:2], q0[1:2],
@@ -135,14 +136,78 @@ def test_batch_equals_goals_one_by_one_and_seeds_repeat(trained):
     assert all(a.history != b.history for a, b in zip(batch, other))
 
 
+@pytest.mark.timeout(120)
+def test_early_stop_per_goal_keeps_batch_equal_to_alone(trained):
+    """A goal stops once its best L^g stalls for ``patience`` iterations, alone or in a batch."""
+    path, data = trained
+    planner = Planner(path, iterations=12, samples=2, device='cpu', patience=2, tol=0.05)
+    frames0, q0 = first_observation(data)
+    goals = [SENTENCES[0], SENTENCES[1]]
+    batch = planner.plan(goals, frames0[:2], q0[:2])
+    for i, plan in enumerate(batch):
+        hist = np.array(plan.history)
+        assert plan.iterations == len(hist) and plan.best_iteration == int(np.argmin(hist))
+        if len(hist) < 12:  # stopped: the last 2 iterations gained less than 5 % each
+            for j in (len(hist) - 2, len(hist) - 1):
+                assert hist[j] >= hist[:j].min() * 0.95
+        alone = planner.plan([goals[i]], frames0[i:i + 1], q0[i:i + 1])[0]
+        assert alone.iterations == plan.iterations
+        assert alone.loss == pytest.approx(plan.loss, rel=1e-4)
+        np.testing.assert_allclose(alone.joints, plan.joints, atol=1e-4)
+    assert min(p.iterations for p in batch) < 12   # the tolerance makes at least one stop
+
+
+def test_model_start_is_the_prior_and_the_fitted_trained_pb(trained):
+    """start='model': PB from the table's mean PB of the sentence, refitted; A at the prior."""
+    import torch
+    from fep_language_robot.model import loss as L
+    from fep_language_robot.language import encode, parse
+    path, data = trained
+    new = Planner(path, device='cpu')
+    old = Planner(path, device='cpu', start='zero', patience=0)
+    ckpt = torch.load(path, weights_only=True)
+    rows = [i for i, s in enumerate(ckpt['sentences']) if s == SENTENCES[0]]
+    torch.testing.assert_close(new.trained_pb[SENTENCES[0]], ckpt['table']['pb'][rows].mean(0))
+    frames0, q0 = first_observation(data)
+    _, x0 = new._frames(frames0[:1])
+    _, j0 = new._joints(q0[:1])
+    tasks = [parse(SENTENCES[0])]
+    words = torch.as_tensor(np.stack([encode(t) for t in tasks]))
+    cfg = new.cfg
+
+    def goal_terms(start):
+        a_mu, a_sigma, pb = start
+        with torch.no_grad():
+            out = new.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None], sample=False)
+            return (L.kl_term(out, cfg.w, cfg.w_first).item(),
+                    (cfg.language_weight * L.language_error(out.word_logits, words)
+                     + cfg.k * L.binding_error(out.pb_tilde, pb)).item())
+    kl_new, goal_new = goal_terms(new._plan_start(tasks, x0, j0, words))
+    kl_old, goal_old = goal_terms(old._plan_start(tasks, x0, j0, words))
+    table_pb = new.trained_pb[SENTENCES[0]][None]
+    a_mu, a_sigma, _ = new._plan_start(tasks, x0, j0, words)
+    _, goal_table = goal_terms((a_mu, a_sigma, table_pb))
+    assert kl_new < 0.1 * kl_old, (kl_new, kl_old)
+    assert goal_new < goal_table and goal_new < goal_old, (goal_new, goal_table, goal_old)
+    with pytest.raises(ValueError, match='start'):
+        Planner(path, device='cpu', start='random')
+
+
 @pytest.mark.timeout(180)
 def test_planning_lowers_the_goal_loss_of_a_trained_model(trained):
     """On the model trained on two sentences, 30 iterations beat the starting point."""
     path, data = trained
-    planner = Planner(path, iterations=30, samples=5, device='cpu')
+    planner = Planner(path, iterations=30, samples=5, device='cpu', start='zero', patience=0)
     frames0, q0 = first_observation(data)
-    for plan in planner.plan(list(SENTENCES), frames0[:2], q0[:2]):
+    old = planner.plan(list(SENTENCES), frames0[:2], q0[:2])
+    for plan in old:
         assert plan.loss < 0.95 * plan.history[0], plan.history
+    # The defaults (the model's start, early stop) do at least as well in fewer iterations.
+    new = Planner(path, iterations=30, samples=5, device='cpu').plan(list(SENTENCES),
+                                                                     frames0[:2], q0[:2])
+    for plan, ref in zip(new, old):
+        assert plan.loss <= ref.loss * 1.05, (plan.history, ref.history)
+        assert plan.iterations < 30
 
 
 def test_bad_sentences_raise_before_any_work(trained):
@@ -224,9 +289,31 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
 def test_fep_bench_plan_json():
     proc = subprocess.run(
         [sys.executable, '-m', 'fep_language_robot.cli', 'bench', 'plan', '--preset', 'cpu',
-         '--set', 'T=5', '--device', 'cpu', '--json'],
+         '--set', 'T=5', '--device', 'cpu', '--compare', '--json'],
         cwd=ROOT, capture_output=True, text=True, timeout=110)
     assert proc.returncode == 0, proc.stderr
     r = json.loads(proc.stdout)
     assert r['preset'] == 'cpu' and r['iterations'] == 50 and r['samples'] == 5
     assert r['seconds_per_plan'] > 0 and r['peak_memory_mb'] > 0 and r['device'] == 'cpu'
+    assert 1 <= r['iterations_run'] <= 50 and r['old']['iterations_run'] == 50
+    assert r['speedup'] == pytest.approx(r['old']['seconds_per_plan'] / r['seconds_per_plan'],
+                                         rel=0.01)
+
+
+@pytest.mark.timeout(120)
+def test_quality_check_plans_fixed_scenes_old_and_new(trained):
+    from fep_language_robot.bench_plan import format_quality, quality
+    path, _ = trained
+    q = quality(path, bags=str(ROOT / 'bags' / 'sample'), stride=20, device='cpu',
+                iterations=3, samples=2, describe=True)
+    assert q['scenes'] == 2 and q['goals'] == ['grasp red .', 'move blue back .']
+    assert q['old']['iterations_run'] == 3 and q['old']['settings']['start'] == 'zero'
+    for name in ('old', 'new'):
+        rows = q[name]['per_scene']
+        assert q[name]['loss'] == pytest.approx(np.mean([r['loss'] for r in rows]), abs=1e-3)
+        assert all(0 <= r['proprio_error'] <= 1 for r in rows)
+        assert 0 <= q[name]['describe']['accuracy'] <= 1
+    assert q['old']['describe']['iterations_run'] == 3
+    assert 'L^g' in format_quality(q) and 'accuracy' in format_quality(q)
+    with pytest.raises(ValueError, match='no bags'):
+        quality(path, bags='/nonexistent', device='cpu')

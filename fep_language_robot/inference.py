@@ -33,12 +33,13 @@ Where the variables start (``start``):
 
 - ``'model'`` (the default): from what the model knows.  PB starts at the mean of the trained PBs
   of the goal sentence in the checkpoint's table (zeros for a sentence it was not trained on).
-  One rollout with the posterior means (no gradient) gives the prior of every step, and A starts
-  at it: ``a_mu = atanh(mu_p)``, ``a_sigma = log(sigma_p)`` (posterior = prior, so the KL starts
-  near zero); a second such rollout from that A gives PB-tilde.  Then PB alone is fitted to the
-  goal terms that need no rollout, ``language_weight * L_S(PB) + k * |PB-tilde - PB|^2`` with
-  PB-tilde held fixed (``PB_STEPS`` Adam steps of the 5-word language LSTM).  A description's PB
-  starts at the mean PB-tilde (the minimiser of its binding term; no sentence is known).
+  A rollout with the posterior means (no gradient) gives the prior of every step, and A is set
+  to it: ``a_mu = atanh(mu_p)``, ``a_sigma = log(sigma_p)``; twice, since the prior depends on
+  A through d (posterior close to prior: the KL starts near zero).  A third such rollout from
+  that A gives PB-tilde.  Then PB alone is fitted to the goal terms that need no rollout,
+  ``language_weight * L_S(PB) + k * |PB-tilde - PB|^2`` with PB-tilde held fixed (``PB_STEPS``
+  Adam steps of the 5-word language LSTM; the best PB of each goal is kept).  A description's
+  PB starts at the mean PB-tilde (the minimiser of its binding term; no sentence is known).
 - ``'zero'``: A = 0 (posterior mean 0), A_sigma = the checkpoint's ``a_sigma_init``, PB = 0.
 
 Stopping (``patience``): a sequence stops once its best loss has not improved by more than
@@ -76,7 +77,7 @@ DEFAULT_START = 'model'
 STARTS = ('model', 'zero')
 DEFAULT_PATIENCE = 3
 DEFAULT_TOL = 1e-3
-PB_STEPS = 100       # Adam steps of the PB-only fit (the language LSTM alone, no rollout)
+PB_STEPS = 300       # Adam steps of the PB-only fit (the language LSTM alone, no rollout)
 PB_LR = 0.1
 # torch CPU threads for inference (``threads`` option; 0 leaves torch's setting).  Measured on
 # the shared 2-core machine with other jobs running (load 3-5): one paper-preset iteration takes
@@ -423,15 +424,20 @@ class Planner(_Inference):
         a_mu, a_sigma, pb_tilde = self._prior_start(
             lambda m, s: self.model.rollout(m, s, pb, x0[:, None], j0[:, None], sample=False),
             a_mu.detach(), a_sigma.detach())
+        best_pb, best = pb.clone(), torch.full((len(tasks),), float('inf'), device=self.device)
         pb = pb.clone().requires_grad_(True)
         opt = torch.optim.Adam([pb], lr=PB_LR)
-        for _ in range(PB_STEPS):  # the goal terms that need no rollout
+        for _ in range(PB_STEPS + 1):  # the goal terms that need no rollout; keep each best
             loss = (cfg.language_weight * L.language_error(self.model.language(pb), words)
-                    + cfg.k * L.binding_error(pb_tilde, pb)).sum()
+                    + cfg.k * L.binding_error(pb_tilde, pb))
+            with torch.no_grad():
+                better = loss < best
+                best = torch.where(better, loss, best)
+                best_pb = torch.where(better[:, None], pb, best_pb)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            loss.sum().backward()
             opt.step()
-        return a_mu, a_sigma, pb.detach()
+        return a_mu, a_sigma, best_pb.detach()
 
 
 class Describer(_Inference):

@@ -7,7 +7,9 @@ PBs, stop when L^g has stopped improving, at most 50 iterations).  ``compare`` a
 settings of the planner before issue 9 (``OLD``: A = 0, PB = 0, all 50 iterations), each
 timed plan of one alternating with one of the other in the same process, so that both see the
 same load.  One short warm-up plan (1 iteration) runs first, so that one-off allocations and
-kernel selection are not counted.  Peak memory: the process's peak resident set on CPU
+kernel selection are not counted.  Besides wall time the process's CPU time is reported
+(``time.process_time``, all threads): on a CPU shared with other jobs it counts the work, not
+the waiting.  Peak memory: the process's peak resident set on CPU
 (``ru_maxrss``, which includes the model and the Python runtime), the peak CUDA allocation on a
 GPU.
 
@@ -79,14 +81,16 @@ def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1,
         torch.cuda.synchronize(dev)
         torch.cuda.reset_peak_memory_stats(dev)
     times = {name: [] for name in names}
+    cpu = {name: [] for name in names}
     plans = {}
     for _ in range(int(repeats)):
         for name in names:  # interleaved: old and new see the same load
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             plans[name] = planners[name].plan([BENCH_GOAL], frame0, q0)[0]
             if dev.type == 'cuda':
                 torch.cuda.synchronize(dev)
             times[name].append(time.perf_counter() - t)
+            cpu[name].append(time.process_time() - c)
     if dev.type == 'cuda':
         peak_mb = torch.cuda.max_memory_allocated(dev) / 2 ** 20
         memory = 'peak CUDA allocation'
@@ -101,6 +105,7 @@ def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1,
         plan = plans[key]
         return {'seconds_per_plan': round(seconds, 3), 'iterations_run': plan.iterations,
                 'seconds_per_iteration': round(seconds / plan.iterations, 4),
+                'cpu_seconds_per_plan': round(float(np.median(cpu[key])), 3),
                 'all_seconds': [round(s, 3) for s in times[key]], 'loss': round(plan.loss, 4)}
     r = {'preset': preset, 'device': str(dev), 'device_name': name,
          'threads': torch.get_num_threads() if dev.type == 'cpu' else None,
@@ -117,11 +122,13 @@ def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1,
 
 
 def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='auto',
-            iterations=None, samples=None, threads=None, describe=False):
+            iterations=None, samples=None, threads=None, describe=False, scenes=None,
+            settings=('old', 'new')):
     """Plan fixed scenes of ``bags`` with the old and the new settings; return the figures.
 
-    ``describe``: also describe the demos of those scenes with both settings (accuracy, free
-    energy, iterations, seconds).
+    ``scenes``: episode indices of the bags (default every ``stride``-th); ``settings``: which
+    of ``SETTINGS`` to run.  ``describe``: also describe the demos of those scenes (accuracy,
+    free energy, iterations, seconds).
     """
     from fep_language_robot.data import load_bags
     from fep_language_robot.inference import DEFAULT_ITERATIONS, Describer, Planner
@@ -134,30 +141,35 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
         raise ValueError(f'--stride must be at least 1, got {stride}')
     opts = _opts(device, samples, threads)
     iterations = iterations or DEFAULT_ITERATIONS
-    planners = {'new': Planner(checkpoint, iterations=iterations, **opts)}
-    first = planners['new']
-    planners['old'] = Planner(model=first.model, joint_ranges=first.joint_ranges,
-                              iterations=iterations, **opts, **OLD)
+    first = Planner(checkpoint, iterations=iterations, **opts)
+    planners = {'new': first, 'old': Planner(model=first.model, joint_ranges=first.joint_ranges,
+                                             iterations=iterations, **opts, **OLD)}
     data = load_bags(bags, T=first.T, image_size=first.image_size,
                      joint_ranges=first.joint_ranges)
-    idx = list(range(0, len(data), int(stride)))
+    idx = list(range(0, len(data), int(stride))) if scenes is None else [int(i) for i in scenes]
+    if not idx or min(idx) < 0 or max(idx) >= len(data):
+        raise ValueError(f'scenes must be episode indices in 0..{len(data) - 1}, got {idx}')
+    unknown = sorted(set(settings) - set(SETTINGS))
+    if unknown or not settings:
+        raise ValueError(f'settings must be some of {", ".join(SETTINGS)}, got {settings}')
     goals = [data.sentences[i] for i in idx]
     frames0 = data.frames[idx, 0].permute(0, 2, 3, 1).numpy()
     q0 = denormalise(data.joints[idx, 0].double().numpy(), first.joint_ranges)
     out = {'checkpoint': first.checkpoint, 'bags': bags, 'scenes': len(idx),
            'goals': goals, 'iterations': iterations, 'samples': first.samples,
            'load_average': [round(x, 2) for x in os.getloadavg()]}
-    for name in ('old', 'new'):
+    for name in settings:
         planner = planners[name]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         plans = planner.plan(goals, frames0, q0)
-        seconds = time.perf_counter() - t
+        seconds, cpu = time.perf_counter() - t, time.process_time() - c
         prop = [float(np.mean(np.abs(normalise(p.joints[1:], planner.joint_ranges)
                                      - data.joints[i, 1:].double().numpy())))
                 for p, i in zip(plans, idx)]
         out[name] = {
             'settings': {'start': planner.start, 'patience': planner.patience},
             'seconds': round(seconds, 2), 'seconds_per_goal': round(seconds / len(idx), 2),
+            'cpu_seconds': round(cpu, 2),
             'loss': round(float(np.mean([p.loss for p in plans])), 4),
             'terms': {k: round(float(np.mean([p.terms[k] for p in plans])), 4)
                       for k in plans[0].terms},
@@ -169,7 +181,7 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
     if describe:
         frames = data.frames[idx].permute(0, 1, 3, 4, 2).numpy()
         joints = denormalise(data.joints[idx].double().numpy(), first.joint_ranges)
-        for name in ('old', 'new'):
+        for name in settings:
             describer = Describer(model=first.model, joint_ranges=first.joint_ranges,
                                   iterations=iterations, **opts, **SETTINGS[name])
             t = time.perf_counter()
@@ -198,6 +210,8 @@ def format_result(r):
         o = r['old']
         line += (f'\nold settings (A = 0, PB = 0, all iterations): {o["seconds_per_plan"]:.2f} s '
                  f'per plan ({o["iterations_run"]} iterations); speed-up {r["speedup"]}x')
+    line += f'\nprocess CPU time per plan: {r["cpu_seconds_per_plan"]:.2f} s' + (
+        f' (old settings {r["old"]["cpu_seconds_per_plan"]:.2f} s)' if 'old' in r else '')
     return line
 
 
@@ -208,15 +222,16 @@ def format_quality(q):
             f'{q["load_average"][0]}-{q["load_average_end"][0]}',
             f'{"settings":<9}{"L^g":>8}{"language":>10}{"binding":>9}{"kl":>8}'
             f'{"proprio":>9}{"iters":>7}{"s/goal":>8}']
-    for name in ('old', 'new'):
+    for name in [n for n in SETTINGS if n in q]:
         s = q[name]
         t = s['terms']
         rows.append(f'{name:<9}{s["loss"]:>8.3f}{t["language"]:>10.3f}{t["binding"]:>9.3f}'
                     f'{t["kl"]:>8.4f}{s["proprio_error"]:>9.4f}{s["iterations_run"]:>7.1f}'
                     f'{s["seconds_per_goal"]:>8.2f}')
-    if 'describe' in q['new']:
+    names = [n for n in SETTINGS if n in q and 'describe' in q[n]]
+    if names:
         rows.append(f'{"describe":<9}{"F":>8}{"accuracy":>10}{"iters":>9}{"s/seq":>8}')
-        for name in ('old', 'new'):
+        for name in names:
             d = q[name]['describe']
             rows.append(f'{name:<9}{d["loss"]:>8.3f}{d["accuracy"]:>10.3f}'
                         f'{d["iterations_run"]:>9.1f}{d["seconds_per_sequence"]:>8.2f}')

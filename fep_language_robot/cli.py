@@ -131,7 +131,7 @@ def cmd_bench_plan(args):
             r['quality'] = quality(args.quality_checkpoint, bags=args.bags, stride=args.stride,
                                    device=args.device, iterations=args.iterations,
                                    samples=args.samples, threads=args.threads,
-                                   describe=args.describe)
+                                   describe=args.describe, scenes=args.scenes)
     except (ConfigError, CheckpointError, ValueError) as e:
         raise CliError(str(e))
     if args.json:
@@ -256,6 +256,8 @@ def build_parser():
     p.add_argument('--quality', action='store_true',
                    help='also plan fixed scenes of --bags with old and new settings and '
                         'report L^g and proprioceptive error side by side')
+    p.add_argument('--scenes', type=int, nargs='+', metavar='N',
+                   help='quality check: these episode indices of --bags (default: --stride)')
     p.add_argument('--describe', action='store_true',
                    help='quality check: also describe the demos of its scenes, old and new')
     p.add_argument('--quality-checkpoint', help='checkpoint of the quality check (default: '

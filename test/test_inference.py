@@ -157,6 +157,48 @@ def test_early_stop_per_goal_keeps_batch_equal_to_alone(trained):
     assert min(p.iterations for p in batch) < 12   # the tolerance makes at least one stop
 
 
+def _old_planner_losses(planner, goal, frames0, q0):
+    """The planning loop before issue 9, kept as the reference: zeros, all iterations."""
+    import torch
+    from fep_language_robot.language import encode, parse
+    from fep_language_robot.model import loss as L
+    cfg, k, model = planner.cfg, planner.samples, planner.model
+    _, x0 = planner._frames(frames0)
+    _, j0 = planner._joints(q0)
+    words = torch.as_tensor(encode(parse(goal)))[None].repeat_interleave(k, 0)
+    a_mu = torch.zeros(1, cfg.steps, cfg.z_dim, requires_grad=True)
+    a_sigma = torch.full((1, cfg.steps, cfg.z_dim), float(cfg.a_sigma_init), requires_grad=True)
+    pb = torch.zeros(1, cfg.pb_dim, requires_grad=True)
+    opt = torch.optim.Adam([a_mu, a_sigma, pb], lr=planner.lr)
+    gen = torch.Generator().manual_seed(planner.seed)
+    history = []
+    for _ in range(planner.iterations):
+        eps = torch.randn((k, cfg.steps, cfg.z_dim), generator=gen)
+        out = model.rollout(a_mu.repeat_interleave(k, 0), a_sigma.repeat_interleave(k, 0),
+                            pb.repeat_interleave(k, 0), x0[:, None].repeat_interleave(k, 0),
+                            j0[:, None].repeat_interleave(k, 0), eps=eps)
+        loss = (cfg.language_weight * L.language_error(out.word_logits, words)
+                + cfg.k * L.binding_error(out.pb_tilde, pb.repeat_interleave(k, 0))
+                + L.kl_term(out, cfg.w, cfg.w_first)).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        history.append(loss.item())
+    return history
+
+
+@pytest.mark.timeout(120)
+def test_old_settings_are_the_old_planner(trained):
+    """start='zero', patience=0 gives the losses of the loop before issue 9 (kept above)."""
+    path, data = trained
+    planner = Planner(path, iterations=5, samples=3, device='cpu', start='zero', patience=0)
+    frames0, q0 = first_observation(data)
+    plan = planner.plan([SENTENCES[1]], frames0[1:2], q0[1:2])[0]
+    ref = _old_planner_losses(planner, SENTENCES[1], frames0[1:2], q0[1:2])
+    np.testing.assert_allclose(plan.history, ref, rtol=1e-5)
+    assert plan.iterations == 5 and plan.loss == pytest.approx(min(ref), rel=1e-5)
+
+
 def test_model_start_is_the_prior_and_the_fitted_trained_pb(trained):
     """start='model': PB from the table's mean PB of the sentence, refitted; A at the prior."""
     import torch

@@ -72,7 +72,7 @@ DEFAULT_SAMPLES = 5
 # test/test_inference.py 0.02 .. 0.15 reach the same best L^g in 50 iterations, 0.3 a worse one).
 DEFAULT_LR = 0.1
 # Where A and PB start and when the loop stops (see the module doc); measured by the quality
-# check of ``fep bench plan --quality`` (README, "Planning cost").
+# check of ``fep bench plan --quality`` (README, "fep bench plan").
 DEFAULT_START = 'model'
 STARTS = ('model', 'zero')
 DEFAULT_PATIENCE = 3

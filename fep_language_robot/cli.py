@@ -136,6 +136,28 @@ def cmd_evaluate(args):
     run_from_cli(args, CliError)
 
 
+def cmd_probe(args):
+    """Measure whether a checkpoint uses its latents and sentence (fep_language_robot.probe)."""
+    from fep_language_robot.checkpoint import CheckpointError, read_checkpoint
+    from fep_language_robot.data import DatasetError, load_bags
+    from fep_language_robot.probe import format_report, probe
+    if args.plan_scenes < 0 or args.iterations < 1 or args.samples < 1:
+        raise CliError('--plan-scenes must be >= 0, --iterations and --samples >= 1')
+    try:
+        ckpt = read_checkpoint(args.checkpoint)
+        cfg = ckpt['config']
+        data = load_bags(args.bags, T=cfg['T'], image_size=cfg['image_size'],
+                         joint_ranges=ckpt['joint_ranges'].numpy())
+        del ckpt
+        if args.limit:
+            data = data.subset(list(range(min(args.limit, len(data)))))
+        r = probe(args.checkpoint, data, plan_scenes=args.plan_scenes,
+                  iterations=args.iterations, samples=args.samples, seed=args.seed)
+    except (CheckpointError, DatasetError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_report(r))
+
+
 def cmd_demo(args):
     """Run the closed loop: simulator, planner and describer nodes, a few goals, a table."""
     from fep_language_robot.demo import DemoError, run_demo
@@ -280,6 +302,24 @@ def build_parser():
     p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser('probe', help='does a checkpoint use its latents and its sentence?',
+                       description='For a checkpoint and demos: joint and visual error in the '
+                                   'training regime and generating from frame 0, sensitivity '
+                                   'of the generated joints to A and PB, spread across scenes '
+                                   'and sentences against the demos\', PB decoding, KL per '
+                                   'sequence, and the contrast of plans of different sentences '
+                                   'from one scene.')
+    p.add_argument('--checkpoint', required=True, help='checkpoint file or run folder')
+    p.add_argument('--bags', nargs='+', required=True, metavar='BAG', help='bags or folders')
+    p.add_argument('--limit', type=int, default=0, help='use the first N demos (0: all)')
+    p.add_argument('--plan-scenes', type=int, default=2,
+                   help='shared scenes whose sentences are all planned (default 2; 0: none)')
+    p.add_argument('--iterations', type=int, default=50, help='planner iterations (50)')
+    p.add_argument('--samples', type=int, default=5, help='planner samples (5)')
+    p.add_argument('--seed', type=int, default=0, help='planner seed (0)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser('export', help='write a checkpoint without optimiser states',
                        description='Write CHECKPOINT (a file or run folder) without its '

@@ -113,12 +113,47 @@ def check_out(out, resume):
 # ---------------------------------------------------------------------------------------------
 # Per-sequence variables and their optimiser.
 
-def init_table(cfg, n, seed):
-    """Return the initial per-sequence table {a_mu, a_sigma, pb} for ``n`` sequences."""
+def init_table(cfg, n, seed, groups=None):
+    """Return the initial per-sequence table {a_mu, a_sigma, pb} for ``n`` sequences.
+
+    ``groups`` (n,): the sentence index of each sequence; with ``cfg.pb_per_sentence`` the
+    sequences of a sentence start with the same PB row (and stay tied, see ``tie_pb_grads``).
+    """
     g = torch.Generator().manual_seed(seed * _MIX + 1)
+    pb = cfg.pb_init_std * torch.randn(n, cfg.pb_dim, generator=g)
+    if cfg.pb_per_sentence and groups is not None:
+        groups = groups.cpu()
+        pb = pb[first_of_group(groups)[groups]]
     return {'a_mu': torch.zeros(n, cfg.steps, cfg.z_dim),
             'a_sigma': torch.full((n, cfg.steps, cfg.z_dim), float(cfg.a_sigma_init)),
-            'pb': cfg.pb_init_std * torch.randn(n, cfg.pb_dim, generator=g)}
+            'pb': pb}
+
+
+def sentence_groups(sentences):
+    """Return the sentence index (n,) of each sequence, in order of first appearance."""
+    index = {}
+    return torch.tensor([index.setdefault(s, len(index)) for s in sentences], dtype=torch.long)
+
+
+def first_of_group(groups):
+    """Return, per group index, the first sequence that belongs to it."""
+    first = torch.full((int(groups.max()) + 1,), -1, dtype=torch.long)
+    for i in reversed(range(len(groups))):
+        first[groups[i]] = i
+    return first
+
+
+def tie_pb_grads(groups, batch, grad):
+    """Return (rows, grads): the PB gradient of each sentence in ``batch``, for all its rows.
+
+    The gradients of a batch's sequences are summed per sentence, and every training sequence
+    of those sentences gets the sum, so that the tied rows (and their Adam moments) stay equal.
+    """
+    g = groups.to(batch.device)
+    uniq, inv = g[batch].unique(return_inverse=True)
+    per_sentence = grad.new_zeros(len(uniq), grad.shape[1]).index_add_(0, inv, grad)
+    member = (g.unsqueeze(1) == uniq).nonzero()  # (rows, 2): sequence, position in uniq
+    return member[:, 0], per_sentence[member[:, 1]]
 
 
 class RowAdam:
@@ -131,35 +166,41 @@ class RowAdam:
         self.table, self.lr, self.betas, self.eps = table, lr, betas, eps
         self.m = {k: torch.zeros_like(v) for k, v in table.items()}
         self.v = {k: torch.zeros_like(v) for k, v in table.items()}
-        self.t = torch.zeros(next(iter(table.values())).shape[0], dtype=torch.long,
-                             device=next(iter(table.values())).device)
+        self.t = {k: torch.zeros(v.shape[0], dtype=torch.long, device=v.device)
+                  for k, v in table.items()}
 
     @torch.no_grad()
     def step(self, rows, grads):
-        """Apply one Adam step to ``rows`` (an index tensor) with ``grads`` {name: rows' grads}."""
+        """Apply one Adam step with ``grads`` {name: grads of rows}.
+
+        ``rows``: one index tensor for every name, or a dict {name: index tensor}.
+        """
         b1, b2 = self.betas
-        self.t[rows] += 1
-        t = self.t[rows].to(next(iter(grads.values())).dtype)
         for k, g in grads.items():
+            r = rows[k] if isinstance(rows, dict) else rows
+            self.t[k][r] += 1
+            t = self.t[k][r].to(g.dtype)
             shape = (-1,) + (1,) * (g.dim() - 1)
-            m = self.m[k][rows].mul_(b1).add_(g, alpha=1 - b1)
-            v = self.v[k][rows].mul_(b2).addcmul_(g, g, value=1 - b2)
-            self.m[k][rows], self.v[k][rows] = m, v
+            m = self.m[k][r].mul_(b1).add_(g, alpha=1 - b1)
+            v = self.v[k][r].mul_(b2).addcmul_(g, g, value=1 - b2)
+            self.m[k][r], self.v[k][r] = m, v
             mhat = m / (1 - b1 ** t).view(shape)
             vhat = v / (1 - b2 ** t).view(shape)
-            self.table[k][rows] -= self.lr * mhat / (vhat.sqrt() + self.eps)
+            self.table[k][r] -= self.lr * mhat / (vhat.sqrt() + self.eps)
 
     def state_dict(self):
         """Return the moments and step counts (tensors)."""
         return {'m': {k: v.cpu() for k, v in self.m.items()},
-                'v': {k: v.cpu() for k, v in self.v.items()}, 't': self.t.cpu()}
+                'v': {k: v.cpu() for k, v in self.v.items()},
+                't': {k: v.cpu() for k, v in self.t.items()}}
 
     def load_state_dict(self, state):
         """Restore the moments and step counts."""
-        dev = self.t.device
+        dev = next(iter(self.m.values())).device
         self.m = {k: v.to(dev) for k, v in state['m'].items()}
         self.v = {k: v.to(dev) for k, v in state['v'].items()}
-        self.t = state['t'].to(dev)
+        t = state['t']  # one counter for all names in checkpoints before per-name counters
+        self.t = {k: (t[k] if isinstance(t, dict) else t).to(dev) for k in self.m}
 
 
 def clip_(grads, max_norm):
@@ -254,7 +295,7 @@ def plot_curves(rows, path):
 # The training loop.
 
 def train_step(cfg, model, ddp_model, optimizer, table_opt, table, frames, joints, codes, words,
-               batch, rank, world, seed, epoch, step, focal):
+               batch, rank, world, seed, epoch, step, focal, groups=None):
     """Run one optimisation step on a global batch; return its loss terms (floats)."""
     device = frames.device
     local = batch[rank::world]
@@ -282,7 +323,11 @@ def train_step(cfg, model, ddp_model, optimizer, table_opt, table, frames, joint
             grads[k] = flat[off:off + g.numel()].view_as(g)
             off += g.numel()
     clip_(list(grads.values()), cfg.grad_clip)
-    table_opt.step(batch.to(device), grads)
+    rows = batch.to(device)
+    if cfg.pb_per_sentence and groups is not None:
+        pb_rows, grads['pb'] = tie_pb_grads(groups, rows, grads['pb'])
+        rows = {'a_mu': rows, 'a_sigma': rows, 'pb': pb_rows}
+    table_opt.step(rows, grads)
     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
     optimizer.step()
     vals = torch.stack([terms[k].detach() for k in TERMS + ('total',)])
@@ -329,7 +374,8 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(seed)
     model = Model(cfg).to(device)
-    table = {k: v.to(device) for k, v in init_table(cfg, len(data), seed).items()}
+    groups = sentence_groups(data.sentences).to(device)
+    table = {k: v.to(device) for k, v in init_table(cfg, len(data), seed, groups).items()}
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     table_opt = RowAdam(table, cfg.lr_table)
     if ckpt is not None:
@@ -381,7 +427,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
                                                        world)):
                 vals = train_step(cfg, model, ddp_model, optimizer, table_opt, table, frames,
                                   joints, codes, words, batch, rank, world, seed, epoch, step,
-                                  focal)
+                                  focal, groups)
                 for k, v in vals.items():
                     sums[k] = sums.get(k, 0.0) + v * len(batch)
                 n += len(batch)

@@ -65,6 +65,14 @@ class Config:
     # --- language ---
     lang_units: int = 40
     pb_dim: int = 10
+    # --- the path from the sentence to the arm (beyond the paper; both False = the paper) ---
+    # pb_drive: PB also biases the gates of every visual and proprioceptive layer (model/task.py:
+    # the task code modulates the layers that place the gripper and the attention).
+    pb_drive: bool = False
+    # pb_per_sentence: the training table holds one PB per sentence, shared by its sequences
+    # (the paper: one PB per sequence).  Each PB then gets an update from every batch that
+    # holds its sentence, and the PBs of one sentence cannot drift apart.
+    pb_per_sentence: bool = False
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)

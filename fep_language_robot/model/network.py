@@ -43,6 +43,7 @@ from fep_language_robot.model.associative import Associative
 from fep_language_robot.model.attention import Attention, FixedWindow, VWM2Transform, fuse, n_masks
 from fep_language_robot.model.linguistic import Linguistic
 from fep_language_robot.model.proprio import ProprioPathway
+from fep_language_robot.model.task import TaskDrive
 from fep_language_robot.model.vision import VisionPathway, flat
 
 
@@ -87,6 +88,7 @@ class Model(nn.Module):
         self.vwm2_tf = VWM2Transform(cfg) if cfg.use_vwm2 else None
         self.associative = Associative(cfg, vision_flat[-1])
         self.language = Linguistic(cfg)
+        self.task = TaskDrive(cfg) if cfg.pb_drive else None
         self._readout_split = ([cfg.n_joints * cfg.n_ref] + [3] * int(cfg.use_attention)
                                + [3] * int(cfg.use_vwm2))
         self._step_fn = self._step
@@ -97,16 +99,20 @@ class Model(nn.Module):
         """Run ``rollout`` (the module call, so that DDP can wrap the model)."""
         return self.rollout(*args, **kwargs)
 
-    def _step(self, fused, x_img, code_in, z, vh, vc, mh, mc, d, a, att_p, vwm1, vwm2):
-        """Advance every pathway by one step; return the new state and this step's outputs."""
+    def _step(self, fused, x_img, code_in, z, drive, vh, vc, mh, mc, d, a, att_p, vwm1, vwm2):
+        """Advance every pathway by one step; return the new state and this step's outputs.
+
+        ``drive``: the task drive's gate biases per layer (``model.task``), or None.
+        """
         cfg, n_layers = self.cfg, len(vh)
+        v_bias, m_bias = drive if drive is not None else ([None] * n_layers, [None] * n_layers)
         window = self.att.glimpse(x_img, att_p)
         # Visual pathway, bottom-up within the step (eq. 7).
         new_vh, new_vc, inp = [], [], window
         for i, layer in enumerate(self.vision.layers):
             top = i == n_layers - 1
             vec = torch.cat([mh[i], a], 1) if top else mh[i]
-            h, c = layer(inp, vec, vh[i], vc[i], None if top else vh[i + 1])
+            h, c = layer(inp, vec, vh[i], vc[i], None if top else vh[i + 1], v_bias[i])
             new_vh.append(h)
             new_vc.append(c)
             inp = h
@@ -114,7 +120,7 @@ class Model(nn.Module):
         new_mh, new_mc, inp = [], [], code_in
         for i, layer in enumerate(self.proprio.layers):
             td = mh[i + 1] if i + 1 < n_layers else a
-            h, c = layer(torch.cat([inp, flat(vh[i]), td, mh[i]], 1), mc[i])
+            h, c = layer(torch.cat([inp, flat(vh[i]), td, mh[i]], 1), mc[i], m_bias[i])
             new_mh.append(h)
             new_mc.append(c)
             inp = h
@@ -174,9 +180,10 @@ class Model(nn.Module):
         vwm2 = self.att.glimpse(x_img, att_p) if cfg.use_vwm2 else None
         preds, logps, ds, atts = [], [], [], []
         zs = z.unbind(1)
+        drive = self.task(pb) if cfg.pb_drive else None
         for t in range(steps):  # step t + 1 predicts frame t + 1
             vh, vc, mh, mc, d, a, att_p, vwm1, vwm2, v_pred, logp = self._step_fn(
-                fused, x_img, code_in, zs[t], vh, vc, mh, mc, d, a, att_p, vwm1, vwm2)
+                fused, x_img, code_in, zs[t], drive, vh, vc, mh, mc, d, a, att_p, vwm1, vwm2)
             preds.append(v_pred)
             logps.append(logp)
             ds.append(d)

@@ -45,9 +45,10 @@ class LSTMLayer(nn.Module):
         self.gates = nn.Linear(in_dim + lateral_dim + topdown_dim + units, 4 * units)
         self.split = (in_dim, lateral_dim, topdown_dim, units)
 
-    def forward(self, inputs, c):
-        """Return (h, c) from the concatenated inputs (B, sum(split))."""
-        return lstm_update(self.gates(inputs), c)
+    def forward(self, inputs, c, bias=None):
+        """Return (h, c) from the concatenated inputs (B, sum(split)); ``bias``: the task drive."""
+        pre = self.gates(inputs)
+        return lstm_update(pre if bias is None else pre + bias, c)
 
     def extra_repr(self):
         """Name the parts of the fused input."""

@@ -60,20 +60,24 @@ class ConvLSTMLayer(nn.Module):
                                            padding=deconv_padding(deconv_kernel), bias=False)
                         if topdown_channels else None)
 
-    def forward(self, x, vec, h, c, topdown=None):
-        """Return (h, c) at this step from the bottom-up input and the previous-step inputs."""
+    def forward(self, x, vec, h, c, topdown=None, bias=None):
+        """Return (h, c) at this step from the bottom-up input and the previous-step inputs.
+
+        ``bias`` (B, 4 * channels, 1, 1): added to the normalised gates (the task drive).
+        """
         if self.fused:
             parts = [F.pixel_unshuffle(x, 2), h]
             if topdown is not None:
                 parts.append(F.interpolate(topdown, scale_factor=2.0, mode='nearest'))
             pre = self.conv(torch.cat(parts, 1)) + self.vec(vec).view(
                 -1, N_GATES * self.channels, self.size, self.size)
-            return lstm_update(self.norm(pre), c)
-        pre = self.conv_in(x) + self.conv_h(h)
-        pre = pre + self.vec(vec).view(-1, N_GATES * self.channels, self.size, self.size)
-        if self.topdown is not None:
-            pre = pre + self.topdown(topdown)
-        return lstm_update(self.norm(pre), c)
+        else:
+            pre = self.conv_in(x) + self.conv_h(h)
+            pre = pre + self.vec(vec).view(-1, N_GATES * self.channels, self.size, self.size)
+            if self.topdown is not None:
+                pre = pre + self.topdown(topdown)
+        pre = self.norm(pre)
+        return lstm_update(pre if bias is None else pre + bias, c)
 
 
 class VisionPathway(nn.Module):

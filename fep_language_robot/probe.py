@@ -74,8 +74,8 @@ def errors(gen_j, gen_f, data):
     """Return {joint_mae, visual_mse} of generated steps 1..S against the demos."""
     target_j = data.joints[:, 1:]
     target_f = data.frames[:, 1:].float() / 255.0
-    return {'joint_mae': float((gen_j - target_j).abs().mean()),
-            'visual_mse': float((gen_f - target_f).pow(2).mean())}
+    return {'joint_mae': _sig((gen_j - target_j).abs().mean()),
+            'visual_mse': _sig((gen_f - target_f).pow(2).mean())}
 
 
 def spread(traj, groups):
@@ -86,7 +86,12 @@ def spread(traj, groups):
 
 def _ratio(a, b):
     """Return a / b, or None when either is missing or b is zero."""
-    return None if a is None or not b else round(a / b, 4)
+    return None if a is None or not b else _sig(a / b)
+
+
+def _sig(x):
+    """Return ``x`` as a float rounded to 4 significant digits (exact zeros stay zero)."""
+    return float(f'{float(x):.4g}')
 
 
 def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, planner=None):
@@ -119,8 +124,8 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
             decoded.append(decode(w.tolist()).sentence)
         except ValueError:
             decoded.append(None)
-    report['language'] = {'pb_decodes': round(float(np.mean(
-        [d == s for d, s in zip(decoded, extras['sentences'])])), 4)}
+    report['language'] = {'pb_decodes': _sig(np.mean(
+        [d == s for d, s in zip(decoded, extras['sentences'])]))}
 
     trained = np.nonzero(rows >= 0)[0]
     if len(trained):
@@ -132,7 +137,7 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
         fj, ff, pbt, kl = generate(model, a_mu, a_sigma, pb, sub.frames, sub.joints)
         report['train_regime'] = errors(tj, tf, sub)
         report['free'] = errors(fj, ff, sub)
-        report['kl_nats'] = round(float(kl.mean()), 5)
+        report['kl_nats'] = _sig(kl.mean())
         zj = generate(model, torch.zeros_like(a_mu), a_sigma, pb, sub.frames, sub.joints)[0]
         # PB of another sentence: the next sequence (in table order) of a different sentence.
         other = []
@@ -141,8 +146,8 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
                       if sub.sentences[k] != s), i)
             other.append(j)
         oj = generate(model, a_mu, a_sigma, pb[other], sub.frames, sub.joints)[0]
-        report['sensitivity'] = {'a_to_zero': round(float((zj - fj).abs().mean()), 5),
-                                 'pb_of_other_sentence': round(float((oj - fj).abs().mean()), 5)}
+        report['sensitivity'] = {'a_to_zero': _sig((zj - fj).abs().mean()),
+                                 'pb_of_other_sentence': _sig((oj - fj).abs().mean())}
         s_groups = {}
         c_groups = {}
         for i, (m, s) in enumerate(zip(sub.meta, sub.sentences)):
@@ -156,8 +161,8 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
         report['spread_free'] = {k: _ratio(sg[k], sd[k]) for k in sg}
         dist = torch.cdist(pbt, pbs)
         nearest = [extras['sentences'][int(k)] for k in dist.argmin(1)]
-        report['language']['pb_tilde_nearest'] = round(float(np.mean(
-            [n == s for n, s in zip(nearest, sub.sentences)])), 4)
+        report['language']['pb_tilde_nearest'] = _sig(np.mean(
+            [n == s for n, s in zip(nearest, sub.sentences)]))
 
     if plan_scenes > 0 and scene_groups:
         report['plans'] = plan_contrast(checkpoint, data, scene_groups[:plan_scenes],
@@ -184,13 +189,13 @@ def plan_contrast(checkpoint, data, scenes, iterations, samples, seed, planner=N
                 diffs.append(float((norm[a][1:] - norm[b][1:]).abs().mean()))
         for i in g:
             errs.append(float((norm[i][1:] - data.joints[i, 1:]).abs().mean()))
-    return {'scenes': len(scenes), 'plans': len(idx), 'contrast': round(float(np.mean(diffs)), 5),
-            'joint_mae': round(float(np.mean(errs)), 5),
-            'demo_contrast': round(float(np.mean([
+    return {'scenes': len(scenes), 'plans': len(idx), 'contrast': _sig(np.mean(diffs)),
+            'joint_mae': _sig(np.mean(errs)),
+            'demo_contrast': _sig(np.mean([
                 float((data.joints[a, 1:] - data.joints[b, 1:]).abs().mean())
                 for g in scenes for a, b in itertools.combinations(g, 2)
-                if data.sentences[a] != data.sentences[b]])), 5),
-            'seconds': round(plans[0].seconds, 2)}
+                if data.sentences[a] != data.sentences[b]])),
+            'seconds': _sig(plans[0].seconds)}
 
 
 def format_report(r):

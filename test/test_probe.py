@@ -1,0 +1,82 @@
+"""fep probe: a model whose latents are cut off and one that uses them are told apart."""
+
+import torch
+
+from model_synth import make_data
+
+from fep_language_robot.checkpoint import atomic_save, make_checkpoint
+from fep_language_robot.model.config import load_config
+from fep_language_robot.model.network import Model
+from fep_language_robot.probe import format_report, probe
+from fep_language_robot.train import init_table
+
+TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'num_threads': 1,
+        'pb_drive': True, 'obs_ratio': 0.0}
+
+
+def shared_data():
+    """Four demos: two scenes, each demonstrated with two sentences."""
+    data = make_data(4, TINY['T'], sentences=('grasp red .', 'grasp blue .'))
+    data.meta = [{'seed': i // 2, 'grid': 'train', 'cells': {'red': [i // 2, 0]},
+                  't_start_ns': i} for i in range(4)]
+    for a, b in ((1, 0), (3, 2)):     # the same first observation within a scene
+        data.frames[a, 0] = data.frames[b, 0]
+        data.joints[a, 0] = data.joints[b, 0]
+    return data
+
+
+def checkpoint(tmp_path, live):
+    cfg = load_config('cpu', TINY)
+    torch.manual_seed(0)
+    model = Model(cfg)
+    data = shared_data()
+    table = init_table(cfg, len(data), seed=0)
+    with torch.no_grad():
+        z_cols = slice(cfg.d_dim, cfg.d_dim + cfg.z_dim)  # input order: a, z, vision, proprio
+        if live:
+            for m in model.task.modules():
+                if isinstance(m, torch.nn.Linear):
+                    m.weight.mul_(20.0)
+            model.associative.input.weight[:, z_cols].mul_(50.0)
+            table['a_mu'].normal_(0.0, 2.0)
+        else:
+            for p in model.task.parameters():
+                p.zero_()
+            model.associative.input.weight[:, z_cols].zero_()
+    ck = make_checkpoint(cfg, model, table, data.joint_ranges, data.sentences, data.words,
+                         epoch=1, seed=0, meta=data.meta)
+    path = tmp_path / ('live.pt' if live else 'dead.pt')
+    atomic_save(ck, path)
+    return path, data
+
+
+def test_probe_tells_a_dead_latent_from_a_live_one(tmp_path):
+    dead_path, data = checkpoint(tmp_path, live=False)
+    live_path, _ = checkpoint(tmp_path, live=True)
+    dead = probe(dead_path, data, plan_scenes=2, iterations=10, samples=1)
+    live = probe(live_path, data, plan_scenes=2, iterations=10, samples=1)
+    assert dead['trained_sequences'] == live['trained_sequences'] == 4
+    assert dead['sensitivity'] == {'a_to_zero': 0.0, 'pb_of_other_sentence': 0.0}
+    assert live['sensitivity']['a_to_zero'] > 1e-5, live['sensitivity']
+    assert live['sensitivity']['pb_of_other_sentence'] > 1e-3, live['sensitivity']
+    # Plans of two sentences from one scene: identical without a path from PB and A.
+    assert dead['plans']['contrast'] == 0.0 and dead['plans']['plans'] == 4
+    assert live['plans']['contrast'] > 1e-5
+    assert dead['spread_free']['across_sentences'] == 0.0
+    assert live['spread_free']['across_sentences'] > 0.0
+    assert live['kl_nats'] > dead['kl_nats'] >= 0.0
+    # The training regime and generation from frame 0 agree when nothing is mixed in.
+    assert abs(live['train_regime']['joint_mae'] - live['free']['joint_mae']) < 1e-6
+    text = format_report(live)
+    assert 'sensitivity' in text and 'contrast' in text
+
+
+def test_probe_of_demos_not_in_the_table_measures_plans_only(tmp_path):
+    path, data = checkpoint(tmp_path, live=True)
+    for m in data.meta:
+        m['t_start_ns'] += 100   # other recordings of the same scenes
+    r = probe(path, data, plan_scenes=1, iterations=1, samples=1)
+    assert r['trained_sequences'] == 0
+    assert 'free' not in r and 'sensitivity' not in r
+    assert r['plans']['plans'] == 2

@@ -39,6 +39,7 @@ from fep_language_robot.model.network import Model, to_model_frames
 METRICS = 'metrics.jsonl'
 CURVES = 'loss_curves.png'
 _MIX = 1000003  # seed mixing for the stateless generators
+FREE_PROBE = 20  # sequences whose free-running error is logged every epoch
 
 
 class TrainError(ValueError):
@@ -294,6 +295,21 @@ def plot_curves(rows, path):
 # ---------------------------------------------------------------------------------------------
 # The training loop.
 
+def free_error(model, table, frames, joints, n=FREE_PROBE):
+    """Return the joint MAE of generating the first ``n`` sequences from frame 0 alone.
+
+    With the trained latents (posterior means): the planner's regime, logged every epoch next
+    to the loss terms (``fep probe`` measures more, on a checkpoint).
+    """
+    from fep_language_robot.probe import generate
+    model.eval()
+    k = min(n, len(frames))
+    gen = generate(model, table['a_mu'][:k], table['a_sigma'][:k], table['pb'][:k],
+                   frames[:k], joints[:k])[0]
+    model.train()
+    return round(float((gen - joints[:k, 1:]).abs().mean()), 5)
+
+
 def train_step(cfg, model, ddp_model, optimizer, table_opt, table, frames, joints, codes, words,
                batch, rank, world, seed, epoch, step, focal, groups=None):
     """Run one optimisation step on a global batch; return its loss terms (floats)."""
@@ -432,6 +448,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
                     sums[k] = sums.get(k, 0.0) + v * len(batch)
                 n += len(batch)
             last = {'epoch': epoch + 1, **{k: v / n for k, v in sums.items()},
+                    'free_joint_mae': free_error(model, table, frames, joints),
                     'seconds': round(time.time() - t0, 3)}
             if not all(math.isfinite(last[k]) for k in TERMS):
                 raise TrainError(f'the loss became non-finite at epoch {epoch + 1}: {last}')

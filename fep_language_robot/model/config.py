@@ -73,6 +73,9 @@ class Config:
     # (the paper: one PB per sequence).  Each PB then gets an update from every batch that
     # holds its sentence, and the PBs of one sentence cannot drift apart.
     pb_per_sentence: bool = False
+    # keypoints: each proprioceptive layer also reads the soft-argmax (x, y) of every channel of
+    # its visual layer (model/keypoints.py), a smooth code of where things are.
+    keypoints: bool = False
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)

@@ -41,6 +41,7 @@ import torch.nn.functional as F
 
 from fep_language_robot.model.associative import Associative
 from fep_language_robot.model.attention import Attention, FixedWindow, VWM2Transform, fuse, n_masks
+from fep_language_robot.model.keypoints import Keypoints
 from fep_language_robot.model.linguistic import Linguistic
 from fep_language_robot.model.proprio import ProprioPathway
 from fep_language_robot.model.task import TaskDrive
@@ -82,8 +83,11 @@ class Model(nn.Module):
         self.cfg = cfg
         self.vision = VisionPathway(cfg, n_masks(cfg))
         vision_flat = [c * h * w for c, h, w in self.vision.state_shapes()]
+        self.keypoints = Keypoints(cfg, self.vision.state_shapes()) if cfg.keypoints else None
+        lateral = ([f + k for f, k in zip(vision_flat, self.keypoints.dims())]
+                   if cfg.keypoints else vision_flat)
         self.att = Attention(cfg) if cfg.use_attention else FixedWindow(cfg)
-        self.proprio = ProprioPathway(cfg, vision_flat,
+        self.proprio = ProprioPathway(cfg, lateral,
                                       self.att.init_bias if cfg.use_attention else None)
         self.vwm2_tf = VWM2Transform(cfg) if cfg.use_vwm2 else None
         self.associative = Associative(cfg, vision_flat[-1])
@@ -120,7 +124,8 @@ class Model(nn.Module):
         new_mh, new_mc, inp = [], [], code_in
         for i, layer in enumerate(self.proprio.layers):
             td = mh[i + 1] if i + 1 < n_layers else a
-            h, c = layer(torch.cat([inp, flat(vh[i]), td, mh[i]], 1), mc[i], m_bias[i])
+            lat = [flat(vh[i])] + ([self.keypoints(i, vh[i])] if cfg.keypoints else [])
+            h, c = layer(torch.cat([inp] + lat + [td, mh[i]], 1), mc[i], m_bias[i])
             new_mh.append(h)
             new_mc.append(c)
             inp = h

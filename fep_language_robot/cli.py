@@ -130,6 +130,22 @@ def cmd_bench_plan(args):
     print(json.dumps(r) if args.json else format_result(r))
 
 
+def cmd_bench_yardstick(args):
+    """Train on the four grasp sentences in shared scenes; probe whether plans carry them."""
+    from fep_language_robot.bench_yardstick import format_result, yardstick
+    from fep_language_robot.data import DatasetError
+    from fep_language_robot.model.config import ConfigError, parse_overrides
+    from fep_language_robot.train import TrainError
+    if args.epochs < 1:
+        raise CliError(f'--epochs must be at least 1, got {args.epochs}')
+    try:
+        r = yardstick(args.out, preset=args.preset, overrides=parse_overrides(args.set),
+                      epochs=args.epochs, seed=args.seed, progress=not args.json)
+    except (ConfigError, DatasetError, TrainError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_result(r))
+
+
 def cmd_evaluate(args):
     """Plan, execute and judge sentences in the simulator; describe the demonstrator's demos."""
     from fep_language_robot.evaluate import run_from_cli
@@ -257,6 +273,20 @@ def build_parser():
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_plan)
+
+    p = bench.add_parser('yardstick', help='does a recipe learn plans that carry the sentence?',
+                         description='The small problem of issue 8: the four grasp sentences '
+                                     'x 20 scenes shared by all four, trained in the planning '
+                                     'regime; passes when the joint loss falls below 2 and '
+                                     'plans of two sentences from one scene differ by >= 0.05 '
+                                     'within 150 epochs. Resumes OUT/run if it exists.')
+    p.add_argument('--out', default='runs/yardstick', help='folder of data, run and report')
+    p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--epochs', type=int, default=150, help='epochs (default 150)')
+    p.add_argument('--seed', type=int, default=0, help='data and run seed (default 0)')
+    p.add_argument('--json', action='store_true', help='print one JSON object, no bars')
+    p.set_defaults(func=cmd_bench_yardstick)
 
     p = sub.add_parser('evaluate', help='plan, execute and judge sentences in the simulator',
                        description='Lay out scenes, plan each sentence from the first '

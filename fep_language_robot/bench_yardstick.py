@@ -1,0 +1,71 @@
+"""``fep bench yardstick``: the small problem that a model change is held to before a long run.
+
+The four "grasp" sentences, each demonstrated in the same 20 scenes (``fep dataset --share 4``),
+so that only the sentence tells the four tasks apart; trained in the planning regime (nothing of
+the observations mixed in after frame 0).  A recipe passes (issue 8) when, within 150 epochs,
+the joint loss falls below ``JOINT_GOAL`` and plans of two grasp sentences from one scene differ
+by at least ``CONTRAST_GOAL`` (mean absolute difference of normalised joints, ``fep probe``).
+
+The data are generated once into ``OUT/data``; the run lives in ``OUT/run`` and resumes there,
+so the benchmark can be stopped and continued, or extended with more epochs.
+"""
+
+import json
+import os
+
+from fep_language_robot.atomic import write_text
+from fep_language_robot.checkpoint import LAST
+
+SENTENCES = ('grasp red', 'grasp green', 'grasp blue', 'grasp yellow')
+SCENES = 20
+EPOCHS = 150
+JOINT_GOAL = 2.0
+CONTRAST_GOAL = 0.05
+# The planning regime, whatever the preset says.
+OVERRIDES = {'obs_ratio': 0.0}
+
+
+def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_scenes=2,
+              progress=True, log=print):
+    """Generate the data if needed, train (or resume) to ``epochs``, probe; return the report."""
+    from fep_language_robot.data import load_bags
+    from fep_language_robot.model.config import load_config
+    from fep_language_robot.probe import probe
+    from fep_language_robot.train import read_metrics, train
+    from fep_sim_bridge.dataset import generate
+    bag = os.path.join(out, 'data')
+    run = os.path.join(out, 'run')
+    if not os.path.exists(bag):
+        log(f'generating {len(SENTENCES)} x {SCENES} demos in shared scenes into {bag}')
+        generate(bag, per_cell=SCENES, cells=list(SENTENCES), grid='train', seed=seed,
+                 progress=progress, share=len(SENTENCES))
+    data = load_bags(bag)
+    resume = os.path.isfile(os.path.join(run, LAST))
+    cfg = load_config(preset, {**OVERRIDES, **(overrides or {})})
+    train(data, cfg, run, seed=seed, epochs=epochs, resume=resume, progress=progress)
+    rows = read_metrics(run, epochs)
+    report = probe(run, data, plan_scenes=plan_scenes, seed=seed)
+    first_below = next((r['epoch'] for r in rows if r['joints'] < JOINT_GOAL), None)
+    contrast = report.get('plans', {}).get('contrast')
+    report['yardstick'] = {
+        'epochs': rows[-1]['epoch'], 'joint_loss': rows[-1]['joints'],
+        'first_epoch_below_goal': first_below,
+        'seconds_per_epoch': round(sum(r['seconds'] for r in rows) / len(rows), 2),
+        'passed': bool(first_below is not None and contrast is not None
+                       and contrast >= CONTRAST_GOAL),
+        'goals': {'joint_loss_below': JOINT_GOAL, 'plan_contrast_at_least': CONTRAST_GOAL,
+                  'within_epochs': EPOCHS}}
+    write_text(os.path.join(out, 'yardstick.json'), json.dumps(report, indent=1))
+    return report
+
+
+def format_result(r):
+    """Return the benchmark's summary line, then the probe's report."""
+    from fep_language_robot.probe import format_report
+    y = r['yardstick']
+    contrast = r.get('plans', {}).get('contrast')
+    head = (f'yardstick: {"PASSED" if y["passed"] else "not passed"} after {y["epochs"]} epochs '
+            f'({y["seconds_per_epoch"]} s each): joint loss {y["joint_loss"]:.3g} (goal < '
+            f'{JOINT_GOAL}, first below at epoch {y["first_epoch_below_goal"]}), plan contrast '
+            f'{contrast} (goal >= {CONTRAST_GOAL})')
+    return head + '\n' + format_report(r)

@@ -20,6 +20,8 @@ Conventions (``load_bags``):
   data), unless ``joint_ranges`` is given.
 - Other topics are ignored.  Missing topics or joints, episodes with fewer than ``T`` messages
   of a topic, NaN and unknown sentences raise ``DatasetError`` naming the bag and problem.
+- Bags of this project's simulator recorded with the old gripper semantics (uncoupled fingers,
+  measured finger position; ``episode.check_gripper``) are refused with ``DatasetError``.
 """
 
 from dataclasses import dataclass, field
@@ -250,6 +252,7 @@ def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=Tru
     are always skipped.
     """
     from fep_sim_bridge.bags import BagError, pair_episodes
+    from fep_sim_bridge.episode import check_gripper
     if T < 2:
         raise DatasetError(f'T must be at least 2, got {T}')
     frames, joints, words, sentences, meta = [], [], [], [], []
@@ -272,6 +275,9 @@ def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=Tru
             if not ep.complete:
                 skipped['incomplete'] += 1
                 continue
+            old = check_gripper(ep.start) or check_gripper(ep.end)
+            if old:
+                raise DatasetError(f'{path}: episode {k} ("{ep.sentence}") was {old}')
             if require_success and not ep.success:
                 skipped['unsuccessful'] += 1
                 continue

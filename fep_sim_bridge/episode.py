@@ -16,11 +16,15 @@ Episode markers (``/task/episode``, ``std_msgs/String``), from ``episode_marker`
     {"phase": "start" | "end" | "error", "sentence": "grasp red .", "seed": 3,
      "grid": "train", "cells": {"red": [i, j], ...}, "T": 50, "rate_hz": 10.0,
      "duration": 4.9, "success": null (start) | true | false (end), "reason": "...",
-     "source": "live" | "offline"}
+     "source": "live" | "offline", "gripper": "coupled-command"}
 
 An episode runs from its start marker to its end marker, ``duration`` = (T - 1) / rate_hz
 seconds apart; its sentence, seed and grid regenerate it (``ArmSim.reset(seed, grid,
 sentence)`` and ``plan``).  ``error`` markers (unknown sentence, busy, ...) carry ``error``.
+
+``gripper`` names what the recorded ``panda_finger_joint1`` means (``GRIPPER_SEMANTICS``, see
+``fep_sim_bridge.sim``).  Bags of this simulator recorded before the fingers were coupled have
+markers with a ``source`` and no ``gripper``: the loader refuses them (``check_gripper``).
 """
 
 import json
@@ -39,6 +43,10 @@ SCENE_MOVE_M = 0.001
 SCENE_TURN_RAD = 0.01
 # Floats in the scene JSON are rounded to this many decimals (10 um, 1e-6 of a quaternion).
 SCENE_DECIMALS = 6
+# What the recorded gripper value means: coupled fingers, the commanded opening of each finger.
+GRIPPER_SEMANTICS = 'coupled-command'
+# The ``source`` of markers written by this project's simulator (live nodes, ``fep dataset``).
+SIM_SOURCES = ('live', 'offline')
 
 
 def episode_duration(T=DEFAULT_T):
@@ -99,7 +107,8 @@ def episode_marker(phase, sentence, seed, grid, cells, T=DEFAULT_T, success=None
     marker = {'phase': phase, 'sentence': sentence, 'seed': None if seed is None else int(seed),
               'grid': grid, 'cells': {k: [int(i) for i in v] for k, v in (cells or {}).items()},
               'T': int(T), 'rate_hz': DATA_RATE_HZ, 'duration': episode_duration(T),
-              'success': success, 'reason': reason, 'source': source}
+              'success': success, 'reason': reason, 'source': source,
+              'gripper': GRIPPER_SEMANTICS}
     marker.update(extra)
     return marker
 
@@ -107,3 +116,20 @@ def episode_marker(phase, sentence, seed, grid, cells, T=DEFAULT_T, success=None
 def marker_json(marker):
     """Serialise an episode marker to the text of a ``/task/episode`` message."""
     return json.dumps(marker, sort_keys=True)
+
+
+def check_gripper(marker):
+    """Return None if an episode marker's gripper values can be used, else the reason why not.
+
+    Markers of this project's simulator (``source`` live or offline) must carry the current
+    ``GRIPPER_SEMANTICS``; markers without a ``source`` come from elsewhere (a real robot's
+    recording) and are taken as they are.
+    """
+    if marker.get('source') not in SIM_SOURCES or marker.get('gripper') == GRIPPER_SEMANTICS:
+        return None
+    found = marker.get('gripper')
+    found = 'no "gripper" field' if found is None else f'gripper "{found}"'
+    return (f'recorded with the old gripper semantics ({found}: uncoupled fingers, one '
+            f'finger\'s measured position) instead of "{GRIPPER_SEMANTICS}" (coupled fingers, '
+            'the commanded opening); such bags are refused, not converted: regenerate them '
+            'with fep dataset (its sentences, seeds and grids are in the markers)')

@@ -13,9 +13,20 @@ The arm
     ``franka_panda/panda.urdf`` from ``pybullet_data`` in a generated copy (written to a cache
     directory, never into the repository) in which ``panda_joint3`` and ``panda_joint5`` are
     fixed (5 rotary joints + the gripper, as in the paper) and the visuals are the collision
-    meshes (3.4k instead of 100k triangles, 10x faster TinyRenderer images).  The gripper is
-    ``panda_finger_joint1``, one finger's displacement (0 closed .. 0.04 m open); both fingers
-    are driven to the same target with ``GRIP_FORCE``.
+    meshes (3.4k instead of 100k triangles, 10x faster TinyRenderer images).
+
+The gripper (``episode.GRIPPER_SEMANTICS``)
+    Coupled and symmetric like the real Panda hand: a gear constraint (ratio -1, PyBullet's
+    own Panda example) ties ``panda_finger_joint2`` to ``panda_finger_joint1`` and both finger
+    motors get the same target with ``GRIP_FORCE``, so a held cube stays centred (the fingers
+    differ by about 0.03 mm while carrying one).  The gripper value, ``panda_finger_joint1`` in
+    ``JOINT_NAMES``, is the *commanded* opening of each finger (0 closed .. 0.04 m open): what
+    the trajectory asked for, not where the fingers stopped.  Closed on a cube the fingers
+    stop at 0.025 m while the command stays 0, and it is the command that squeezes: replaying
+    the recorded value through a position controller (``follow``) grips the cube again,
+    whereas replaying the measured 0.025 m would hold it with no force.  ``joint_state``
+    reports it, so a recording and a replay carry the same value; the fingers' measured
+    positions are ``finger_positions``.
 
 Scenes
     All five colours in every scene, plus a second cube of colour Y for ``put Y on Y``.  Cube
@@ -108,6 +119,9 @@ LOCKED_JOINTS = ('panda_joint3', 'panda_joint5')
 HOME = (0.0, -0.1876, -2.495, 2.3074, 0.7854, 0.0375)
 GRIPPER_OPEN = 0.0375
 GRIP_FORCE = 40.0
+# The gear constraint that mirrors finger 2 on finger 1 (PyBullet's Panda example values).
+FINGER_GEAR_ERP = 0.1
+FINGER_GEAR_FORCE = 50.0
 # Position control at the Panda's force limits (N m), from its URDF.
 ARM_FORCES = (87.0, 87.0, 87.0, 12.0, 12.0)
 GRASP_LINK = 'panda_grasptarget'
@@ -343,6 +357,10 @@ class ArmSim:
                 c.resetJointState(self.robot, self.joint_index[j], q)
         for link in (self.link_index['panda_leftfinger'], self.link_index['panda_rightfinger']):
             c.changeDynamics(self.robot, link, lateralFriction=FINGER_FRICTION)
+        gear = c.createConstraint(self.robot, self.finger_idx[0], self.robot, self.finger_idx[1],
+                                  jointType=pybullet.JOINT_GEAR, jointAxis=[1, 0, 0],
+                                  parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0])
+        c.changeConstraint(gear, gearRatio=-1, erp=FINGER_GEAR_ERP, maxForce=FINGER_GEAR_FORCE)
         pos = grid_positions(grid)
         half = CUBE_SIZE / 2
         self.cubes = {}
@@ -380,11 +398,20 @@ class ArmSim:
         return self.step_count / PHYSICS_HZ
 
     def joint_state(self):
-        """Return (positions, velocities), float64 (6,), in ``JOINT_NAMES`` order."""
+        """Return (positions, velocities), float64 (6,), in ``JOINT_NAMES`` order.
+
+        The arm joints are measured; the gripper's position is the commanded opening and its
+        velocity the first finger's measured one (see the module docstring).
+        """
         states = self.client.getJointStates(self.robot, self.arm_idx + self.finger_idx[:1])
         q = np.array([s[0] for s in states], dtype=np.float64)
         v = np.array([s[1] for s in states], dtype=np.float64)
+        q[5] = self.command[5]
         return q, v
+
+    def finger_positions(self):
+        """Return the measured positions (m) of ``panda_finger_joint1`` and ``2``."""
+        return np.array([s[0] for s in self.client.getJointStates(self.robot, self.finger_idx)])
 
     def render(self):
         """Return the camera image: uint8 (64, 64, 3) RGB, TinyRenderer."""

@@ -56,7 +56,8 @@ def cmd_dataset(args):
     from fep_sim_bridge.dataset import format_summary, generate
     try:
         summary = generate(args.out, per_cell=args.per_cell, cells=args.cells, grid=args.grid,
-                           seed=args.seed, T=args.T, progress=not args.json)
+                           seed=args.seed, T=args.T, progress=not args.json,
+                           share=args.share)
     except (SentenceError, BagError, ValueError) as e:
         raise CliError(str(e))
     print(json.dumps(summary) if args.json else format_summary(summary))
@@ -185,8 +186,9 @@ def build_parser():
     p = sub.add_parser('dataset', help='generate demos offline into a bag',
                        description='Generate successful demos with the PyBullet simulator '
                                    'stepped directly (no ROS graph) into a new rosbag2 bag with '
-                                   'the topics of a live recording. Failed demos are counted '
-                                   'and replaced by the next seed. Ctrl-C keeps a readable bag.')
+                                   'the topics of a live recording. Each scene is demonstrated '
+                                   'with up to --share sentences. Failed demos are counted and '
+                                   'tried again in another scene. Ctrl-C keeps a readable bag.')
     p.add_argument('--out', required=True, help='new bag directory, e.g. bags/train400')
     p.add_argument('--per-cell', type=int, default=10, help='demos per cell (default 10)')
     p.add_argument('--cells', nargs='+', metavar='SENTENCE',
@@ -195,7 +197,10 @@ def build_parser():
     p.add_argument('--grid', default='train', choices=('train', 'test'),
                    help='object positions: 10x10 train or 8x8 test grid (default train)')
     p.add_argument('--seed', type=int, default=0,
-                   help='first scene seed; a cell\'s demos use seed, seed+1, ... (default 0)')
+                   help='first scene seed; scenes use seed, seed+1, ... (default 0)')
+    p.add_argument('--share', type=int, default=4, metavar='N',
+                   help='sentences demonstrated in each scene, at most (default 4; 1: one '
+                        'sentence per scene)')
     p.add_argument('--T', type=int, default=50, help='frames per demo at 10 Hz (default 50)')
     p.add_argument('--json', action='store_true', help='print the summary as JSON, no bar')
     p.set_defaults(func=cmd_dataset)
@@ -252,6 +257,12 @@ def build_parser():
     p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
     p.add_argument('--batch', type=int, default=8, help='goals planned together (default 8)')
     p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
+    p.add_argument('--replay', action='store_true',
+                   help='execute each scene\'s own recorded demo as the plan instead of a '
+                        'model\'s: the ceiling of any model trained on the data (no '
+                        'checkpoint needed; one gives T, joint ranges and tags)')
+    p.add_argument('--bags', nargs='+', metavar='BAG',
+                   help='with --replay: replay the demos of these bags instead of fresh ones')
     p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
     p.add_argument('--json', action='store_true', help='print the report as one JSON object')
     p.set_defaults(func=cmd_evaluate)

@@ -23,6 +23,15 @@ Cells are tagged ``U-P`` (a sentence the checkpoint was trained on, at test posi
 (a sentence it never saw) or ``T`` (a trained sentence at training positions, ``--grid
 train``), from the sentences of the checkpoint's training table.  Plans of all scenes are made
 in batches of ``batch`` goals (one batch of goals x samples rollouts each).
+
+``--replay`` (``evaluate_replay``): the plan of each scene is its own recorded demo, the joints
+resampled to T frames by the loader's rule, executed through the same trajectory follower and
+judged by the same test: the ceiling of any model trained on such data.  The demos are the
+demonstrator's of the cells and seeds as above, or those of ``--bags`` (read by the loader,
+which refuses bags of the old gripper semantics; each scene is laid out again from its
+markers).  Its errors compare what the replay did (the camera frame and joint state at the T
+instants of the execution) with the demo; there is no description.  Tags are the checkpoint's
+when one is given, else ``demo``.
 """
 
 import json
@@ -94,6 +103,158 @@ def execute(sim, plan, demo_plan):
     return judge(demo_plan, sim.scene())
 
 
+def replay(sim, demo_joints, demo_plan, dt):
+    """Execute recorded demo joints (T, J) as the plan from the current state.
+
+    Return (success, reason, frames (T, H, W, 3), joints (T, J)): the camera and the joint state
+    at each of the T instants of the execution.
+    """
+    from fep_language_robot.joints import JOINT_NAMES
+    from fep_sim_bridge.demonstrator import judge
+    from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError
+    try:
+        traj = Trajectory(JOINT_NAMES, np.arange(len(demo_joints)) * dt, demo_joints)
+    except TrajectoryError as e:
+        return False, f'not executable: {e}', None, None
+    sim.follow(traj)
+    frames, joints = [sim.render()], [sim.joint_state()[0]]
+    steps = int(round(dt * PHYSICS_HZ))
+    for _ in range(len(demo_joints) - 1):
+        sim.step(steps)
+        frames.append(sim.render())
+        joints.append(sim.joint_state()[0])
+    ok, reason = judge(demo_plan, sim.scene())
+    return ok, reason, np.stack(frames), np.stack(joints)
+
+
+def bag_demos(bags, T):
+    """Return the demos of ``bags`` as scenes: sentence, seed, grid, frames, joints (radians).
+
+    Loaded by the loader (successful episodes only; old-gripper bags are refused); each must
+    carry the seed, grid and cells of this simulator's markers, and its cells must be today's
+    layout of (seed, grid, sentence), so that the scene can be laid out again.
+    """
+    from fep_language_robot.data import DatasetError, load_bags
+    from fep_language_robot.joints import denormalise
+    from fep_sim_bridge.sim import layout
+    data = load_bags(bags, T=T)
+    q = denormalise(data.joints.double().numpy(), data.joint_ranges.double().numpy())
+    scenes = []
+    for i, m in enumerate(data.meta):
+        where = f'{m["bag"]}: episode {m["episode"]} ("{data.sentences[i]}")'
+        if m.get('seed') is None or m.get('grid') is None:
+            raise DatasetError(f'{where} has no seed and grid: its scene cannot be laid out')
+        cells = {k: list(v) for k, v in layout(m['seed'], m['grid'], data.sentences[i]).items()}
+        if m.get('cells') and m['cells'] != cells:
+            raise DatasetError(f'{where}: its cells {m["cells"]} are not the layout of seed '
+                               f'{m["seed"]} in this simulator ({cells}); regenerate the bag')
+        scenes.append({'sentence': data.sentences[i], 'seed': int(m['seed']),
+                       'grid': m['grid'], 'frames': data.frames[i].numpy().transpose(0, 2, 3, 1),
+                       'joints': q[i]})
+    return scenes
+
+
+def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, bags=None,
+                    log=None):
+    """Replay every scene's own demo as its plan (see the module docstring); return the report.
+
+    Scenes are the demonstrator's demos of ``cells`` (``per_cell`` scenes each, seeds from
+    ``seed``) on ``grid``, or the demos of ``bags``.  ``checkpoint`` (optional) gives T, the
+    joint ranges of the errors and the tags.
+    """
+    from fep_language_robot.data import compute_joint_ranges
+    from fep_sim_bridge.dataset import DemoRunner, cell_tasks
+    from fep_sim_bridge.episode import DATA_RATE_HZ, DEFAULT_T
+    from fep_sim_bridge.sim import GRIDS
+    if grid not in GRIDS:
+        raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
+    if int(per_cell) < 1:
+        raise ValueError(f'--per-cell must be at least 1, got {per_cell}')
+    say = log or (lambda text: None)
+    started = time.perf_counter()
+    T, ranges, trained = DEFAULT_T, None, None
+    if checkpoint is not None:
+        from fep_language_robot.inference import Planner
+        model = Planner(os.fspath(checkpoint), device='cpu')
+        T, ranges, trained = model.T, model.joint_ranges, set(model.sentences)
+    runner = DemoRunner(T)
+    try:
+        scenes = bag_demos(bags, T) if bags else demo_scenes(runner, cell_tasks(cells), grid,
+                                                               per_cell, seed, T, say)
+        for k, c in enumerate(scenes):
+            observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
+            demo_plan = c.get('demo_plan') or runner.planner.plan(c['sentence'],
+                                                                  runner.sim.scene(), T)
+            ok, reason, frames, joints = replay(runner.sim, c['joints'], demo_plan,
+                                                1.0 / DATA_RATE_HZ)
+            c.update(success=bool(ok), reason=reason, replay_frames=frames,
+                     replay_joints=joints)
+            if not ok:
+                say(f'{c["sentence"]} seed {c["seed"]} ({c["grid"]}): replay failed: {reason}')
+            if (k + 1) % 10 == 0:
+                say(f'replayed {k + 1}/{len(scenes)}')
+    finally:
+        runner.close()
+    if ranges is None:
+        ranges = compute_joint_ranges(np.stack([c['joints'] for c in scenes]))
+    rows = []
+    for c in scenes:
+        row = {'sentence': c['sentence'], 'seed': c['seed'], 'grid': c['grid'],
+               'tag': 'demo' if trained is None else tag_of(c['sentence'], trained, c['grid']),
+               'success': c['success'], 'reason': c['reason'], 'visual_error': None,
+               'proprio_error': None, 'vp_error': None, 'plan_loss': None, 'plan_seconds': 0.0,
+               'described': None, 'described_ok': None, 'confidence': None}
+        if c['replay_frames'] is not None:
+            vis = float(np.mean((c['replay_frames'][1:] / 255.0
+                                 - c['frames'][1:] / 255.0) ** 2))
+            prop = float(np.mean(np.abs(normalise(c['replay_joints'][1:], ranges)
+                                        - normalise(c['joints'][1:], ranges))))
+            row.update(visual_error=vis, proprio_error=prop, vp_error=vis + prop)
+        rows.append(row)
+    grids = sorted({c['grid'] for c in scenes})
+    return {'checkpoint': 'replay of the demos' + (f' of {", ".join(map(str, bags))}'
+                                                   if bags else ''),
+            'replay': True, 'grid': ', '.join(grids), 'seed': int(seed),
+            'per_cell': int(per_cell), 'iterations': 0, 'samples': 0, 'device': 'cpu',
+            'split': None, 'T': int(T), 'cells': summarise(rows, key='sentence'),
+            'tags': summarise(rows, key='tag'), 'scenes': rows,
+            'success': float(np.mean([r['success'] for r in rows])),
+            'seconds': round(time.perf_counter() - started, 2)}
+
+
+def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
+    """Run the demonstrator's demos of ``tasks``: ``per_cell`` successful scenes each.
+
+    Return scenes (sentence, seed, grid, frames, joints resampled to T, demo_plan, frame0,
+    q0); a scene whose demo fails is replaced by the next seed.
+    """
+    from fep_sim_bridge.dataset import START_NS
+    from fep_sim_bridge.demonstrator import PlanError
+    scenes = []
+    for task in tasks:
+        kept, tried = 0, 0
+        while kept < per_cell and tried < per_cell + MAX_EXTRA_SCENES:
+            s = seed + tried
+            tried += 1
+            messages, _, end = runner.run(task.sentence, s, grid, START_NS)
+            if not end['success']:
+                say(f'{task.sentence} seed {s}: demonstrator failed ({end["reason"]}), '
+                    'next seed')
+                continue
+            frames, joints = resample_demo(messages, T)
+            try:
+                demo_plan = runner.planner.plan(task.sentence, start_scene(messages), T)
+            except PlanError as e:  # pragma: no cover - the demo just succeeded
+                say(f'{task.sentence} seed {s}: {e}')
+                continue
+            frame0, q0 = observe_start(runner.sim, task.sentence, s, grid)
+            scenes.append({'sentence': task.sentence, 'seed': s, 'grid': grid,
+                           'frames': frames, 'joints': joints, 'demo_plan': demo_plan,
+                           'frame0': frame0, 'q0': q0})
+            kept += 1
+    return scenes
+
+
 def tag_of(sentence, trained, grid):
     """Return the cell's tag: U-P / T for a trained sentence (test / train grid), else U-C."""
     if sentence not in trained:
@@ -106,8 +267,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     """Run the evaluation (see the module docstring); return the report as a dict."""
     from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer,
                                               Planner, default_checkpoint)
-    from fep_sim_bridge.dataset import START_NS, DemoRunner, cell_tasks
-    from fep_sim_bridge.demonstrator import PlanError
+    from fep_sim_bridge.dataset import DemoRunner, cell_tasks
     from fep_sim_bridge.sim import GRIDS
     if grid not in GRIDS:
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
@@ -123,31 +283,9 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     say = log or (lambda text: None)
     started = time.perf_counter()
     runner = DemoRunner(planner.T)
-    scenes = []
     try:
         # 1. Reference demos and first observations.
-        for task in tasks:
-            kept, tried = 0, 0
-            while kept < per_cell and tried < per_cell + MAX_EXTRA_SCENES:
-                s = seed + tried
-                tried += 1
-                messages, _, end = runner.run(task.sentence, s, grid, START_NS)
-                if not end['success']:
-                    say(f'{task.sentence} seed {s}: demonstrator failed ({end["reason"]}), '
-                        'next seed')
-                    continue
-                frames, joints = resample_demo(messages, planner.T)
-                try:
-                    demo_plan = runner.planner.plan(task.sentence, start_scene(messages),
-                                                    planner.T)
-                except PlanError as e:  # pragma: no cover - the demo just succeeded
-                    say(f'{task.sentence} seed {s}: {e}')
-                    continue
-                frame0, q0 = observe_start(runner.sim, task.sentence, s, grid)
-                scenes.append({'sentence': task.sentence, 'seed': s, 'frames': frames,
-                               'joints': joints, 'demo_plan': demo_plan, 'frame0': frame0,
-                               'q0': q0})
-                kept += 1
+        scenes = demo_scenes(runner, tasks, grid, per_cell, seed, planner.T, say)
         # 2. Plans in batches, each executed and judged in its own scene.
         for i in range(0, len(scenes), int(batch)):
             chunk = scenes[i:i + int(batch)]
@@ -199,30 +337,42 @@ def summarise(rows, key):
     for r in rows:
         groups.setdefault(r[key], []).append(r)
     out = []
+
+    def mean(rs, name):
+        values = [r[name] for r in rs if r[name] is not None]
+        return float(np.mean(values)) if values else None
     for name, rs in groups.items():
         out.append({key: name, 'tag': rs[0]['tag'], 'n': len(rs),
-                    'success': float(np.mean([r['success'] for r in rs])),
-                    'visual_error': float(np.mean([r['visual_error'] for r in rs])),
-                    'proprio_error': float(np.mean([r['proprio_error'] for r in rs])),
-                    'vp_error': float(np.mean([r['vp_error'] for r in rs])),
-                    'description_accuracy': float(np.mean([r['described_ok'] for r in rs])),
-                    'plan_seconds': float(np.mean([r['plan_seconds'] for r in rs]))})
+                    'success': mean(rs, 'success'), 'visual_error': mean(rs, 'visual_error'),
+                    'proprio_error': mean(rs, 'proprio_error'), 'vp_error': mean(rs, 'vp_error'),
+                    'description_accuracy': mean(rs, 'described_ok'),
+                    'plan_seconds': mean(rs, 'plan_seconds')})
     return out
+
+
+def _cell(value, spec):
+    return '-' if value is None else format(value, spec)
 
 
 def markdown(report):
     """Return the report as a Markdown table: one row per cell, then one per tag."""
     head = ('| cell | tag | n | success | visual error | proprio error | vis + prop '
             '| description | plan s |')
-    lines = [f'`fep evaluate` of {report["checkpoint"]} on the {report["grid"]} grid, '
-             f'seed {report["seed"]}, {report["iterations"]} iterations x '
-             f'{report["samples"]} samples, {report["device"]}', '', head,
-             '|---' * (head.count('|') - 1) + '|']
+    if report.get('replay'):
+        title = (f'`fep evaluate --replay`: {report["checkpoint"]} (the ceiling of a model '
+                 f'trained on them) on the {report["grid"]} grid, seed {report["seed"]}, '
+                 f'T {report["T"]}, success {report["success"]:.3f}')
+    else:
+        title = (f'`fep evaluate` of {report["checkpoint"]} on the {report["grid"]} grid, '
+                 f'seed {report["seed"]}, {report["iterations"]} iterations x '
+                 f'{report["samples"]} samples, {report["device"]}')
+    lines = [title, '', head, '|---' * (head.count('|') - 1) + '|']
     for r in report['cells'] + [dict(t, sentence=f'**all {t["tag"]}**')
                                 for t in report['tags']]:
         lines.append(f'| {r["sentence"]} | {r["tag"]} | {r["n"]} | {r["success"]:.2f} '
-                     f'| {r["visual_error"]:.4f} | {r["proprio_error"]:.4f} '
-                     f'| {r["vp_error"]:.4f} | {r["description_accuracy"]:.2f} '
+                     f'| {_cell(r["visual_error"], ".4f")} '
+                     f'| {_cell(r["proprio_error"], ".4f")} | {_cell(r["vp_error"], ".4f")} '
+                     f'| {_cell(r["description_accuracy"], ".2f")} '
                      f'| {r["plan_seconds"]:.1f} |')
     return '\n'.join(lines) + '\n'
 
@@ -235,10 +385,18 @@ def run_from_cli(args, error):
     def log(text):
         if not args.json:
             print(text, file=sys.stderr, flush=True)
+    if args.bags and not args.replay:
+        raise error('--bags needs --replay (the model is evaluated on fresh scenes)')
     try:
-        report = evaluate(args.checkpoint, cells=args.cells, grid=args.grid,
-                          per_cell=args.per_cell, seed=args.seed, iterations=args.iterations,
-                          samples=args.samples, device=args.device, batch=args.batch, log=log)
+        if args.replay:
+            report = evaluate_replay(args.checkpoint, cells=args.cells, grid=args.grid,
+                                     per_cell=args.per_cell, seed=args.seed, bags=args.bags,
+                                     log=log)
+        else:
+            report = evaluate(args.checkpoint, cells=args.cells, grid=args.grid,
+                              per_cell=args.per_cell, seed=args.seed,
+                              iterations=args.iterations, samples=args.samples,
+                              device=args.device, batch=args.batch, log=log)
     except (CheckpointError, SentenceError, ValueError) as e:
         raise error(str(e))
     table = markdown(report)

@@ -16,11 +16,20 @@ the start marker and the trajectory's time 0, frames at t0 + k / 20 Hz up to the
 t0 + (T - 1) / 10 Hz (also a frame time), then the next reset one tick later.  The plan is made
 from the last scene published before t0, as ``demonstrator_node`` does live.
 
-Seeds: demo attempts of a cell use scene seeds ``seed``, ``seed + 1``, ...; a failed demo (its
-success test fails, see ``demonstrator.judge``) is not written, counted as rejected, and the
-next seed is tried (at most ``per_cell + MAX_EXTRA_ATTEMPTS`` attempts per cell).  Cells are
-visited round-robin, so a bag cut short by Ctrl-C holds about as many demos of every cell.
-Only whole, successful demos are ever written, and the bag is closed properly on Ctrl-C.
+Scenes shared by sentences (``scene_groups``): the demos of a round (one attempt of every
+cell still short of ``per_cell``) are grouped into scenes of up to ``share`` sentences, so that
+the same initial scene is demonstrated with several sentences and only the sentence tells the
+tasks apart.  The cells are taken in an order shuffled per round (``default_rng([seed,
+round])``, so partners change); each joins the first scene of the round with room whose
+layout it shares (``sim.shares_scene``: the same five cubes as draw 0 of the scene's seed) and
+otherwise opens a scene on the next unused seed it shares (seeds it would not share are
+skipped and stay unused).  Scene seeds therefore run ``seed``, ``seed + 1``, ... over the whole
+bag, about demos / ``share`` of them; ``share`` 1 gives every scene one sentence.  A failed demo
+(its success test fails, see ``demonstrator.judge``) is not written, counted as rejected, and
+its cell tries again in the next round (at most ``per_cell + MAX_EXTRA_ATTEMPTS`` attempts per
+cell).  Rounds visit every cell, so a bag cut short by Ctrl-C holds about as many demos of
+every cell.  Only whole, successful demos are ever written, and the bag is closed properly on
+Ctrl-C.
 """
 
 import shutil
@@ -33,11 +42,14 @@ from fep_language_robot.language import ALL_TASKS, parse
 from fep_sim_bridge.demonstrator import PlanError, Planner, judge
 from fep_sim_bridge.episode import (DEFAULT_T, LIVE_RATE_HZ, episode_marker, marker_json,
                                     scene_json)
-from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim
+from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, shares_scene
 
 START_NS = 1_000_000_000
 LEAD_TICKS = 4
 MAX_EXTRA_ATTEMPTS = 20
+DEFAULT_SHARE = 4
+# Seeds tried for a scene of its own before a task takes its own draw of the next seed.
+MAX_SEED_SKIPS = 200
 TICK_NS = int(round(1e9 / LIVE_RATE_HZ))
 STEPS_PER_TICK = int(round(PHYSICS_HZ / LIVE_RATE_HZ))
 
@@ -129,13 +141,39 @@ def cell_tasks(cells):
     return tasks
 
 
+def scene_groups(tasks, grid, next_seed, share, order_seed):
+    """Group one demo of each of ``tasks`` into shared scenes (see the module docstring).
+
+    Return ([(scene seed, [tasks])], the next unused seed).  ``order_seed`` seeds the order in
+    which the tasks are taken.
+    """
+    import numpy as np
+    order = [tasks[i] for i in np.random.default_rng(order_seed).permutation(len(tasks))]
+    groups = []
+    for task in order:
+        for seed, members in groups:
+            if len(members) < share and shares_scene(task, seed, grid):
+                members.append(task)
+                break
+        else:
+            seed = next_seed
+            while (not shares_scene(task, seed, grid)
+                   and seed < next_seed + MAX_SEED_SKIPS):
+                seed += 1
+            groups.append((seed, [task]))
+            next_seed = seed + 1
+    return groups, next_seed
+
+
 def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, progress=True,
-             render=True):
+             render=True, share=DEFAULT_SHARE):
     """Generate ``per_cell`` successful demos of every cell into a new bag ``out``.
 
-    Return a summary dict: demos kept, attempts, rejected demos (sentence, seed, reason),
-    cells that fell short, seconds and demos per second.  Raises ``SentenceError`` for a bad
-    cell, ``ValueError`` for a bad grid or count and ``bags.BagError`` if ``out`` exists.
+    Scenes are shared by up to ``share`` sentences (see the module docstring).  Return a
+    summary dict: demos kept, attempts, rejected demos (sentence, seed, reason), cells that fell
+    short, scenes and the sentences per scene, the seeds used, seconds and demos per second.
+    Raises ``SentenceError`` for a bad cell, ``ValueError`` for a bad grid or count and
+    ``bags.BagError`` if ``out`` exists.
     """
     from fep_sim_bridge.bags import BagError, BagWriter
     from fep_sim_bridge.sim import GRIDS
@@ -143,6 +181,8 @@ def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, pr
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
     if int(per_cell) < 1:
         raise ValueError(f'--per-cell must be at least 1, got {per_cell}')
+    if int(share) < 1:
+        raise ValueError(f'--share must be at least 1, got {share}')
     tasks = cell_tasks(cells)
     out = Path(out)
     if out.exists():
@@ -151,6 +191,7 @@ def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, pr
     kept = {t.sentence: 0 for t in tasks}
     tried = {t.sentence: 0 for t in tasks}
     rejected = []
+    scenes = {}
     limit = per_cell + MAX_EXTRA_ATTEMPTS
     runner = DemoRunner(T, render=render)
     bar = None
@@ -158,25 +199,32 @@ def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, pr
         from tqdm import tqdm
         bar = tqdm(total=per_cell * len(tasks), unit='demo', desc=out.name)
     t_ns = START_NS
+    next_seed = int(seed)
     started = time.perf_counter()
     interrupted = False
     try:
         with BagWriter(out) as writer:
-            for r in range(per_cell):
-                for task in tasks:
-                    s = task.sentence
-                    while kept[s] == r and tried[s] < limit:
-                        demo_seed = seed + tried[s]
+            for r in range(limit):
+                short = [t for t in tasks
+                         if kept[t.sentence] < per_cell and tried[t.sentence] < limit]
+                if not short:
+                    break
+                groups, next_seed = scene_groups(short, grid, next_seed, int(share),
+                                                 [int(seed), r])
+                for scene_seed, members in groups:
+                    for task in members:
+                        s = task.sentence
                         tried[s] += 1
-                        messages, t_end, end = runner.run(s, demo_seed, grid, t_ns)
+                        messages, t_end, end = runner.run(s, scene_seed, grid, t_ns)
                         if end['success']:
                             write_messages(writer, messages)
                             t_ns = t_end + TICK_NS
                             kept[s] += 1
+                            scenes.setdefault(scene_seed, []).append(s)
                             if bar:
                                 bar.update(1)
-                            break
-                        rejected.append({'sentence': s, 'seed': demo_seed,
+                            continue
+                        rejected.append({'sentence': s, 'seed': scene_seed,
                                          'reason': end['reason']})
                         if bar:
                             bar.set_postfix(rejected=len(rejected))
@@ -191,8 +239,11 @@ def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, pr
     n = sum(kept.values())
     attempts = sum(tried.values())
     return {'out': str(out), 'grid': grid, 'seed': int(seed), 'T': int(T),
-            'per_cell': int(per_cell), 'cells': len(tasks), 'demos': n, 'attempts': attempts,
-            'rejected': len(rejected), 'rejected_demos': rejected, 'short_cells': short,
+            'per_cell': int(per_cell), 'cells': len(tasks), 'share': int(share), 'demos': n,
+            'attempts': attempts, 'rejected': len(rejected), 'rejected_demos': rejected,
+            'short_cells': short, 'scenes': len(scenes),
+            'sentences_per_scene': round(n / len(scenes), 3) if scenes else None,
+            'seeds': [min(scenes), max(scenes)] if scenes else None,
             'interrupted': interrupted, 'seconds': round(seconds, 3),
             'demos_per_s': round(attempts / seconds, 3) if seconds > 0 else None}
 
@@ -203,6 +254,9 @@ def format_summary(s):
              f'({s["cells"]} cells x {s["per_cell"]}, grid {s["grid"]}, seed {s["seed"]}), '
              f'{s["rejected"]} rejected, {s["seconds"]:.1f} s '
              f'({s["demos_per_s"]} demos/s)']
+    if s['scenes']:
+        lines.append(f'  {s["scenes"]} scenes (seeds {s["seeds"][0]}..{s["seeds"][1]}), '
+                     f'{s["sentences_per_scene"]} sentences per scene (--share {s["share"]})')
     for r in s['rejected_demos']:
         lines.append(f'  rejected: {r["sentence"]} seed {r["seed"]}: {r["reason"]}')
     for c in s['short_cells']:

@@ -34,7 +34,15 @@ Scenes
     the same workspace ``WORKSPACE``, so test positions are never training positions.  Cubes are
     axis-aligned, at least ``MIN_SPACING`` apart, and a ``move`` task's target (``MOVE_DISTANCE``
     along the direction) lies inside the workspace and ``MIN_SPACING`` from every other cube.
-    The layout is drawn from ``numpy.random.default_rng([seed, task index])``.
+
+Scenes shared by sentences (``layout``)
+    A scene seed's five cubes do not depend on the task: draw k of seed s places them from
+    ``numpy.random.default_rng([s, k])``, and a task gets the first draw k = 0, 1, ... that it
+    fits (``task_fits``: a move's target free and inside the workspace; ``put Y on Y`` adds its
+    second Y cube on a free cell, from its own generator, so the five cubes stay the same).
+    Every grasp and every ``put X on Y`` fits draw 0, a move fits it in about half the seeds:
+    all the tasks that fit draw 0 of a seed see the same five cubes (``shares_scene``), so that
+    only the sentence tells them apart.
 
 Determinism
     ``reset`` clears the whole simulation and rebuilds it, and time advances only in fixed
@@ -207,41 +215,84 @@ def cube_ids(task):
     return ids
 
 
-def layout(seed, grid, task=None):
-    """Draw the grid cells of every cube: {cube id: (i, j)} for (seed, grid, task).
+def _place(rng, ids, pos, placed=None):
+    """Place ``ids`` one by one on random cells ``MIN_SPACING`` from the cubes placed so far.
 
-    Cubes are placed one by one on free cells (at least ``MIN_SPACING`` from the cubes already
-    placed); for a ``move`` task the moved cube's target must lie inside the workspace and
-    ``MIN_SPACING`` from every other cube.  A layout that gets stuck is drawn again.
+    The free cells are taken in row-major order.  Return {id: (i, j)} including ``placed``, or
+    None when a cube found no free cell.
+    """
+    n = pos.shape[0]
+    flat = pos.reshape(-1, 2)
+    cells = dict(placed or {})
+    free = np.ones(n * n, dtype=bool)
+    for c in cells.values():
+        free &= np.linalg.norm(flat - pos[c], axis=1) >= MIN_SPACING - 1e-9
+    for cid in ids:
+        options = np.flatnonzero(free)
+        if not options.size:
+            return None
+        k = int(options[rng.integers(options.size)])
+        cells[cid] = (k // n, k % n)
+        free &= np.linalg.norm(flat - flat[k], axis=1) >= MIN_SPACING - 1e-9
+    return cells
+
+
+def five_cubes(seed, grid, draw=0):
+    """Return the cells {colour: (i, j)} of the five cubes of draw ``draw`` of a scene seed."""
+    pos = grid_positions(grid)
+    rng = np.random.default_rng([int(seed), int(draw)])
+    for _ in range(LAYOUT_TRIES):
+        cells = _place(rng, NOUNS, pos)
+        if cells is not None:
+            return cells
+    raise RuntimeError(f'no layout found for seed {seed}, grid {grid}')  # pragma: no cover
+
+
+def task_fits(task, cells, grid):
+    """Return whether ``task`` can be done in a layout {cube id: (i, j)} of ``grid``.
+
+    Its cubes must be there (``Y2`` for ``put Y on Y``) and a move's target must lie inside the
+    workspace and ``MIN_SPACING`` from every other cube.
+    """
+    task = parse(task)
+    if any(cid not in cells for cid in cube_ids(task)):
+        return False
+    if task.action != 'move':
+        return True
+    pos = grid_positions(grid)
+    target = np.array(move_target(pos[cells[task.noun]], task.direction))
+    return in_workspace(target) and all(
+        np.linalg.norm(target - pos[c]) >= MIN_SPACING - 1e-9
+        for cid, c in cells.items() if cid != task.noun)
+
+
+def layout(seed, grid, task=None):
+    """Return the grid cells {cube id: (i, j)} of the scene of (seed, grid, task).
+
+    The five cubes of the first draw of the seed (``five_cubes``) that the task fits
+    (``task_fits``), plus ``Y2`` for ``put Y on Y`` on a free cell drawn from
+    ``default_rng([seed, draw, 1 + colour index])``.  No task (None): draw 0.
     """
     task = parse(task) if task is not None else None
     pos = grid_positions(grid)
-    n = pos.shape[0]
-    index = ALL_TASKS.index(task) if task is not None else len(ALL_TASKS)
-    rng = np.random.default_rng([int(seed), index])
     ids = cube_ids(task)
-    cells_all = [(i, j) for i in range(n) for j in range(n)]
-    for _ in range(LAYOUT_TRIES):
-        cells = {}
-        # The moved cube first, on a cell whose target is inside the workspace.
-        for cid in sorted(ids, key=lambda c: c != (task.noun if task else None)):
-            free = [c for c in cells_all
-                    if all(np.linalg.norm(pos[c] - pos[o]) >= MIN_SPACING - 1e-9
-                           for o in cells.values())]
-            if task is not None and task.action == 'move' and cid == task.noun:
-                free = [c for c in free if in_workspace(move_target(pos[c], task.direction))]
-            if not free:
-                break
-            cells[cid] = free[rng.integers(len(free))]
-        if len(cells) < len(ids):
-            continue
-        if task is not None and task.action == 'move':
-            target = np.array(move_target(pos[cells[task.noun]], task.direction))
-            if any(np.linalg.norm(target - pos[c]) < MIN_SPACING - 1e-9
-                   for cid, c in cells.items() if cid != task.noun):
+    for draw in range(LAYOUT_TRIES):
+        cells = five_cubes(seed, grid, draw)
+        if len(ids) > len(NOUNS):
+            extra = ids[len(NOUNS):]
+            rng = np.random.default_rng([int(seed), draw, 1 + NOUNS.index(task.base)])
+            cells = _place(rng, extra, pos, cells)
+            if cells is None:
                 continue
-        return {cid: cells[cid] for cid in ids}
+        if task is None or task_fits(task, cells, grid):
+            return {cid: cells[cid] for cid in ids}
     raise RuntimeError(f'no layout found for seed {seed}, grid {grid}, task {task}')
+
+
+def shares_scene(task, seed, grid):
+    """Return whether ``task``'s scene of ``seed`` has the five cubes of draw 0 of the seed."""
+    cells = layout(seed, grid, task)
+    return all(cells[c] == v for c, v in five_cubes(seed, grid, 0).items())
 
 
 class Trajectory:

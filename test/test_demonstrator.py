@@ -1,14 +1,15 @@
-"""The scripted demonstrator: every cell succeeds, the T-frame rule, and failures are caught."""
+"""The scripted demonstrator: every cell succeeds, the T-frame rule, failures are caught, and
+the success test's thresholds one at a time."""
 
 import numpy as np
 import pytest
 
 from fep_language_robot.joints import JOINT_LIMITS
 from fep_language_robot.language import ALL_TASKS
-from fep_sim_bridge.demonstrator import (GRASP_MIN_Z, PlanError, Planner, judge, phase_table,
-                                         run_offline)
+from fep_sim_bridge.demonstrator import (GRASP_MIN_Z, MOVE_TOL, REST_TOL, TILT_MAX_DEG, Plan,
+                                         PlanError, Planner, judge, phase_table, run_offline)
 from fep_sim_bridge.episode import episode_duration
-from fep_sim_bridge.sim import HOME
+from fep_sim_bridge.sim import CUBE_SIZE, HOME
 
 
 @pytest.mark.slow
@@ -71,3 +72,87 @@ def test_same_scene_gives_the_same_plan(sim, planner):
     finally:
         other.close()
     assert np.array_equal(a.positions, b.positions) and np.array_equal(a.times, b.times)
+
+
+# -- the success test's thresholds, one at a time, on hand-made final scenes -------------------
+
+HALF = CUBE_SIZE / 2
+BASE_XY = (0.50, 0.10)
+TARGET_XY = (0.45, -0.05)
+LEVEL = [0.0, 0.0, 0.0, 1.0]
+HELD = ['panda_leftfinger', 'panda_rightfinger']
+
+
+def tilted(deg):
+    """Return the quaternion of a turn of ``deg`` degrees about the x axis."""
+    a = np.radians(deg) / 2
+    return [float(np.sin(a)), 0.0, 0.0, float(np.cos(a))]
+
+
+def final_scene(position, orientation=LEVEL, touching=('table',)):
+    """A final scene: red (the moved cube) where given, blue (a base) resting at BASE_XY."""
+    cubes = [{'id': 'red', 'colour': 'red', 'cell': [0, 0], 'position': list(position),
+              'orientation': list(orientation), 'touching': sorted(touching)},
+             {'id': 'blue', 'colour': 'blue', 'cell': [1, 1],
+              'position': [BASE_XY[0], BASE_XY[1], HALF], 'orientation': LEVEL,
+              'touching': ['table']}]
+    return {'seed': 0, 'grid': 'train', 'grid_size': 10, 'task': None, 'time': 4.9,
+            'cubes': cubes}
+
+
+def hand_plan(sentence):
+    """A plan with only what ``judge`` reads: the sentence, the moved cube, target and base."""
+    verb = sentence.split()[0]
+    return Plan(sentence=sentence, seed=0, grid='train', cells={}, T=50,
+                times=np.zeros(1), positions=np.zeros((1, 6)), moved='red',
+                target=TARGET_XY if verb == 'move' else None,
+                base='blue' if verb == 'put' else None)
+
+
+EPS = 1e-4
+ON_BLUE = BASE_XY[0], BASE_XY[1], HALF + CUBE_SIZE
+THRESHOLD_CASES = [
+    # grasp: GRASP_MIN_Z and both fingers
+    ('grasp red', (0.4, 0.0, GRASP_MIN_Z + EPS), LEVEL, HELD, True, 'held'),
+    ('grasp red', (0.4, 0.0, GRASP_MIN_Z - EPS), LEVEL, HELD, False, f'below {GRASP_MIN_Z}'),
+    ('grasp red', (0.4, 0.0, 0.15), LEVEL, HELD[:1], False, 'not held by both fingers'),
+    ('grasp red', (0.4, 0.0, 0.15), LEVEL, HELD[1:], False, 'not held by both fingers'),
+    # move: MOVE_TOL from the target, REST_TOL of resting height, on the table, TILT_MAX_DEG,
+    # released
+    ('move red left', (TARGET_XY[0] + MOVE_TOL - EPS, TARGET_XY[1], HALF), LEVEL, ['table'],
+     True, 'moved'),
+    ('move red left', (TARGET_XY[0], TARGET_XY[1] - MOVE_TOL - EPS, HALF), LEVEL, ['table'],
+     False, 'from its target'),
+    ('move red left', (*TARGET_XY, HALF + REST_TOL - EPS), LEVEL, ['table'], True, 'moved'),
+    ('move red left', (*TARGET_XY, HALF + REST_TOL + EPS), LEVEL, ['table'], False,
+     'not resting on the table'),
+    ('move red left', (*TARGET_XY, HALF), LEVEL, ['blue'], False, 'not resting on the table'),
+    ('move red left', (*TARGET_XY, HALF), tilted(TILT_MAX_DEG - 0.1), ['table'], True, 'moved'),
+    ('move red left', (*TARGET_XY, HALF), tilted(TILT_MAX_DEG + 0.1), ['table'], False,
+     'tilted'),
+    ('move red left', (*TARGET_XY, HALF), LEVEL, ['panda_leftfinger', 'table'], False,
+     'still touches the hand'),
+    ('move red left', (*TARGET_XY, HALF), LEVEL, ['panda_hand', 'table'], False,
+     'still touches the hand'),
+    # put: MOVE_TOL off the base, REST_TOL of one cube above it, TILT_MAX_DEG, released
+    ('put red on blue', (ON_BLUE[0] + MOVE_TOL - EPS, *ON_BLUE[1:]), LEVEL, ['blue'], True,
+     'stacked'),
+    ('put red on blue', (ON_BLUE[0] + MOVE_TOL + EPS, *ON_BLUE[1:]), LEVEL, ['blue'], False,
+     'off blue'),
+    ('put red on blue', (*ON_BLUE[:2], ON_BLUE[2] - REST_TOL + EPS), LEVEL, ['blue'], True,
+     'stacked'),
+    ('put red on blue', (*ON_BLUE[:2], ON_BLUE[2] - REST_TOL - EPS), LEVEL, ['blue'], False,
+     'not resting on blue'),
+    ('put red on blue', ON_BLUE, tilted(TILT_MAX_DEG - 0.1), ['blue'], True, 'stacked'),
+    ('put red on blue', ON_BLUE, tilted(TILT_MAX_DEG + 0.1), ['blue'], False, 'tilted'),
+    ('put red on blue', ON_BLUE, LEVEL, ['blue', 'panda_rightfinger'], False,
+     'still touches the hand'),
+]
+
+
+@pytest.mark.parametrize('sentence, position, orientation, touching, ok, reason',
+                         THRESHOLD_CASES)
+def test_success_thresholds_one_at_a_time(sentence, position, orientation, touching, ok,
+                                          reason):
+    got, why = judge(hand_plan(sentence), final_scene(position, orientation, touching))
+    assert got is ok and reason in why, why

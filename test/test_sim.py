@@ -5,9 +5,9 @@ import pytest
 
 from fep_language_robot.joints import JOINT_NAMES
 from fep_language_robot.language import ALL_TASKS, parse
-from fep_sim_bridge.sim import (CUBE_SIZE, GRIDS, HOME, IMAGE_SIZE, MIN_SPACING, ArmSim,
-                                Trajectory, TrajectoryError, grid_positions, in_workspace,
-                                layout, move_target)
+from fep_sim_bridge.sim import (CUBE_SIZE, GRIDS, HOME, IMAGE_SIZE, MIN_SPACING, PHYSICS_HZ,
+                                ArmSim, Trajectory, TrajectoryError, five_cubes, grid_positions,
+                                in_workspace, layout, move_target, shares_scene, task_fits)
 
 
 def test_train_and_test_grids_share_the_workspace_but_no_position():
@@ -44,6 +44,58 @@ def test_layouts_are_spaced_and_leave_move_targets_free(grid):
                            for k in keys if k != task.noun)
     assert layout(5, grid, 'grasp red') == layout(5, grid, 'grasp red')
     assert layout(5, grid, 'grasp red') != layout(6, grid, 'grasp red')
+
+
+@pytest.mark.parametrize('grid', sorted(GRIDS))
+def test_sentences_share_the_scene_of_a_seed(grid):
+    for seed in range(5):
+        scene = five_cubes(seed, grid)
+        assert layout(seed, grid) == scene
+        # Grasps and puts onto another colour always share draw 0 of the seed.
+        for sentence in ('grasp red', 'grasp blue', 'put red on green', 'put purple on yellow'):
+            assert layout(seed, grid, sentence) == scene and shares_scene(sentence, seed, grid)
+        # put Y on Y: the same five cubes plus a second Y on a free cell.
+        cells = layout(seed, grid, 'put blue on blue')
+        if shares_scene('put blue on blue', seed, grid):
+            assert {k: v for k, v in cells.items() if k != 'blue2'} == scene
+        assert 'blue2' in cells and task_fits('put blue on blue', cells, grid)
+        # A move shares the seed's scene exactly when its target is free there; otherwise it
+        # gets a later draw of the same seed that it fits.
+        for task in ALL_TASKS:
+            if task.action == 'move':
+                fits = task_fits(task, scene, grid)
+                assert shares_scene(task, seed, grid) == fits
+                assert (layout(seed, grid, task) == scene) == fits
+                assert task_fits(task, layout(seed, grid, task), grid)
+    assert five_cubes(0, grid) != five_cubes(1, grid) and five_cubes(0, grid, 1) != five_cubes(
+        0, grid, 0)
+    assert not task_fits('put blue on blue', five_cubes(0, grid), grid)
+
+
+def test_coupled_fingers_stay_symmetric_while_a_cube_is_carried(sim, planner):
+    sentence = 'move red right'
+    seed = next(s for s in range(50) if shares_scene(sentence, s, 'train'))
+    sim.reset(seed, 'train', sentence)
+    plan = planner.plan(sentence, sim.scene())
+    sim.follow(plan.trajectory())
+    carry = [(a, b) for name, a, b in plan.phases if name in ('lift', 'carry', 'lower')]
+    start, end = carry[0][0], carry[-1][1]
+    gaps, openings, commands = [], [], []
+    for k in range(int(round(plan.duration * PHYSICS_HZ))):
+        sim.step(1)
+        t = (k + 1) / PHYSICS_HZ
+        if start <= t <= end:
+            f1, f2 = sim.finger_positions()
+            gaps.append(abs(f1 - f2))
+            openings.append(f1 + f2)
+            commands.append(sim.joint_state()[0][5])
+    # Both fingers touch the 5 cm cube, mirrored (0.03 mm measured; 9-40 mm before coupling).
+    assert max(gaps) < 2e-4, max(gaps)
+    assert np.allclose(openings, CUBE_SIZE, atol=2e-3)
+    # The recorded gripper value is the commanded opening: closed while carrying.
+    assert max(commands) == 0.0
+    red = next(c for c in sim.scene()['cubes'] if c['id'] == 'red')
+    assert np.hypot(*(np.array(red['position'][:2]) - plan.target)) < 0.01
 
 
 def test_directions_are_in_the_robot_frame():

@@ -33,16 +33,31 @@ def test_fep_inspect_lists_40_successful_episodes():
 def test_sample_loads_and_matches_the_generator(tmp_path):
     from fep_language_robot.data import load_bags
     from fep_sim_bridge import bags
+    from fep_sim_bridge.episode import GRIPPER_SEMANTICS
+    from fep_sim_bridge.sim import five_cubes
     data = load_bags(SAMPLE)
     assert data.frames.shape == (40, 50, 3, 64, 64) and data.joints.shape == (40, 50, 6)
-    assert {m['grid'] for m in data.meta} == {'train'} and {m['seed'] for m in data.meta} == {0}
-    # The README's command regenerates it: its first demo (grasp red, seed 0) comes out the
-    # same, message for message.  Fails when the simulator changed: regenerate the sample.
+    assert {m['grid'] for m in data.meta} == {'train'}
+    assert {m['gripper'] for m in data.meta} == {GRIPPER_SEMANTICS}
+    # Scenes shared by sentences: 10 scenes of 4 sentences each, the same five cubes.
+    by_seed = {}
+    for m in data.meta:
+        by_seed.setdefault(m['seed'], []).append(m)
+    assert sorted(len(v) for v in by_seed.values()) == [4] * 10
+    for seed, ms in by_seed.items():
+        five = {k: list(v) for k, v in five_cubes(seed, 'train').items()}
+        assert all({k: m['cells'][k] for k in five} == five for m in ms)
+    # The README's command regenerates it: its first demo (the first scene's first sentence)
+    # comes out the same, message for message.  Fails when the simulator changed: regenerate
+    # the sample.
+    first = data.meta[0]
     fresh = tmp_path / 'fresh'
     proc = subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', 'dataset', '--out',
-                           str(fresh), '--per-cell', '1', '--seed', '0', '--cells', 'grasp red',
-                           '--json'], cwd=ROOT, capture_output=True, text=True, timeout=100)
+                           str(fresh), '--per-cell', '1', '--seed', str(first['seed']),
+                           '--cells', first['sentence'], '--json'], cwd=ROOT,
+                          capture_output=True, text=True, timeout=100)
     assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)['seeds'] == [first['seed']] * 2
     new = list(bags.read_raw(fresh))
     old = []
     for m in bags.read_raw(SAMPLE):

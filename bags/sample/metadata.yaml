@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 205950000000
-    message_count: 9824
+    message_count: 9843
     path: sample.mcap
     starting_time:
       nanoseconds_since_epoch: 1000000000
-  message_count: 9824
+  message_count: 9843
   relative_file_paths:
   - sample.mcap
   ros_distro: rosbags
@@ -43,7 +43,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 1504
+  - message_count: 1523
     topic_metadata:
       name: /sim/scene
       offered_qos_profiles: []

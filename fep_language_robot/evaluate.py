@@ -179,8 +179,10 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
         T, ranges, trained = model.T, model.joint_ranges, set(model.sentences)
     runner = DemoRunner(T)
     try:
-        scenes = bag_demos(bags, T) if bags else demo_scenes(runner, cell_tasks(cells), grid,
-                                                               per_cell, seed, T, say)
+        if bags:
+            scenes = bag_demos(bags, T)
+        else:
+            scenes = demo_scenes(runner, cell_tasks(cells), grid, per_cell, seed, T, say)
         for k, c in enumerate(scenes):
             observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
             demo_plan = c.get('demo_plan') or runner.planner.plan(c['sentence'],

@@ -1,8 +1,10 @@
 """The robot's joints in the model's order, their limits, and the one place for normalisation.
 
 The arm is the Franka Panda with ``panda_joint3`` and ``panda_joint5`` locked: five rotary joints
-and the gripper.  The gripper is reported as ``panda_finger_joint1``, the displacement of one
-finger in metres (0 closed .. 0.04 open), as the Franka gripper driver publishes it.
+and the gripper.  The gripper is reported as ``panda_finger_joint1``, one finger's opening in
+metres (0 closed .. 0.04 open; the fingers are coupled).  In this project's simulator and its
+bags it is the commanded opening, the value a position controller replays to the same effect
+(see ``fep_sim_bridge.sim``).
 
 The model sees every joint normalised to [0, 1] by per-joint ranges (low, high).  Datasets compute
 the ranges from their data (see ``fep_language_robot.data``) and checkpoints store them, so that

@@ -91,7 +91,7 @@ from pybullet_utils import bullet_client  # noqa: E402
 
 from fep_language_robot.atomic import write_text  # noqa: E402
 from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
-from fep_language_robot.language import ALL_TASKS, NOUNS, parse  # noqa: E402
+from fep_language_robot.language import NOUNS, parse  # noqa: E402
 
 PHYSICS_HZ = 240
 SOLVER_ITERATIONS = 50

@@ -5,8 +5,9 @@ Takes a sentence on ``/demo/command`` (``std_msgs/String``: ``grasp red``, or JS
 
 1. with ``reset_sim`` (default), lays out the scene for it: sets ``sim_node``'s ``seed``,
    ``grid`` and ``task`` parameters and calls ``/sim/reset``.  A plain sentence gets seed
-   ``seed`` + the number of earlier commands of the same sentence, so sending every cell N
-   times reproduces ``fep dataset --per-cell N --seed S`` (seeds S .. S+N-1 per cell);
+   ``seed`` + the number of earlier commands of the same sentence (sentences sent with one
+   seed share its scene, ``sim.layout``); a ``fep dataset`` demo is reproduced by sending the
+   sentence, seed and grid of its marker as JSON;
 2. plans it (``demonstrator.Planner``, the planner ``fep dataset`` uses) from the latest
    ``/sim/scene`` and sends the trajectory on ``/arm_controller/joint_trajectory``, stamped to
    start ``lead_s`` seconds later;

@@ -183,6 +183,8 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
             scenes = bag_demos(bags, T)
         else:
             scenes = demo_scenes(runner, cell_tasks(cells), grid, per_cell, seed, T, say)
+        if not scenes:
+            raise ValueError('no scenes to replay: every demonstrator demo failed')
         for k, c in enumerate(scenes):
             observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
             demo_plan = c.get('demo_plan') or runner.planner.plan(c['sentence'],

@@ -13,9 +13,20 @@ The arm
     ``franka_panda/panda.urdf`` from ``pybullet_data`` in a generated copy (written to a cache
     directory, never into the repository) in which ``panda_joint3`` and ``panda_joint5`` are
     fixed (5 rotary joints + the gripper, as in the paper) and the visuals are the collision
-    meshes (3.4k instead of 100k triangles, 10x faster TinyRenderer images).  The gripper is
-    ``panda_finger_joint1``, one finger's displacement (0 closed .. 0.04 m open); both fingers
-    are driven to the same target with ``GRIP_FORCE``.
+    meshes (3.4k instead of 100k triangles, 10x faster TinyRenderer images).
+
+The gripper (``episode.GRIPPER_SEMANTICS``)
+    Coupled and symmetric like the real Panda hand: a gear constraint (ratio -1, PyBullet's
+    own Panda example) ties ``panda_finger_joint2`` to ``panda_finger_joint1`` and both finger
+    motors get the same target with ``GRIP_FORCE``, so a held cube stays centred (the fingers
+    differ by about 0.03 mm while carrying one).  The gripper value, ``panda_finger_joint1`` in
+    ``JOINT_NAMES``, is the *commanded* opening of each finger (0 closed .. 0.04 m open): what
+    the trajectory asked for, not where the fingers stopped.  Closed on a cube the fingers
+    stop at 0.025 m while the command stays 0, and it is the command that squeezes: replaying
+    the recorded value through a position controller (``follow``) grips the cube again,
+    whereas replaying the measured 0.025 m would hold it with no force.  ``joint_state``
+    reports it, so a recording and a replay carry the same value; the fingers' measured
+    positions are ``finger_positions``.
 
 Scenes
     All five colours in every scene, plus a second cube of colour Y for ``put Y on Y``.  Cube
@@ -23,7 +34,15 @@ Scenes
     the same workspace ``WORKSPACE``, so test positions are never training positions.  Cubes are
     axis-aligned, at least ``MIN_SPACING`` apart, and a ``move`` task's target (``MOVE_DISTANCE``
     along the direction) lies inside the workspace and ``MIN_SPACING`` from every other cube.
-    The layout is drawn from ``numpy.random.default_rng([seed, task index])``.
+
+Scenes shared by sentences (``layout``)
+    A scene seed's five cubes do not depend on the task: draw k of seed s places them from
+    ``numpy.random.default_rng([s, k])``, and a task gets the first draw k = 0, 1, ... that it
+    fits (``task_fits``: a move's target free and inside the workspace; ``put Y on Y`` adds its
+    second Y cube on a free cell, from its own generator, so the five cubes stay the same).
+    Every grasp and every ``put X on Y`` fits draw 0, a move fits it in about half the seeds:
+    all the tasks that fit draw 0 of a seed see the same five cubes (``shares_scene``), so that
+    only the sentence tells them apart.
 
 Determinism
     ``reset`` clears the whole simulation and rebuilds it, and time advances only in fixed
@@ -72,7 +91,7 @@ from pybullet_utils import bullet_client  # noqa: E402
 
 from fep_language_robot.atomic import write_text  # noqa: E402
 from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
-from fep_language_robot.language import ALL_TASKS, NOUNS, parse  # noqa: E402
+from fep_language_robot.language import NOUNS, parse  # noqa: E402
 
 PHYSICS_HZ = 240
 SOLVER_ITERATIONS = 50
@@ -108,6 +127,9 @@ LOCKED_JOINTS = ('panda_joint3', 'panda_joint5')
 HOME = (0.0, -0.1876, -2.495, 2.3074, 0.7854, 0.0375)
 GRIPPER_OPEN = 0.0375
 GRIP_FORCE = 40.0
+# The gear constraint that mirrors finger 2 on finger 1 (PyBullet's Panda example values).
+FINGER_GEAR_ERP = 0.1
+FINGER_GEAR_FORCE = 50.0
 # Position control at the Panda's force limits (N m), from its URDF.
 ARM_FORCES = (87.0, 87.0, 87.0, 12.0, 12.0)
 GRASP_LINK = 'panda_grasptarget'
@@ -193,41 +215,84 @@ def cube_ids(task):
     return ids
 
 
-def layout(seed, grid, task=None):
-    """Draw the grid cells of every cube: {cube id: (i, j)} for (seed, grid, task).
+def _place(rng, ids, pos, placed=None):
+    """Place ``ids`` one by one on random cells ``MIN_SPACING`` from the cubes placed so far.
 
-    Cubes are placed one by one on free cells (at least ``MIN_SPACING`` from the cubes already
-    placed); for a ``move`` task the moved cube's target must lie inside the workspace and
-    ``MIN_SPACING`` from every other cube.  A layout that gets stuck is drawn again.
+    The free cells are taken in row-major order.  Return {id: (i, j)} including ``placed``, or
+    None when a cube found no free cell.
+    """
+    n = pos.shape[0]
+    flat = pos.reshape(-1, 2)
+    cells = dict(placed or {})
+    free = np.ones(n * n, dtype=bool)
+    for c in cells.values():
+        free &= np.linalg.norm(flat - pos[c], axis=1) >= MIN_SPACING - 1e-9
+    for cid in ids:
+        options = np.flatnonzero(free)
+        if not options.size:
+            return None
+        k = int(options[rng.integers(options.size)])
+        cells[cid] = (k // n, k % n)
+        free &= np.linalg.norm(flat - flat[k], axis=1) >= MIN_SPACING - 1e-9
+    return cells
+
+
+def five_cubes(seed, grid, draw=0):
+    """Return the cells {colour: (i, j)} of the five cubes of draw ``draw`` of a scene seed."""
+    pos = grid_positions(grid)
+    rng = np.random.default_rng([int(seed), int(draw)])
+    for _ in range(LAYOUT_TRIES):
+        cells = _place(rng, NOUNS, pos)
+        if cells is not None:
+            return cells
+    raise RuntimeError(f'no layout found for seed {seed}, grid {grid}')  # pragma: no cover
+
+
+def task_fits(task, cells, grid):
+    """Return whether ``task`` can be done in a layout {cube id: (i, j)} of ``grid``.
+
+    Its cubes must be there (``Y2`` for ``put Y on Y``) and a move's target must lie inside the
+    workspace and ``MIN_SPACING`` from every other cube.
+    """
+    task = parse(task)
+    if any(cid not in cells for cid in cube_ids(task)):
+        return False
+    if task.action != 'move':
+        return True
+    pos = grid_positions(grid)
+    target = np.array(move_target(pos[cells[task.noun]], task.direction))
+    return in_workspace(target) and all(
+        np.linalg.norm(target - pos[c]) >= MIN_SPACING - 1e-9
+        for cid, c in cells.items() if cid != task.noun)
+
+
+def layout(seed, grid, task=None):
+    """Return the grid cells {cube id: (i, j)} of the scene of (seed, grid, task).
+
+    The five cubes of the first draw of the seed (``five_cubes``) that the task fits
+    (``task_fits``), plus ``Y2`` for ``put Y on Y`` on a free cell drawn from
+    ``default_rng([seed, draw, 1 + colour index])``.  No task (None): draw 0.
     """
     task = parse(task) if task is not None else None
     pos = grid_positions(grid)
-    n = pos.shape[0]
-    index = ALL_TASKS.index(task) if task is not None else len(ALL_TASKS)
-    rng = np.random.default_rng([int(seed), index])
     ids = cube_ids(task)
-    cells_all = [(i, j) for i in range(n) for j in range(n)]
-    for _ in range(LAYOUT_TRIES):
-        cells = {}
-        # The moved cube first, on a cell whose target is inside the workspace.
-        for cid in sorted(ids, key=lambda c: c != (task.noun if task else None)):
-            free = [c for c in cells_all
-                    if all(np.linalg.norm(pos[c] - pos[o]) >= MIN_SPACING - 1e-9
-                           for o in cells.values())]
-            if task is not None and task.action == 'move' and cid == task.noun:
-                free = [c for c in free if in_workspace(move_target(pos[c], task.direction))]
-            if not free:
-                break
-            cells[cid] = free[rng.integers(len(free))]
-        if len(cells) < len(ids):
-            continue
-        if task is not None and task.action == 'move':
-            target = np.array(move_target(pos[cells[task.noun]], task.direction))
-            if any(np.linalg.norm(target - pos[c]) < MIN_SPACING - 1e-9
-                   for cid, c in cells.items() if cid != task.noun):
+    for draw in range(LAYOUT_TRIES):
+        cells = five_cubes(seed, grid, draw)
+        if len(ids) > len(NOUNS):
+            extra = ids[len(NOUNS):]
+            rng = np.random.default_rng([int(seed), draw, 1 + NOUNS.index(task.base)])
+            cells = _place(rng, extra, pos, cells)
+            if cells is None:
                 continue
-        return {cid: cells[cid] for cid in ids}
+        if task is None or task_fits(task, cells, grid):
+            return {cid: cells[cid] for cid in ids}
     raise RuntimeError(f'no layout found for seed {seed}, grid {grid}, task {task}')
+
+
+def shares_scene(task, seed, grid):
+    """Return whether ``task``'s scene of ``seed`` has the five cubes of draw 0 of the seed."""
+    cells = layout(seed, grid, task)
+    return all(cells[c] == v for c, v in five_cubes(seed, grid, 0).items())
 
 
 class Trajectory:
@@ -343,6 +408,10 @@ class ArmSim:
                 c.resetJointState(self.robot, self.joint_index[j], q)
         for link in (self.link_index['panda_leftfinger'], self.link_index['panda_rightfinger']):
             c.changeDynamics(self.robot, link, lateralFriction=FINGER_FRICTION)
+        gear = c.createConstraint(self.robot, self.finger_idx[0], self.robot, self.finger_idx[1],
+                                  jointType=pybullet.JOINT_GEAR, jointAxis=[1, 0, 0],
+                                  parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0])
+        c.changeConstraint(gear, gearRatio=-1, erp=FINGER_GEAR_ERP, maxForce=FINGER_GEAR_FORCE)
         pos = grid_positions(grid)
         half = CUBE_SIZE / 2
         self.cubes = {}
@@ -380,11 +449,20 @@ class ArmSim:
         return self.step_count / PHYSICS_HZ
 
     def joint_state(self):
-        """Return (positions, velocities), float64 (6,), in ``JOINT_NAMES`` order."""
+        """Return (positions, velocities), float64 (6,), in ``JOINT_NAMES`` order.
+
+        The arm joints are measured; the gripper's position is the commanded opening and its
+        velocity the first finger's measured one (see the module docstring).
+        """
         states = self.client.getJointStates(self.robot, self.arm_idx + self.finger_idx[:1])
         q = np.array([s[0] for s in states], dtype=np.float64)
         v = np.array([s[1] for s in states], dtype=np.float64)
+        q[5] = self.command[5]
         return q, v
+
+    def finger_positions(self):
+        """Return the measured positions (m) of ``panda_finger_joint1`` and ``2``."""
+        return np.array([s[0] for s in self.client.getJointStates(self.robot, self.finger_idx)])
 
     def render(self):
         """Return the camera image: uint8 (64, 64, 3) RGB, TinyRenderer."""

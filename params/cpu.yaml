@@ -19,6 +19,22 @@
 #   200 epochs, vision and joint errors alike);
 #   tau 10 (the authors' 50 barely moves d within a 49-step sequence at this size);
 #   lr 2e-3 and batch 20 (fewer, larger steps per epoch are cheaper per sequence).
+# The path from the sentence to the arm (issue 8), each part measured on `fep bench yardstick`
+# (four grasp sentences x 20 scenes shared by all four, 80 demos):
+#   obs_ratio 0: train in the planning regime (frame 0 and the latents only after step 1);
+#   pb_drive, pb_per_sentence, pb_init_std 1: one PB per sentence that biases every layer's
+#   gates (model/task.py); with the paper's wiring the generated joints did not depend on PB;
+#   use_attention false: the learned window zoomed onto the arm (scale 0.5, y -0.41 by epoch
+#   20, pulled by the focal term) and lost the cubes, so the joints could not depend on them;
+#   keypoints: soft-argmax positions of the visual maps into the proprioceptive layers;
+#   batch 10, lr 3e-3: more updates per epoch (the joint loss stays at the mean trajectory for
+#   about 500 updates before the scene and the sentence start to shape it).
+obs_ratio: 0.0
+pb_drive: true
+pb_per_sentence: true
+pb_init_std: 1.0
+use_attention: false
+keypoints: true
 T: 50
 image_size: 64
 glimpse_size: 40
@@ -37,8 +53,8 @@ pb_dim: 10
 w: 0.05
 k: 1.0
 epochs: 50
-batch_size: 20
-lr: 2.0e-3
+batch_size: 10
+lr: 3.0e-3
 lr_table: 3.0e-2
 grad_clip: 0.2
 checkpoint_every: 5

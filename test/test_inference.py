@@ -348,7 +348,9 @@ def test_quality_check_plans_fixed_scenes_old_and_new(trained):
     path, _ = trained
     q = quality(path, bags=str(ROOT / 'bags' / 'sample'), stride=20, device='cpu',
                 iterations=3, samples=2, describe=True)
-    assert q['scenes'] == 2 and q['goals'] == ['grasp red .', 'move blue back .']
+    from fep_language_robot.data import load_bags
+    sample = load_bags(ROOT / 'bags' / 'sample', T=T)
+    assert q['scenes'] == 2 and q['goals'] == [sample.sentences[0], sample.sentences[20]]
     assert q['old']['iterations_run'] == 3 and q['old']['settings']['start'] == 'zero'
     for name in ('old', 'new'):
         rows = q[name]['per_scene']

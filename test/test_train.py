@@ -206,3 +206,23 @@ def test_ddp_two_processes_match_one_process(tmp_path):
     for k in wa['model']:
         assert torch.allclose(wa['model'][k], wb['model'][k], atol=1e-4), k
     assert torch.allclose(wa['table']['pb'], wb['table']['pb'], atol=1e-4)
+
+
+@pytest.mark.timeout(120)
+def test_one_pb_per_sentence_stays_tied_and_apart(tmp_path):
+    """pb_per_sentence: the sequences of a sentence share one PB row through training."""
+    from fep_language_robot.train import sentence_groups, tie_pb_grads
+    data = make_data(6, 5, seed=2, sentences=('grasp red .', 'grasp blue .'))
+    cfg = load_config('cpu', dict(TINY, pb_per_sentence=True, pb_init_std=1.0, batch_size=2))
+    train(data, cfg, str(tmp_path / 'run'), epochs=3, progress=False)
+    pb = read_checkpoint(str(tmp_path / 'run'))['table']['pb']
+    assert torch.equal(pb[0], pb[2]) and torch.equal(pb[0], pb[4])
+    assert torch.equal(pb[1], pb[3]) and torch.equal(pb[1], pb[5])
+    assert (pb[0] - pb[1]).abs().max() > 0.1
+    # The gradient of a batch's sequences is summed per sentence and given to all its rows.
+    groups = sentence_groups(['a', 'b', 'a', 'c', 'a'])
+    assert groups.tolist() == [0, 1, 0, 2, 0]
+    rows, grads = tie_pb_grads(groups, torch.tensor([0, 2, 1]),
+                               torch.tensor([[1.0], [2.0], [5.0]]))
+    got = dict(zip(rows.tolist(), grads[:, 0].tolist()))
+    assert got == {0: 3.0, 2: 3.0, 4: 3.0, 1: 5.0}

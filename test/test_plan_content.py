@@ -2,14 +2,14 @@
 
 Each sentence of the synthetic data (``model_synth``) has its own trajectory: the joints ramp
 from one start toward a target that depends on the sentence; every sequence shows the same
-frames, so that the first observation cannot tell the sentences apart (a shared scene).  A planner that ignored the goal
-(plans built from zeroed A and PB, say) or a describer that ignored the observation fails here.
+frames, so that the first observation cannot tell the sentences apart (a shared scene).  A
+planner that ignored the goal (plans built from zeroed A and PB, say) or a describer that
+ignored the observation fails here.
 """
 
 from pathlib import Path
 import sys
 
-import numpy as np
 import pytest
 import torch
 

@@ -56,7 +56,8 @@ def cmd_dataset(args):
     from fep_sim_bridge.dataset import format_summary, generate
     try:
         summary = generate(args.out, per_cell=args.per_cell, cells=args.cells, grid=args.grid,
-                           seed=args.seed, T=args.T, progress=not args.json)
+                           seed=args.seed, T=args.T, progress=not args.json,
+                           share=args.share)
     except (SentenceError, BagError, ValueError) as e:
         raise CliError(str(e))
     print(json.dumps(summary) if args.json else format_summary(summary))
@@ -142,10 +143,48 @@ def cmd_bench_plan(args):
         print(format_quality(r['quality']))
 
 
+def cmd_bench_yardstick(args):
+    """Train on the four grasp sentences in shared scenes; probe whether plans carry them."""
+    from fep_language_robot.bench_yardstick import format_result, yardstick
+    from fep_language_robot.data import DatasetError
+    from fep_language_robot.model.config import ConfigError, parse_overrides
+    from fep_language_robot.train import TrainError
+    if args.epochs < 1:
+        raise CliError(f'--epochs must be at least 1, got {args.epochs}')
+    try:
+        r = yardstick(args.out, preset=args.preset, overrides=parse_overrides(args.set),
+                      epochs=args.epochs, seed=args.seed, progress=not args.json)
+    except (ConfigError, DatasetError, TrainError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_result(r))
+
+
 def cmd_evaluate(args):
     """Plan, execute and judge sentences in the simulator; describe the demonstrator's demos."""
     from fep_language_robot.evaluate import run_from_cli
     run_from_cli(args, CliError)
+
+
+def cmd_probe(args):
+    """Measure whether a checkpoint uses its latents and sentence (fep_language_robot.probe)."""
+    from fep_language_robot.checkpoint import CheckpointError, read_checkpoint
+    from fep_language_robot.data import DatasetError, load_bags
+    from fep_language_robot.probe import format_report, probe
+    if args.plan_scenes < 0 or args.iterations < 1 or args.samples < 1:
+        raise CliError('--plan-scenes must be >= 0, --iterations and --samples >= 1')
+    try:
+        ckpt = read_checkpoint(args.checkpoint)
+        cfg = ckpt['config']
+        data = load_bags(args.bags, T=cfg['T'], image_size=cfg['image_size'],
+                         joint_ranges=ckpt['joint_ranges'].numpy())
+        del ckpt
+        if args.limit:
+            data = data.subset(list(range(min(args.limit, len(data)))))
+        r = probe(args.checkpoint, data, plan_scenes=args.plan_scenes,
+                  iterations=args.iterations, samples=args.samples, seed=args.seed)
+    except (CheckpointError, DatasetError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_report(r))
 
 
 def cmd_demo(args):
@@ -197,8 +236,9 @@ def build_parser():
     p = sub.add_parser('dataset', help='generate demos offline into a bag',
                        description='Generate successful demos with the PyBullet simulator '
                                    'stepped directly (no ROS graph) into a new rosbag2 bag with '
-                                   'the topics of a live recording. Failed demos are counted '
-                                   'and replaced by the next seed. Ctrl-C keeps a readable bag.')
+                                   'the topics of a live recording. Each scene is demonstrated '
+                                   'with up to --share sentences. Failed demos are counted and '
+                                   'tried again in another scene. Ctrl-C keeps a readable bag.')
     p.add_argument('--out', required=True, help='new bag directory, e.g. bags/train400')
     p.add_argument('--per-cell', type=int, default=10, help='demos per cell (default 10)')
     p.add_argument('--cells', nargs='+', metavar='SENTENCE',
@@ -207,7 +247,10 @@ def build_parser():
     p.add_argument('--grid', default='train', choices=('train', 'test'),
                    help='object positions: 10x10 train or 8x8 test grid (default train)')
     p.add_argument('--seed', type=int, default=0,
-                   help='first scene seed; a cell\'s demos use seed, seed+1, ... (default 0)')
+                   help='first scene seed; scenes use seed, seed+1, ... (default 0)')
+    p.add_argument('--share', type=int, default=4, metavar='N',
+                   help='sentences demonstrated in each scene, at most (default 4; 1: one '
+                        'sentence per scene)')
     p.add_argument('--T', type=int, default=50, help='frames per demo at 10 Hz (default 50)')
     p.add_argument('--json', action='store_true', help='print the summary as JSON, no bar')
     p.set_defaults(func=cmd_dataset)
@@ -268,6 +311,20 @@ def build_parser():
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_plan)
 
+    p = bench.add_parser('yardstick', help='does a recipe learn plans that carry the sentence?',
+                         description='The small problem of issue 8: the four grasp sentences '
+                                     'x 20 scenes shared by all four, trained in the planning '
+                                     'regime; passes when the joint loss falls below 2 and '
+                                     'plans of two sentences from one scene differ by >= 0.05 '
+                                     'within 150 epochs. Resumes OUT/run if it exists.')
+    p.add_argument('--out', default='runs/yardstick', help='folder of data, run and report')
+    p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--epochs', type=int, default=150, help='epochs (default 150)')
+    p.add_argument('--seed', type=int, default=0, help='data and run seed (default 0)')
+    p.add_argument('--json', action='store_true', help='print one JSON object, no bars')
+    p.set_defaults(func=cmd_bench_yardstick)
+
     p = sub.add_parser('evaluate', help='plan, execute and judge sentences in the simulator',
                        description='Lay out scenes, plan each sentence from the first '
                                    'observation, execute the plan in the simulator, apply the '
@@ -284,6 +341,12 @@ def build_parser():
     p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
     p.add_argument('--batch', type=int, default=8, help='goals planned together (default 8)')
     p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
+    p.add_argument('--replay', action='store_true',
+                   help='execute each scene\'s own recorded demo as the plan instead of a '
+                        'model\'s: the ceiling of any model trained on the data (no '
+                        'checkpoint needed; one gives T, joint ranges and tags)')
+    p.add_argument('--bags', nargs='+', metavar='BAG',
+                   help='with --replay: replay the demos of these bags instead of fresh ones')
     p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
     p.add_argument('--json', action='store_true', help='print the report as one JSON object')
     p.set_defaults(func=cmd_evaluate)
@@ -312,6 +375,24 @@ def build_parser():
     p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser('probe', help='does a checkpoint use its latents and its sentence?',
+                       description='For a checkpoint and demos: joint and visual error in the '
+                                   'training regime and generating from frame 0, sensitivity '
+                                   'of the generated joints to A and PB, spread across scenes '
+                                   'and sentences against the demos\', PB decoding, KL per '
+                                   'sequence, and the contrast of plans of different sentences '
+                                   'from one scene.')
+    p.add_argument('--checkpoint', required=True, help='checkpoint file or run folder')
+    p.add_argument('--bags', nargs='+', required=True, metavar='BAG', help='bags or folders')
+    p.add_argument('--limit', type=int, default=0, help='use the first N demos (0: all)')
+    p.add_argument('--plan-scenes', type=int, default=2,
+                   help='shared scenes whose sentences are all planned (default 2; 0: none)')
+    p.add_argument('--iterations', type=int, default=50, help='planner iterations (50)')
+    p.add_argument('--samples', type=int, default=5, help='planner samples (5)')
+    p.add_argument('--seed', type=int, default=0, help='planner seed (0)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser('export', help='write a checkpoint without optimiser states',
                        description='Write CHECKPOINT (a file or run folder) without its '

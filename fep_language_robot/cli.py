@@ -6,6 +6,7 @@ that ``fep --help`` and light commands do not pay for importing torch or PyBulle
 
 import argparse
 import json
+import os
 import sys
 
 
@@ -27,26 +28,47 @@ def cmd_splits(args):
         print(split.grid())
 
 
+class Failed(Exception):
+    """The command ran but found nothing usable: exit status 1 (its output says why)."""
+
+
+def warn(command, text):
+    """Print ``fep COMMAND: warning: text`` on stderr."""
+    print(f'fep {command}: warning: {text}', file=sys.stderr)
+
+
 def cmd_inspect(args):
     """Print the episodes of a bag: sentence, frames, duration, success, seed."""
     from fep_sim_bridge.bag_inspect import format_report, inspect_bag
     from fep_sim_bridge.bags import BagError
     try:
         info = inspect_bag(args.bag, image_topic=args.image_topic,
-                           episode_topic=args.episode_topic)
+                           episode_topic=args.episode_topic, joint_topic=args.joint_topic)
     except BagError as e:
         raise CliError(str(e))
     print(json.dumps(info) if args.json else format_report(info))
+    if info['damaged']:
+        warn('inspect', f'{args.bag} is damaged: {info["error"]}')
+        if not info['messages']:
+            raise Failed(f'nothing readable in {args.bag}')
 
 
 def cmd_repair(args):
-    """Rewrite a bag cut off by a crash into a complete one."""
+    """Write the intact messages of a cut-off or damaged bag into a new, complete bag."""
     from fep_sim_bridge.bags import BagError, repair
     try:
-        n = repair(args.bag)
+        r = repair(args.bag, args.out)
     except BagError as e:
         raise CliError(str(e))
-    print(f'{args.bag}: rewritten with {n} messages')
+    print(f'{r["out"]}: {r["messages"]} messages recovered from {args.bag} '
+          f'({r["chunks_read"]} chunks read); {args.bag} is unchanged')
+    if r['damaged']:
+        print(f'not recovered: {r["chunks_bad"]} unreadable chunk(s), at least '
+              f'{r["messages_lost"]} messages lost; the damaged parts:')
+        for p in r['problems']:
+            print(f'  {p}')
+    elif r['cut_off']:
+        print('not recovered: whatever the writer had not written when it stopped')
 
 
 def cmd_dataset(args):
@@ -149,6 +171,17 @@ def cmd_demo(args):
         raise CliError(str(e))
 
 
+def add_topic_args(p):
+    """Add --joint-topic, --image-topic and --episode-topic: the topics bags are read from."""
+    from fep_sim_bridge.bags import EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC
+    p.add_argument('--joint-topic', default=JOINT_TOPIC,
+                   help=f'sensor_msgs/JointState topic of the bags (default {JOINT_TOPIC})')
+    p.add_argument('--image-topic', default=IMAGE_TOPIC,
+                   help=f'sensor_msgs/Image camera topic (default {IMAGE_TOPIC})')
+    p.add_argument('--episode-topic', default=EPISODE_TOPIC,
+                   help=f'std_msgs/String episode marker topic (default {EPISODE_TOPIC})')
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -171,15 +204,18 @@ def build_parser():
                                    'bags cut off by a crash too.')
     p.add_argument('bag', help='bag directory (or .mcap file)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
-    p.add_argument('--image-topic', default='/camera/image_raw', help='camera topic')
-    p.add_argument('--episode-topic', default='/task/episode', help='episode marker topic')
+    add_topic_args(p)
     p.set_defaults(func=cmd_inspect)
 
-    p = sub.add_parser('repair', help='make a bag cut off by a crash complete again',
-                       description='Rewrite a bag whose recorder died (no metadata.yaml, '
-                                   'truncated MCAP) into a complete bag with every readable '
-                                   'message, so that tools like ros2 bag play accept it.')
-    p.add_argument('bag', help='bag directory')
+    p = sub.add_parser('repair', help='recover a cut-off or damaged bag into a new one',
+                       description='Write every intact message of a bag whose recorder died '
+                                   '(no metadata.yaml, truncated MCAP) or whose file is damaged '
+                                   'into a new, complete bag (MCAP summary, metadata.yaml, the '
+                                   'recorded QoS), so that tools like ros2 bag play accept it, '
+                                   'and report what could not be recovered. The original bag '
+                                   'is never changed.')
+    p.add_argument('bag', help='bag directory (or .mcap file)')
+    p.add_argument('--out', help='new bag directory (default: BAG_repaired beside it)')
     p.set_defaults(func=cmd_repair)
 
     p = sub.add_parser('dataset', help='generate demos offline into a bag',
@@ -279,6 +315,9 @@ def build_parser():
     p.add_argument('--out', required=True, help='run folder, e.g. runs/cpu')
     p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    add_topic_args(p)
+    p.add_argument('--skip-unreadable', action='store_true',
+                   help='skip bags with nothing readable (with a warning) instead of stopping')
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser('export', help='write a checkpoint without optimiser states',
@@ -319,11 +358,19 @@ def main(argv=None):
     args = parser.parse_args(argv)
     try:
         args.func(args)
+        sys.stdout.flush()
     except CliError as e:
         parser.exit(2, f'fep {args.command}: error: {e}\n')
+    except Failed as e:
+        print(f'fep {args.command}: error: {e}', file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print('interrupted', file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader (| head) went away: not an error; keep Python from reporting it at exit.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     return 0
 
 

@@ -20,8 +20,13 @@ Conventions (``load_bags``):
   data), unless ``joint_ranges`` is given.
 - Other topics are ignored.  Missing topics or joints, episodes with fewer than ``T`` messages
   of a topic, NaN and unknown sentences raise ``DatasetError`` naming the bag and problem.
+- Damaged bags: every intact chunk is read; episodes that overlap a part that could not be read
+  are skipped, and a warning names the bag, the parts and the counts.  A bag with nothing
+  readable (or not a bag at all) raises ``DatasetError``, or with ``skip_unreadable`` is skipped
+  with a warning.
 """
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,10 +35,10 @@ import torch
 
 from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES, normalise
 from fep_language_robot.language import SentenceError, encode, parse
+from fep_sim_bridge.bags import EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC
 
-DEFAULT_JOINT_TOPIC = '/joint_states'
-DEFAULT_IMAGE_TOPIC = '/camera/image_raw'
-DEFAULT_EPISODE_TOPIC = '/task/episode'
+DEFAULT_JOINT_TOPIC, DEFAULT_IMAGE_TOPIC, DEFAULT_EPISODE_TOPIC = (JOINT_TOPIC, IMAGE_TOPIC,
+                                                                   EPISODE_TOPIC)
 # Joint ranges from data: widened by this fraction of the data's span on each side, so that
 # plans slightly beyond the demonstrations stay inside [0, 1]...
 RANGE_MARGIN = 0.05
@@ -47,6 +52,14 @@ ENCODINGS = {'rgb8': (3, [0, 1, 2]), 'bgr8': (3, [2, 1, 0]), 'rgba8': (4, [0, 1,
 
 class DatasetError(ValueError):
     """Bags that cannot become a dataset; the message names the bag and the problem."""
+
+
+class BagDamageWarning(UserWarning):
+    """A bag was read with parts skipped (damaged chunks, unreadable bags)."""
+
+
+def _warn(text):
+    warnings.warn(text, BagDamageWarning, stacklevel=3)
 
 
 @dataclass
@@ -155,11 +168,11 @@ class _BagIndex:
     image_times: list = field(default_factory=list)
 
 
-def _index_bag(path, joint_topic, image_topic, episode_topic):
+def _index_bag(path, joint_topic, image_topic, episode_topic, report):
     from fep_sim_bridge.bags import deserialize, parse_marker, read_raw
     idx = _BagIndex(joints={name: ([], []) for name in JOINT_NAMES})
     wanted = set(JOINT_NAMES)
-    for m in read_raw(path):
+    for m in read_raw(path, report=report):
         idx.topics.setdefault(m.topic, m.msgtype)
         if m.topic == joint_topic:
             msg = deserialize(m.data, m.msgtype)
@@ -241,24 +254,36 @@ def _decode_images(path, image_topic, wanted, image_size):
 
 def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=True,
               joint_topic=DEFAULT_JOINT_TOPIC, image_topic=DEFAULT_IMAGE_TOPIC,
-              episode_topic=DEFAULT_EPISODE_TOPIC):
+              episode_topic=DEFAULT_EPISODE_TOPIC, skip_unreadable=False, warn=_warn):
     """Load the episodes of rosbag2 bags as a ``SequenceData`` (see the module docstring).
 
     ``paths``: a bag, a folder of bags, or a list of them.  ``joint_ranges`` (J, 2): use these
     ranges (a checkpoint's) instead of computing them.  ``require_success``: skip episodes whose
     end marker does not say ``success: true``.  Episodes without an end marker (a cut-off bag)
-    are always skipped.
+    are always skipped.  ``*_topic``: the topics of a bag recorded under other names.
+    ``skip_unreadable``: skip (with a warning) a bag with nothing readable instead of raising.
+    ``warn(text)`` reports damage (default: a ``BagDamageWarning``).
     """
+    from fep_sim_bridge.bag_inspect import overlaps
     from fep_sim_bridge.bags import BagError, pair_episodes
     if T < 2:
         raise DatasetError(f'T must be at least 2, got {T}')
     frames, joints, words, sentences, meta = [], [], [], [], []
-    skipped = {'incomplete': 0, 'unsuccessful': 0}
+    skipped = {'incomplete': 0, 'unsuccessful': 0, 'damaged': 0, 'unreadable bags': 0}
     for path in bag_paths(paths):
+        report = {}
         try:
-            idx = _index_bag(path, joint_topic, image_topic, episode_topic)
+            idx = _index_bag(path, joint_topic, image_topic, episode_topic, report)
+            if report['damaged'] and not idx.topics:
+                raise BagError(f'{path}: nothing readable ({report["error"]})')
         except BagError as e:
-            raise DatasetError(str(e)) from None
+            if not skip_unreadable:
+                raise DatasetError(str(e)) from None
+            warn(f'skipped {e}')
+            skipped['unreadable bags'] += 1
+            continue
+        if report['damaged']:
+            warn(f'{path} is damaged, read what is intact: {report["error"]}')
         _check_bag(path, idx, joint_topic, image_topic, episode_topic)
         for name in JOINT_NAMES:
             t, v = (np.asarray(a) for a in idx.joints[name])
@@ -274,6 +299,11 @@ def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=Tru
                 continue
             if require_success and not ep.success:
                 skipped['unsuccessful'] += 1
+                continue
+            if overlaps(report['lost_ranges'], ep.t_start, ep.t_end):
+                warn(f'{path}: skipped episode {k} ("{ep.sentence}"): it overlaps a damaged '
+                     'part of the bag')
+                skipped['damaged'] += 1
                 continue
             what = f'"{ep.sentence}"'
             try:
@@ -295,8 +325,8 @@ def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=Tru
         for p in picks:
             frames.append(np.stack([decoded[int(i)] for i in p]).transpose(0, 3, 1, 2))
     if not frames:
-        raise DatasetError(f'no usable episodes in {paths} (skipped {skipped["incomplete"]} '
-                           f'incomplete, {skipped["unsuccessful"]} unsuccessful)')
+        raise DatasetError(f'no usable episodes in {paths} (skipped '
+                           + ', '.join(f'{v} {k}' for k, v in skipped.items()) + ')')
     q = np.stack(joints)
     if joint_ranges is None:
         ranges = compute_joint_ranges(q)

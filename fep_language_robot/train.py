@@ -23,6 +23,7 @@ and calls it.  Choices where the paper is silent:
 import json
 import math
 import os
+import sys
 import time
 
 import torch
@@ -424,7 +425,10 @@ def run_from_cli(args, error):
             group, split_seed = (split['group'], split['seed']) if split else (None, 0)
         else:
             group, split_seed = args.split, args.seed
-        data = load_bags(args.bags, T=cfg.T, image_size=cfg.image_size, joint_ranges=ranges)
+        data = load_bags(args.bags, T=cfg.T, image_size=cfg.image_size, joint_ranges=ranges,
+                         joint_topic=args.joint_topic, image_topic=args.image_topic,
+                         episode_topic=args.episode_topic, skip_unreadable=args.skip_unreadable,
+                         warn=lambda text: print(f'fep train: warning: {text}', file=sys.stderr))
         data, split = select_split(data, group, split_seed)
         rank, _, _ = dist_env()
         if rank == 0:

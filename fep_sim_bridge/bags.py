@@ -8,14 +8,14 @@ Crash safety: rosbags writes ``metadata.yaml`` and the MCAP summary only on clos
 current chunk in memory.  ``BagWriter`` therefore closes and flushes a chunk whenever it holds
 ``chunk_bytes`` of messages or (if ``flush_s`` is set, as the recorder does) ``flush_s`` seconds
 have passed, so a process that dies loses at most the last unflushed chunk.  Reading never needs
-``metadata.yaml`` or the MCAP footer: ``read_raw`` streams the MCAP records from the start and
-stops cleanly at a truncated record, and ``repair`` rewrites a cut-off bag into a complete one.
+``metadata.yaml`` or the MCAP footer: ``read_raw`` reads every intact chunk of a cut-off or
+damaged file and reports what it skipped, and ``repair`` writes such a bag's messages into a new,
+complete bag.
 """
 
 import json
 import os
 import shutil
-import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+# The topics of a recording (other names: the --*-topic options and topic parameters).
+JOINT_TOPIC, IMAGE_TOPIC, EPISODE_TOPIC = '/joint_states', '/camera/image_raw', '/task/episode'
 TOPIC_TYPES = {'/joint_states': 'sensor_msgs/msg/JointState',
                '/camera/image_raw': 'sensor_msgs/msg/Image',
                '/task/episode': 'std_msgs/msg/String',
@@ -127,12 +129,16 @@ class BagWriter:
         for topic, msgtype in topics.items():
             self.add_topic(topic, msgtype)
 
-    def add_topic(self, topic, msgtype, msgdef=None, rihs01=None):
-        """Register ``topic`` with ``msgtype`` (a Jazzy type, or one given by its definition)."""
-        with self._lock:
-            return self._add(topic, msgtype, msgdef, rihs01)
+    def add_topic(self, topic, msgtype, msgdef=None, rihs01=None, qos=()):
+        """Register ``topic`` with ``msgtype`` (a Jazzy type, or one given by its definition).
 
-    def _add(self, topic, msgtype, msgdef=None, rihs01=None):
+        ``qos``: the publishers' offered QoS (rosbags ``Qos`` profiles), stored as rosbag2 does
+        (``offered_qos_profiles``) so that a player can offer them again.
+        """
+        with self._lock:
+            return self._add(topic, msgtype, msgdef, rihs01, qos)
+
+    def _add(self, topic, msgtype, msgdef=None, rihs01=None, qos=()):
         conn = self._conns.get(topic)
         if conn is None:
             if msgdef is None and msgtype not in typestore().types:
@@ -140,7 +146,8 @@ class BagWriter:
             if msgdef is not None and rihs01 is None:
                 rihs01 = 'RIHS01_' + '0' * 64
             conn = self._writer.add_connection(topic, msgtype, typestore=typestore(),
-                                               msgdef=msgdef, rihs01=rihs01)
+                                               msgdef=msgdef, rihs01=rihs01,
+                                               offered_qos_profiles=list(qos or ()))
             self._conns[topic] = conn
         elif conn.msgtype != msgtype:
             raise BagError(f'{topic} was registered as {conn.msgtype}, not {msgtype}')
@@ -234,73 +241,55 @@ def _read_metadata(path):
         raise BagError(f'{meta} is not rosbag2 metadata: {e}') from None
 
 
-class _Truncated(Exception):
-    pass
-
-
-def _mcap_records(f, report):
-    """Yield MCAP records of ``f``; stop at a cut-off record and note it in ``report``."""
-    import zstandard
-    from mcap.exceptions import EndOfFile, McapError
-    from mcap.stream_reader import StreamReader
-    it = StreamReader(f, record_size_limit=1 << 32).records
-    while True:
-        try:
-            rec = next(it)
-        except StopIteration:
-            report['complete'] = True
-            return
-        except (EndOfFile, McapError, struct.error, zstandard.ZstdError, RuntimeError,
-                UnicodeDecodeError, EOFError, ValueError) as e:
-            report['complete'] = False
-            report['error'] = f'{type(e).__name__}: {e}'.strip(': ')
-            return
-        yield rec
-
-
 def read_raw(path, topics=None, report=None):
-    """Yield every ``BagMessage`` of a bag in file order, optionally only ``topics``.
+    """Yield every intact ``BagMessage`` of a bag in file order, optionally only ``topics``.
 
-    Reads MCAP files record by record, so a bag without ``metadata.yaml`` or whose file was cut
-    off by a crash is read up to its last complete chunk; ``report`` (a dict, if given) gets
-    ``complete`` (False for a cut-off file) and ``error``.  sqlite3 bags are read with rosbags.
+    MCAP files are read record by record (``mcap_salvage``): a bag without ``metadata.yaml``,
+    cut off by a crash or damaged in the middle yields every message of its intact chunks.
+    ``report`` (a dict, if given) gets ``complete`` (False for a cut-off, unfinished or damaged
+    file), ``damaged``, ``problems`` (one line per skipped part), ``lost_ranges`` (bag-time
+    ranges whose messages may be missing), ``messages_lost``, ``chunks_read``, ``chunks_bad``,
+    ``cut_off``, ``error`` (one line) and ``channels`` ({topic: mcap_salvage.Channel}).  A file
+    that is not MCAP at all raises BagError.  sqlite3 bags are read with rosbags.
     """
-    from mcap.records import Channel, Message, Schema
+    from fep_sim_bridge.mcap_salvage import Salvage
     storage, files = storage_files(path)
     wanted = None if topics is None else set(topics)
     report = {} if report is None else report
-    report['complete'] = True
+    report.update(complete=True, damaged=False, problems=[], lost_ranges=[], messages_lost=0,
+                  chunks_read=0, chunks_bad=0, cut_off=False, error=None, channels={})
     if storage == 'sqlite3':
         yield from _read_sqlite(path, wanted)
         return
     if storage != 'mcap':
         raise BagError(f'{path}: unsupported storage "{storage}" (mcap or sqlite3)')
     for fname in files:
-        schemas, channels = {}, {}
-        part = {}
-        with open(fname, 'rb') as f:
-            try:
-                for rec in _mcap_records(f, part):
-                    if isinstance(rec, Schema):
-                        schemas[rec.id] = rec.name
-                    elif isinstance(rec, Channel):
-                        channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ''),
-                                            rec.message_encoding)
-                    elif isinstance(rec, Message):
-                        topic, msgtype, enc = channels.get(rec.channel_id, (None, None, None))
-                        if topic is None:
-                            raise BagError(f'{fname}: message on unknown channel '
-                                           f'{rec.channel_id}')
-                        if wanted is None or topic in wanted:
-                            if enc != 'cdr':
-                                raise BagError(f'{fname}: {topic} is {enc}-encoded, '
-                                               'expected cdr')
-                            yield BagMessage(topic, msgtype, rec.log_time, rec.data)
-            except FileNotFoundError:
-                raise BagError(f'{fname} vanished while reading') from None
-        if not part.get('complete', False):
-            report['complete'] = False
-            report['error'] = f'{fname.name}: cut off ({part.get("error")})'
+        salvage = Salvage(fname)
+        try:
+            for ch, t, data in salvage.messages():
+                report['channels'].setdefault(ch.topic, ch)
+                if wanted is None or ch.topic in wanted:
+                    if ch.encoding != 'cdr':
+                        raise BagError(f'{fname}: {ch.topic} is {ch.encoding}-encoded, '
+                                       'expected cdr')
+                    yield BagMessage(ch.topic, ch.msgtype, t, data)
+        except FileNotFoundError:
+            raise BagError(f'{fname} vanished while reading') from None
+        dmg = salvage.damage
+        if dmg.not_mcap:
+            raise BagError(f'{fname} is not an MCAP file (no MCAP magic and no MCAP record '
+                           'in it)')
+        report['complete'] &= dmg.complete
+        report['cut_off'] |= dmg.cut_off
+        report['damaged'] |= dmg.damaged
+        report['problems'] += [f'{fname.name}: {p}' for p in dmg.problems]
+        report['lost_ranges'] += dmg.lost_ranges
+        for key in ('messages_lost', 'chunks_read', 'chunks_bad'):
+            report[key] += getattr(dmg, key)
+        if dmg.damaged:
+            report['error'] = f'{fname.name}: {dmg.summary()}'
+        elif not dmg.complete and report['error'] is None:
+            report['error'] = f'{fname.name}: cut off, no MCAP footer (the writer did not finish)'
 
 
 def _read_sqlite(path, wanted):
@@ -318,7 +307,11 @@ def read_messages(path, topics=None, report=None):
 
 
 def bag_summary(path):
-    """Return topics ({topic: {type, count}}), start/end times (ns) and completeness of a bag."""
+    """Return topics ({topic: {type, count}}), start/end times (ns), completeness and damage.
+
+    ``complete``: the MCAP file is whole and ``metadata.yaml`` is there; ``error`` says what is
+    missing or damaged (None when complete); ``report`` is ``read_raw``'s report.
+    """
     report = {}
     topics, t0, t1 = {}, None, None
     for m in read_raw(path, report=report):
@@ -328,59 +321,102 @@ def bag_summary(path):
         t1 = m.t_ns if t1 is None else max(t1, m.t_ns)
     path = Path(path)
     has_meta = path.is_dir() and (path / METADATA).exists()
+    error = report['error']
+    if error is None and not has_meta and path.is_dir():
+        error = f'no {METADATA} (the recorder did not finish; fep repair writes a complete bag)'
     return {'topics': topics, 'start_ns': t0, 'end_ns': t1,
             'complete': report['complete'] and (has_meta or path.is_file()),
-            'metadata': has_meta, 'error': report.get('error')}
+            'metadata': has_meta, 'error': error, 'report': report}
 
 
-def repair(path):
-    """Rewrite a bag cut off by a crash into a complete one (MCAP summary and metadata.yaml).
+def offered_qos(path):
+    """Return {topic: [rosbags Qos]} offered when the bag was recorded (rosbag2's metadata).
 
-    Every message that can be read is kept, in order; the bag is rebuilt next to the original
-    and swapped in, so an interruption leaves either the old or the new bag.  Return the number
-    of messages kept.
+    From ``metadata.yaml`` (``offered_qos_profiles``) when it is there, else from the MCAP
+    channels' metadata; topics recorded without QoS get ``[]``.
+    """
+    from rosbags.rosbag2.errors import ReaderError
+    from rosbags.rosbag2.metadata import parse_qos
+    path = Path(path)
+    found = {}
+    meta = _read_metadata(path) if path.is_dir() else None
+    for t in (meta or {}).get('topics_with_message_count', []):
+        info = t.get('topic_metadata', {})
+        found[info.get('name')] = info.get('offered_qos_profiles', '')
+    if not found:
+        report = {}
+        for _ in read_raw(path, topics=(), report=report):
+            pass
+        found = {t: ch.metadata.get('offered_qos_profiles', '')
+                 for t, ch in report['channels'].items()}
+    out = {}
+    for topic, text in found.items():
+        try:
+            out[topic] = parse_qos(text)
+        except (ReaderError, KeyError, TypeError, ValueError):
+            raise BagError(f'{path}: the offered QoS of {topic} cannot be read') from None
+    return out
+
+
+def repair_name(path):
+    """Return the default output of ``repair``: ``NAME_repaired`` beside the bag."""
+    path = Path(path)
+    return path.with_name((path.stem if path.is_file() else path.name) + '_repaired')
+
+
+def repair(path, out=None):
+    """Write every intact message of a bag cut off by a crash or damaged into a new, complete bag.
+
+    The original is never changed: the new bag (MCAP summary, ``metadata.yaml``, the topics'
+    offered QoS) goes to ``out`` (default ``NAME_repaired`` beside it), built in a temporary
+    folder and renamed into place.  Return ``read_raw``'s report of the original with
+    ``out`` and ``messages`` (messages written) added.  Raises BagError if ``out`` exists or
+    nothing could be recovered.
     """
     path = Path(path)
-    if not path.is_dir():
-        raise BagError(f'{path}: repair needs a bag directory')
+    out = Path(out) if out is not None else repair_name(path)
     storage, _ = storage_files(path)
     if storage != 'mcap':
         raise BagError(f'{path}: only mcap bags can be repaired')
-    tmp = path.with_name(path.name + '.repairing')
+    if out.exists():
+        raise BagError(f'{out} exists already; give another output (--out)')
+    qos = offered_qos(path) if path.is_dir() and (path / METADATA).exists() else {}
+    tmp = out.with_name(out.name + '.partial')
     if tmp.exists():
         shutil.rmtree(tmp)
-    defs = _msgdefs(path)
-    n = 0
-    with BagWriter(tmp, topics={}) as w:
-        for m in read_raw(path):
-            if m.topic not in w._conns:
-                msgdef = None if m.msgtype in typestore().types else defs.get(m.msgtype)
-                w.add_topic(m.topic, m.msgtype, msgdef=msgdef)
-            w.write_raw(m.topic, m.t_ns, m.data)
-            n += 1
-    # rosbags names the file after the directory: rename it to the bag's name.
-    (tmp / f'{tmp.name}.mcap').rename(tmp / f'{path.name}.mcap')
-    meta = (tmp / METADATA).read_text().replace(f'{tmp.name}.mcap', f'{path.name}.mcap')
-    (tmp / METADATA).write_text(meta)
-    old = path.with_name(path.name + '.broken')
-    if old.exists():
-        shutil.rmtree(old)
-    os.replace(path, old)
-    os.replace(tmp, path)
-    shutil.rmtree(old)
-    return n
+    report, n = {}, 0
+    try:
+        with BagWriter(tmp, topics={}) as w:
+            for m in read_raw(path, report=report):
+                if m.topic not in w._conns:
+                    ch = report['channels'][m.topic]
+                    msgdef = None if m.msgtype in typestore().types else ch.msgdef
+                    profiles = qos.get(m.topic) or _channel_qos(ch)
+                    w.add_topic(m.topic, m.msgtype, msgdef=msgdef, qos=profiles)
+                w.write_raw(m.topic, m.t_ns, m.data)
+                n += 1
+        if n == 0:
+            raise BagError(f'{path}: no message could be recovered'
+                           + (f' ({report["error"]})' if report.get('error') else ''))
+        # rosbags names the file after the directory: name it after the new bag.
+        (tmp / f'{tmp.name}.mcap').rename(tmp / f'{out.name}.mcap')
+        meta = (tmp / METADATA).read_text().replace(f'{tmp.name}.mcap', f'{out.name}.mcap')
+        (tmp / METADATA).write_text(meta)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    report.update(out=str(out), messages=n)
+    return report
 
 
-def _msgdefs(path):
-    """Return {msgtype: ros2msg definition} from the MCAP schemas of a bag."""
-    from mcap.records import Schema
-    out = {}
-    for fname in storage_files(path)[1]:
-        with open(fname, 'rb') as f:
-            for rec in _mcap_records(f, {}):
-                if isinstance(rec, Schema):
-                    out[rec.name] = rec.data.decode()
-    return out
+def _channel_qos(channel):
+    from rosbags.rosbag2.errors import ReaderError
+    from rosbags.rosbag2.metadata import parse_qos
+    try:
+        return parse_qos(channel.metadata.get('offered_qos_profiles', ''))
+    except (ReaderError, KeyError, TypeError, ValueError):
+        return []
 
 
 def parse_marker(text):

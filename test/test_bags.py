@@ -145,13 +145,14 @@ def test_killed_writer_leaves_readable_bag(tmp_path):
     assert [m.position[0] for _, _, m in got] == [float(i) for i in range(len(got))]
     images = [m for _, _, m in bags.read_messages(path, ['/camera/image_raw'])]
     assert len(images) >= flushed and images[-1].data[0] == (len(images) - 1) % 256
-    # repair makes it a complete bag that rosbags (strict, needs metadata.yaml) reads.
-    n = bags.repair(path)
-    assert n >= 2 * flushed
+    # repair writes a complete bag that rosbags (strict, needs metadata.yaml) reads.
+    r = bags.repair(path)
+    n, fixed = r['messages'], r['out']
+    assert n >= 2 * flushed and r['cut_off'] and fixed == str(tmp_path / 'cut_repaired')
     from rosbags.rosbag2 import Reader
-    with Reader(path) as r:
+    with Reader(fixed) as r:
         assert r.message_count == n
-    assert bags.bag_summary(path)['complete']
+    assert bags.bag_summary(fixed)['complete'] and not (path / 'metadata.yaml').exists()
 
 
 def mcap_ros2_bag(path, joint_order, extra_topic=True, image_topic='/camera/image_raw',

@@ -198,8 +198,11 @@ def _resync(buf, pos, n):
 
 
 class Salvage:
-    """Walk one MCAP file; ``messages()`` yields ``(channel, log_time, data)`` of every intact
-    message in file order and fills ``damage``."""
+    """Walk one MCAP file and read what is intact.
+
+    ``messages()`` yields ``(channel, log_time, data)`` of every intact message in file order
+    and fills ``damage``.
+    """
 
     def __init__(self, path):
         self.path = path

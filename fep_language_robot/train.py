@@ -100,15 +100,33 @@ def select_split(data, group=None, seed=0):
 
 
 def check_out(out, resume):
-    """Raise TrainError if ``out`` cannot be used (existing run without --resume, etc.)."""
+    """Raise TrainError if ``out`` cannot be used.
+
+    Without ``resume`` the folder must not exist or be empty (a run's files, even one that
+    never saved a checkpoint, are never trained over); with it ``out/last.pt`` must exist.
+    """
     last = os.path.join(out, LAST)
     if resume:
         if not os.path.isfile(last):
             raise TrainError(f'--resume: no checkpoint {last}')
-    elif os.path.exists(last):
-        raise TrainError(f'{out} already holds a run ({LAST}); use --resume or another --out')
     elif os.path.exists(out) and not os.path.isdir(out):
         raise TrainError(f'--out {out} exists and is not a folder')
+    elif os.path.exists(last):
+        raise TrainError(f'{out} already holds a run ({LAST}); use --resume or another --out')
+    elif os.path.isdir(out) and os.listdir(out):
+        raise TrainError(f'{out} already holds files ({", ".join(sorted(os.listdir(out))[:3])}) '
+                         'but no checkpoint to resume; give another --out or remove it')
+
+
+def check_epochs(epochs, start=0):
+    """Raise TrainError unless ``epochs`` (total) is at least 1 and beyond ``start`` (resume)."""
+    if epochs is None:
+        return
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise TrainError(f'--epochs must be a whole number >= 1, got {epochs}')
+    if start and epochs <= start:
+        raise TrainError(f'--resume: the run has trained {start} epochs already; give --epochs '
+                         f'more than {start} to continue it')
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,6 +322,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
     """
     rank, world, local_rank = dist_env()
     check_out(out, resume)
+    check_epochs(epochs)
     start, ckpt = 0, None
     if resume:
         try:
@@ -319,6 +338,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
             raise TrainError(f'--resume: the data ({len(data)} sequences) are not the ones of '
                              f'{out} ({ckpt["table"]["pb"].shape[0]} sequences)')
     epochs = cfg.epochs if epochs is None else int(epochs)
+    check_epochs(epochs, start)
     cfg.epochs = epochs
     check_data(data, cfg)
     epoch_batches(len(data), cfg.batch_size, seed, 0, world)  # fails early if unsplittable
@@ -416,6 +436,7 @@ def run_from_cli(args, error):
     try:
         cfg = load_config(args.preset, args.set or [])
         check_out(args.out, args.resume)
+        check_epochs(args.epochs)
         ranges = None
         if args.resume:
             ckpt = read_checkpoint(os.path.join(args.out, LAST))

@@ -142,12 +142,25 @@ def test_bad_data_is_refused_before_writing(tmp_path):
         train(good, cfg, str(out), epochs=1, progress=False)
 
 
+def renamed_bag(path, names):
+    """The sample bag with its topics renamed (``names``: {old: new}), as another robot's."""
+    from fep_sim_bridge import bags
+    with bags.BagWriter(path, topics={}) as w:
+        for m in bags.read_raw(SAMPLE):
+            w.write_raw(names.get(m.topic, m.topic), m.t_ns, m.data, m.msgtype)
+    return path
+
+
 @pytest.mark.timeout(300)
 def test_fep_train_on_bags_and_its_errors(tmp_path):
     out = tmp_path / 'run'
     small = ['--set', 'T=5', '--set', 'vision_channels=[2, 4, 4]', '--set', 'd_dim=8']
-    r = fep('train', '--preset', 'cpu', '--bags', SAMPLE, '--split', 'D3', '--epochs', '1',
-            *small, '--out', out, '--no-progress')
+    names = {'/joint_states': '/arm/joints', '/camera/image_raw': '/cam/rgb',
+             '/task/episode': '/ep'}
+    other = renamed_bag(tmp_path / 'other', names)
+    r = fep('train', '--preset', 'cpu', '--bags', other, '--split', 'D3', '--epochs', '1',
+            *small, '--out', out, '--no-progress', '--joint-topic', '/arm/joints',
+            '--image-topic', '/cam/rgb', '--episode-topic', '/ep')
     assert r.returncode == 0, r.stderr
     assert 'training on 3 sequences of 3 sentences (split D3, seed 0)' in r.stdout
     assert {p.name for p in out.iterdir()} == {'last.pt', 'metrics.jsonl', 'loss_curves.png'}
@@ -162,6 +175,36 @@ def test_fep_train_on_bags_and_its_errors(tmp_path):
     r = fep('train', '--bags', tmp_path / 'nocam', '--out', tmp_path / 'y')
     assert r.returncode == 2 and 'missing topic' in r.stderr, r.stderr
     assert not (tmp_path / 'y').exists()
+    # Without the topic options the renamed bag's topics are missing, named as such.
+    r = fep('train', '--bags', other, '--out', tmp_path / 'y')
+    assert r.returncode == 2 and 'missing topic(s) /joint_states' in r.stderr, r.stderr
+    # fep inspect reads the renamed topics too.
+    r = fep('inspect', other, '--json', '--joint-topic', '/arm/joints', '--image-topic',
+            '/cam/rgb', '--episode-topic', '/ep')
+    eps = json.loads(r.stdout)['episodes']
+    assert len(eps) == 40 and all(e['frames'] == e['joint_states'] == 99 for e in eps)
+
+
+@pytest.mark.timeout(120)
+def test_fep_train_refuses_bad_numbers_and_used_folders(tmp_path):
+    out = tmp_path / 'run'
+    for args, message in ((['--epochs', '0'], '--epochs must be a whole number >= 1, got 0'),
+                          (['--epochs', '-1'], '--epochs must be a whole number >= 1, got -1'),
+                          (['--set', 'lr=-1'], 'lr must be > 0, got -1.0'),
+                          (['--set', 'batch_size=0'], 'batch_size must be > 0, got 0'),
+                          (['--set', 'tau=0'], 'tau must be >= 1')):
+        r = fep('train', '--bags', SAMPLE, '--out', out, *args, timeout=60)
+        assert r.returncode == 2 and message in r.stderr, (args, r.stderr)
+        assert not out.exists(), args
+    # A folder with a run's files but no checkpoint is not trained over without --resume.
+    out.mkdir()
+    (out / 'metrics.jsonl').write_text('')
+    r = fep('train', '--bags', SAMPLE, '--out', out, timeout=60)
+    assert r.returncode == 2 and 'already holds files (metrics.jsonl)' in r.stderr
+    assert [p.name for p in out.iterdir()] == ['metrics.jsonl']
+    cfg = load_config('cpu', TINY)
+    with pytest.raises(TrainError, match='already holds files'):
+        train(make_data(3, 5), cfg, str(out), epochs=1, progress=False)
 
 
 @pytest.mark.timeout(120)

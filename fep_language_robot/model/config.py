@@ -118,7 +118,29 @@ class Config:
             raise ConfigError(f'T must be at least 2, got {self.T}')
         if not 0.0 <= self.obs_ratio <= 1.0:
             raise ConfigError(f'obs_ratio must be in [0, 1], got {self.obs_ratio}')
+        for key, low, strict in RANGES:
+            value = getattr(self, key)
+            values = value if isinstance(value, list) else [value]
+            if not values or not all(v > low if strict else v >= low for v in values) \
+                    or any(v != v or v in (float('inf'), float('-inf')) for v in values):
+                raise ConfigError(f'{key} must be {">" if strict else ">="} {low:g}'
+                                  f'{" (each)" if isinstance(value, list) else ""}, got {value}')
+        if not 0.0 < self.att_scale_min <= self.att_scale_init <= 1.0:
+            raise ConfigError('need 0 < att_scale_min <= att_scale_init <= 1, got '
+                              f'{self.att_scale_min} and {self.att_scale_init}')
         return self
+
+
+# (key, bound, strict): every numeric key with a range, checked by validate() before any use.
+RANGES = [(k, 0, True) for k in (
+    'image_size', 'n_joints', 'n_words', 'n_vocab', 'glimpse_size', 'vision_channels', 'kernel',
+    'deconv_kernel', 'proprio_units', 'n_ref', 'ref_var', 'readout_hidden', 'd_dim', 'z_dim',
+    'lang_units', 'pb_dim', 'epochs', 'batch_size', 'lr', 'lr_table', 'grad_clip',
+    'checkpoint_every')] + [(k, 0, False) for k in (
+        'vwm2_scale_range', 'vwm2_shift_range', 'w', 'w_first',
+        'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
+        'weight_decay', 'pb_init_std', 'num_threads')] + [
+    ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False)]
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(Config)}

@@ -14,6 +14,9 @@ describe and resume on its own:
 
 import json
 import os
+import pickle
+import re
+import zipfile
 
 import torch
 
@@ -73,10 +76,32 @@ def read_checkpoint(path, device='cpu'):
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # a truncated or foreign file
-        raise CheckpointError(f'{path} is not a readable checkpoint: {e}') from None
+        raise CheckpointError(f'{path} is not a readable checkpoint: {unreadable_reason(path, e)}'
+                              ) from None
     if not isinstance(ckpt, dict) or ckpt.get('format') != FORMAT:
         raise CheckpointError(f'{path} is not a checkpoint of this project (format {FORMAT})')
     return ckpt
+
+
+def unreadable_reason(path, error):
+    """Say in this project's words why torch could not load ``path`` (never torch's advice)."""
+    size = os.path.getsize(path)
+    if size == 0:
+        return 'the file is empty (0 bytes; an interrupted copy or download?)'
+    with open(path, 'rb') as f:
+        head = f.read(4)
+    if head != b'PK\x03\x04':
+        return (f'it is not a torch checkpoint (those are zip archives; this {size}-byte file '
+                f'starts with {head!r})')
+    text = str(error)
+    unsafe = re.search(r'Unsupported global: GLOBAL ([\w.]+)', text)
+    if isinstance(error, pickle.UnpicklingError) or unsafe:
+        return ('it holds pickled Python objects, not only tensors and plain data'
+                + (f' ({unsafe.group(1)})' if unsafe else '')
+                + '; checkpoints of this project never do, and such files are not loaded')
+    if 'central directory' in text or isinstance(error, (EOFError, zipfile.BadZipFile)):
+        return f'the archive is incomplete or corrupt ({size} bytes; cut off while copying?)'
+    return f'{type(error).__name__}: {text.splitlines()[0] if text else "no details"}'
 
 
 def load_checkpoint(path, device='cpu'):

@@ -249,3 +249,25 @@ def test_ddp_two_processes_match_one_process(tmp_path):
     for k in wa['model']:
         assert torch.allclose(wa['model'][k], wb['model'][k], atol=1e-4), k
     assert torch.allclose(wa['table']['pb'], wb['table']['pb'], atol=1e-4)
+
+
+@pytest.mark.timeout(60)
+def test_checkpoint_errors_say_why_in_our_words(tmp_path):
+    import argparse
+    shipped = (ROOT / 'fep_language_robot' / 'pretrained' / 'checkpoint.pt').read_bytes()
+    torch.save({'format': 1, 'args': argparse.Namespace(lr=1)}, tmp_path / 'pickled.pt')
+    files = {'empty.pt': b'', 'random.pt': bytes(range(256)) * 8,
+             'cut.pt': shipped[:len(shipped) // 2],
+             'pickled.pt': (tmp_path / 'pickled.pt').read_bytes()}
+    reasons = {'empty.pt': 'the file is empty (0 bytes',
+               'random.pt': 'it is not a torch checkpoint (those are zip archives',
+               'cut.pt': 'the archive is incomplete or corrupt',
+               'pickled.pt': 'it holds pickled Python objects, not only tensors and plain data '
+                             '(argparse.Namespace)'}
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(ValueError) as e:
+            read_checkpoint(str(tmp_path / name))
+        text = str(e.value)
+        assert reasons[name] in text, text
+        assert 'weights_only' not in text and 'PyTorch' not in text, text

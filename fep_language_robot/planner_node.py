@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fep_language_robot.joints import JOINT_LIMITS
 from fep_language_robot.language import SentenceError, parse
 from fep_language_robot.node_main import Param, declare_params, run_node
 from fep_language_robot.observations import ObservationBuffer, SilentTopicError
@@ -140,8 +141,15 @@ def status(state, goal=None, **fields):
 
 
 def plan_points(plan):
-    """Return [(time_from_start seconds, positions list)] of a plan: point k at k * dt."""
-    return [(k * float(plan.dt), [float(q) for q in row]) for k, row in enumerate(plan.joints)]
+    """Return [(time_from_start seconds, positions list)] of a plan: point k at k * dt.
+
+    Every point, the observed start (point 0) included, is clipped to the joint limits that the
+    controller checks (``JOINT_LIMITS``): a recorded finger can read slightly past its limit,
+    and a controller refuses a whole trajectory with one point outside.
+    """
+    lo, hi = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
+    return [(k * float(plan.dt), [float(q) for q in np.clip(row, lo, hi)])
+            for k, row in enumerate(np.asarray(plan.joints, dtype=np.float64))]
 
 
 class GoalIntake:

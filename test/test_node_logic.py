@@ -150,8 +150,23 @@ def test_goal_intake_statuses():
     json.loads(ros_msgs.status_json(sent[-1]))
 
 
+def test_plan_points_are_clipped_to_what_the_controller_accepts():
+    from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
+    from fep_sim_bridge.sim import Trajectory
+    joints = np.tile(JOINT_LIMITS.mean(axis=1), (50, 1))
+    joints[0, 5] = 0.0407          # an observed start: the finger a little past its 0.04 m
+    joints[10, 2] = 0.2            # and a planned point past a limit
+    plan = SimpleNamespace(joints=joints, dt=0.1)
+    points = planner_node.plan_points(plan)
+    assert points[0][1][5] == 0.04 and points[10][1][2] == 0.0
+    assert points[1][1] == joints[1].tolist()
+    Trajectory(JOINT_NAMES, [t for t, _ in points], [q for _, q in points])  # accepted
+
+
 def test_plan_points_and_message_fields():
-    joints = np.linspace(0, 1, 50 * 6).reshape(50, 6)
+    from fep_language_robot.joints import JOINT_LIMITS
+    lo, hi = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
+    joints = lo + (hi - lo) * np.linspace(0, 1, 50 * 6).reshape(50, 6)
     plan = SimpleNamespace(joints=joints, dt=0.1)
     points = planner_node.plan_points(plan)
     assert len(points) == 50 and points[0] == (0.0, joints[0].tolist())

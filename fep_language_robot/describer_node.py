@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fep_language_robot.node_main import Param, declare_params, run_node
+from fep_language_robot.node_main import (Param, declare_params, device_problem, run_node,
+                                          topic_problem)
 from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
                                              WindowError)
 from fep_language_robot.worker import WorkerThread
@@ -37,25 +38,35 @@ NAME = 'describer_node'
 TRIGGERS = ('episode', 'trajectory', 'request')
 PARAMS = {
     'checkpoint': Param('', 'model checkpoint (.pt); empty: the one shipped with the package'),
-    'iterations': Param(50, 'inference iterations per description'),
-    'samples': Param(5, 'stochastic samples per iteration (one batch)'),
-    'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N'),
-    'seed': Param(0, 'random seed of the describer (the same seed gives the same result)'),
+    'iterations': Param(50, 'inference iterations per description', 1, 100000),
+    'samples': Param(5, 'stochastic samples per iteration (one batch)', 1, 10000),
+    'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N', check=device_problem),
+    'seed': Param(0, 'random seed of the describer (the same seed gives the same result)', 0,
+                  2**31 - 1),
     'triggers': Param(list(TRIGGERS), 'what starts a description: episode, trajectory, '
-                                      'request'),
-    'buffer_messages': Param(600, 'camera frames and joint states kept (600: 30 s at 20 Hz)'),
-    'queue_size': Param(4, 'descriptions that may wait while one runs; more are rejected'),
-    'settle_s': Param(0.3, 'seconds after a trajectory\'s end before it is described'),
+                                      'request', choices=TRIGGERS),
+    'buffer_messages': Param(600, 'camera frames and joint states kept (600: 30 s at 20 Hz)',
+                             2, 10**7),
+    'queue_size': Param(4, 'descriptions that may wait while one runs; more are rejected', 1,
+                        10000),
+    'settle_s': Param(0.3, 'seconds after a trajectory\'s end before it is described', 0.0,
+                      60.0),
     'max_edge_gap_s': Param(DEFAULT_MAX_EDGE_GAP_S, 'a window needs messages this close '
-                                                    '(seconds) to its start and end'),
-    'image_topic': Param('/camera/image_raw', 'camera (sensor_msgs/Image)'),
-    'joint_topic': Param('/joint_states', 'joint states (sensor_msgs/JointState)'),
-    'episode_topic': Param('/task/episode', 'episode markers (std_msgs/String JSON)'),
-    'command_topic': Param('/arm_controller/joint_trajectory', 'trajectories sent to the arm'),
+                                                    '(seconds) to its start and end', 0.001,
+                            60.0),
+    'image_topic': Param('/camera/image_raw', 'camera (sensor_msgs/Image)', check=topic_problem),
+    'joint_topic': Param('/joint_states', 'joint states (sensor_msgs/JointState)',
+                         check=topic_problem),
+    'episode_topic': Param('/task/episode', 'episode markers (std_msgs/String JSON)',
+                           check=topic_problem),
+    'command_topic': Param('/arm_controller/joint_trajectory', 'trajectories sent to the arm',
+                           check=topic_problem),
     'request_topic': Param('/describer/request', 'describe the last (T - 1) * dt seconds '
-                                                 '(std_msgs/Empty)'),
-    'sentence_topic': Param('/describer/sentence', 'described sentences (std_msgs/String)'),
-    'status_topic': Param('/describer/status', 'JSON details of every description'),
+                                                 '(std_msgs/Empty)', check=topic_problem),
+    'sentence_topic': Param('/describer/sentence', 'described sentences (std_msgs/String)',
+                            check=topic_problem),
+    'status_topic': Param('/describer/status', 'JSON details of every description',
+                          check=topic_problem),
 }
 STATUS_DEPTH = 100
 POLL_S = 0.05

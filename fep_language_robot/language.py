@@ -82,11 +82,22 @@ class Task:
 ALL_TASKS = tuple(Task(n, v) for n in NOUNS for v in VERBS)
 
 
+# Words and texts longer than this are cut in error messages (they end up in logs).
+SHOW_CHARS = 40
+
+
+def shown(text, limit=SHOW_CHARS):
+    """Return ``text`` cut to ``limit`` characters for a message (with its length if cut)."""
+    text = str(text)
+    return text if len(text) <= limit else f'{text[:limit]}... ({len(text)} characters)'
+
+
 def _expect(word, allowed, what):
     if word is None:
         raise SentenceError(f'missing {what}, expected one of {", ".join(allowed)}')
     if word not in allowed:
-        raise SentenceError(f'unknown {what} "{word}", expected one of {", ".join(allowed)}')
+        raise SentenceError(f'unknown {what} "{shown(word)}", expected one of '
+                            f'{", ".join(allowed)}')
     return word
 
 
@@ -104,7 +115,7 @@ def parse(text):
     if words and words[-1] == END:
         words.pop()
     if END in words:
-        raise SentenceError(f'"." may only end the sentence: "{text.strip()}"')
+        raise SentenceError(f'"." may only end the sentence: "{shown(text.strip())}"')
     if not words:
         raise SentenceError('empty sentence, expected "grasp X", "move X DIR" or "put X on Y"')
     it = iter(words)
@@ -119,11 +130,15 @@ def parse(text):
         verb = 'move ' + _expect(nxt(), DIRECTIONS, 'direction')
     else:
         _expect(nxt(), ('on',), 'word')
-        verb = 'put on ' + _expect(nxt(), BASES, 'colour')
+        base = nxt()
+        if base in NOUNS and base not in BASES:
+            raise SentenceError(f'a {base} cube cannot be the one below: "put X on Y" needs Y '
+                                f'one of {", ".join(BASES)}')
+        verb = 'put on ' + _expect(base, BASES, 'colour')
     extra = nxt()
     if extra is not None:
         done = ' '.join(Task(noun, verb).words[:-1])
-        raise SentenceError(f'unexpected word "{extra}" after "{done}", '
+        raise SentenceError(f'unexpected word "{shown(extra)}" after "{done}", '
                             'expected the end of the sentence')
     return Task(noun, verb)
 

@@ -34,8 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from fep_language_robot.joints import JOINT_LIMITS
-from fep_language_robot.language import SentenceError, parse
-from fep_language_robot.node_main import Param, declare_params, run_node
+from fep_language_robot.language import SentenceError, parse, shown
+from fep_language_robot.node_main import (Param, declare_params, device_problem, run_node,
+                                          topic_problem)
 from fep_language_robot.observations import ObservationBuffer, SilentTopicError
 from fep_language_robot.worker import WorkerThread
 from fep_language_robot.ros_msgs import (finite, image_fields, seconds_ns, status_json,
@@ -45,24 +46,32 @@ NAME = 'planner_node'
 PARAMS = {
     'checkpoint': Param('', 'model checkpoint (.pt); empty: the one shipped with the package'),
     'execute': Param(True, 'also send each plan to the arm on command_topic'),
-    'iterations': Param(50, 'planning iterations per goal'),
-    'samples': Param(5, 'stochastic samples per iteration (one batch)'),
-    'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N'),
-    'seed': Param(0, 'random seed of the planner (the same seed gives the same plan)'),
-    'queue_size': Param(4, 'goals that may wait while one is planned; more are rejected'),
-    'progress_every': Param(5, 'publish a progress status every this many iterations'),
+    'iterations': Param(50, 'planning iterations per goal', 1, 100000),
+    'samples': Param(5, 'stochastic samples per iteration (one batch)', 1, 10000),
+    'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N', check=device_problem),
+    'seed': Param(0, 'random seed of the planner (the same seed gives the same plan)', 0,
+                  2**31 - 1),
+    'queue_size': Param(4, 'goals that may wait while one is planned; more are rejected', 0,
+                        10000),
+    'progress_every': Param(5, 'publish a progress status every this many iterations', 1,
+                            100000),
     'settle_s': Param(0.3, 'seconds after a plan\'s execution ends before the next goal\'s '
-                           'observation is taken'),
-    'max_age_s': Param(1.0, 'an observation older than this (seconds) counts as silent'),
+                           'observation is taken', 0.0, 60.0),
+    'max_age_s': Param(1.0, 'an observation older than this (seconds) counts as silent', 0.01,
+                       3600.0),
     'observation_timeout_s': Param(3.0, 'seconds to wait for a recent camera frame and joint '
-                                        'state before reporting the silent topic'),
-    'goal_topic': Param('/goal', 'goal sentences (std_msgs/String)'),
-    'image_topic': Param('/camera/image_raw', 'camera (sensor_msgs/Image)'),
-    'joint_topic': Param('/joint_states', 'joint states (sensor_msgs/JointState)'),
-    'trajectory_topic': Param('/planner/joint_trajectory', 'planned trajectories'),
-    'imagined_topic': Param('/planner/imagined/image_raw', 'imagined frames, one per point'),
-    'status_topic': Param('/planner/status', 'JSON status of every goal'),
-    'command_topic': Param('/arm_controller/joint_trajectory', 'the arm controller\'s input'),
+                                        'state before reporting the silent topic', 0.01, 3600.0),
+    'goal_topic': Param('/goal', 'goal sentences (std_msgs/String)', check=topic_problem),
+    'image_topic': Param('/camera/image_raw', 'camera (sensor_msgs/Image)', check=topic_problem),
+    'joint_topic': Param('/joint_states', 'joint states (sensor_msgs/JointState)',
+                         check=topic_problem),
+    'trajectory_topic': Param('/planner/joint_trajectory', 'planned trajectories',
+                              check=topic_problem),
+    'imagined_topic': Param('/planner/imagined/image_raw', 'imagined frames, one per point',
+                            check=topic_problem),
+    'status_topic': Param('/planner/status', 'JSON status of every goal', check=topic_problem),
+    'command_topic': Param('/arm_controller/joint_trajectory', 'the arm controller\'s input',
+                           check=topic_problem),
 }
 # Publisher depth of the imagined frames: a whole plan's frames fit, for late readers.
 IMAGINED_DEPTH = 100
@@ -168,8 +177,9 @@ class GoalIntake:
         try:
             task = parse(text)
         except SentenceError as e:
-            self.publish_status({'state': 'error', 'goal_id': goal_id, 'sentence': text,
-                                 'stage': 'parse', 'reason': str(e)})
+            self.publish_status({'state': 'error', 'goal_id': goal_id,
+                                 'sentence': shown(text, 200), 'stage': 'parse',
+                                 'reason': str(e)})
             return None
         goal = Goal(goal_id, task.sentence, text, self.clock_ns())
         try:

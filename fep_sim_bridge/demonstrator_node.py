@@ -21,6 +21,7 @@ and an ``error`` marker; the node keeps running.
 
 import json
 import queue
+import sys
 import threading
 import time
 
@@ -28,15 +29,19 @@ from fep_language_robot.node_main import Param, declare_params, run_node
 
 NAME = 'demonstrator_node'
 PARAMS = {
-    'seed': Param(0, 'first scene seed; a plain sentence gets seed + its earlier count'),
-    'grid': Param('train', 'object positions: train (10x10) or test (8x8)'),
-    'T': Param(50, 'frames per demo at 10 Hz: the episode lasts (T - 1) / 10 s'),
+    'seed': Param(0, 'first scene seed; a plain sentence gets seed + its earlier count', 0,
+                  2**31 - 1),
+    'grid': Param('train', 'object positions: train (10x10) or test (8x8)',
+                  choices=('train', 'test')),
+    'T': Param(50, 'frames per demo at 10 Hz: the episode lasts (T - 1) / 10 s', 2, 100000),
     'reset_sim': Param(True, 'lay out the scene for every demo (sim_node parameters + '
                              '/sim/reset); false: use the scene as it is'),
     'sim_node': Param('sim_node', 'name of the simulator node whose parameters are set'),
-    'lead_s': Param(0.5, 'seconds from sending a trajectory to its start'),
-    'timeout_s': Param(10.0, 'seconds to wait for the simulator (services, scene)'),
-    'home_tolerance': Param(0.05, 'largest joint error (rad, m) from HOME to start a demo'),
+    'lead_s': Param(0.5, 'seconds from sending a trajectory to its start', 0.0, 60.0),
+    'timeout_s': Param(10.0, 'seconds to wait for the simulator (services, scene)', 0.01,
+                       3600.0),
+    'home_tolerance': Param(0.05, 'largest joint error (rad, m) from HOME to start a demo',
+                            0.0, 10.0),
 }
 # Start marker this much before the motion, end marker this much after, so that the frames at
 # both ends lie between the markers despite delivery jitter.
@@ -284,4 +289,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -8,21 +8,23 @@ accept.  With ``publish_clock`` the recorded time goes out on ``/clock`` for nod
 when the bag has been played (unless ``loop``).
 """
 
+import sys
 import threading
 import time
 
-from fep_language_robot.node_main import Param, declare_params, run_node
-from fep_sim_bridge.bags import bag_summary, read_raw
+from fep_language_robot.node_main import Param, ParamError, declare_params, run_node
+from fep_sim_bridge.bags import BagError, bag_summary, read_raw
 
 NAME = 'player_node'
 PARAMS = {
     'bag': Param('', 'bag directory (or .mcap file) to play'),
-    'rate': Param(1.0, 'playback speed: 1.0 as recorded, 2.0 twice as fast'),
+    'rate': Param(1.0, 'playback speed: 1.0 as recorded, 2.0 twice as fast', 0.01, 1000.0),
     'topics': Param([''], 'topics to play; [""] plays all'),
-    'delay_s': Param(1.0, 'seconds to wait before playing, so that subscribers connect'),
+    'delay_s': Param(1.0, 'seconds to wait before playing, so that subscribers connect',
+                     0.0, 3600.0),
     'loop': Param(False, 'play the bag again and again'),
     'publish_clock': Param(False, 'publish the recorded time on /clock'),
-    'depth': Param(100, 'publisher queue depth'),
+    'depth': Param(100, 'publisher queue depth', 1, 100000),
 }
 
 
@@ -73,7 +75,7 @@ def make_node():
             super().__init__(NAME)
             p = declare_params(self, PARAMS)
             if not p['bag']:
-                raise SystemExit(f'{NAME}: set the bag parameter (-p bag:=PATH)')
+                raise ParamError('parameter bag: set the bag to play (-p bag:=PATH)')
             self.bag, self.loop = p['bag'], bool(p['loop'])
             topics = [t for t in p['topics'] if t] or None
             summary = bag_summary(self.bag)
@@ -124,8 +126,8 @@ def make_node():
 
 def main(argv=None):
     """Run the player node."""
-    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(BagError,))
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

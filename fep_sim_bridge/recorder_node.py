@@ -8,22 +8,27 @@ Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written).
 """
 
 import importlib
+import sys
 import time
 from pathlib import Path
 
-from fep_language_robot.node_main import Param, declare_params, run_node
-from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagWriter, typestore
+from fep_language_robot.node_main import Param, declare_params, run_node, topic_problem
+from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagError, BagWriter, typestore
 
 NAME = 'recorder_node'
 PARAMS = {
     'bag': Param('', 'output bag directory (must not exist); empty: '
                      'bags/rosbag2_YYYY_MM_DD-HH_MM_SS'),
-    'topics': Param(list(TOPIC_TYPES), 'topics to record'),
-    'flush_s': Param(0.5, 'seconds between flushes: at most this much is lost in a crash'),
-    'chunk_bytes': Param(CHUNK_BYTES, 'MCAP chunk size (bytes) before compression'),
+    'topics': Param(list(TOPIC_TYPES), 'topics to record',
+                    check=lambda ts: next(filter(None, map(topic_problem, ts)), None)),
+    'flush_s': Param(0.5, 'seconds between flushes: at most this much is lost in a crash',
+                     0.01, 3600.0),
+    'chunk_bytes': Param(CHUNK_BYTES, 'MCAP chunk size (bytes) before compression', 1024,
+                         1 << 30),
     'compress': Param(True, 'zstd-compress MCAP chunks'),
-    'discovery_s': Param(0.1, 'seconds between looks for publishers of not yet recorded topics'),
-    'depth': Param(100, 'subscription queue depth'),
+    'discovery_s': Param(0.1, 'seconds between looks for publishers of not yet recorded topics',
+                         0.01, 60.0),
+    'depth': Param(100, 'subscription queue depth', 1, 100000),
 }
 
 
@@ -109,8 +114,8 @@ def make_node():
 
 def main(argv=None):
     """Run the recorder node."""
-    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(BagError,))
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

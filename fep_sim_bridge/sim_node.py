@@ -17,18 +17,36 @@ positions outside the limits, NaN, no points) are logged and ignored.
 """
 
 import queue
+import sys
 import threading
 import time
 
 from fep_language_robot.node_main import Param, declare_params, run_node
 
 NAME = 'sim_node'
+
+
+def task_problem(text):
+    """Return why ``text`` is no task sentence (None for a sentence or empty)."""
+    from fep_language_robot.language import SentenceError, parse
+    try:
+        if text.strip():
+            parse(text)
+    except SentenceError as e:
+        return str(e)
+    return None
+
+
+# seed, grid and task are read at every /sim/reset, so they may change at run time.
 PARAMS = {
-    'rate': Param(20.0, 'Hz of /joint_states and /camera/image_raw'),
-    'seed': Param(0, 'scene seed of the layout made at start-up and by /sim/reset'),
-    'grid': Param('train', 'object positions: train (10x10 grid) or test (8x8 grid)'),
+    'rate': Param(20.0, 'Hz of /joint_states and /camera/image_raw', 0.1, 1000.0),
+    'seed': Param(0, 'scene seed of the layout made at start-up and by /sim/reset', 0,
+                  2**31 - 1, read_only=False),
+    'grid': Param('train', 'object positions: train (10x10 grid) or test (8x8 grid)',
+                  choices=('train', 'test'), read_only=False),
     'task': Param('', 'sentence the scene is laid out for ("put Y on Y" adds a second Y cube, '
-                      '"move" keeps the target free); empty: the five cubes only'),
+                      '"move" keeps the target free); empty: the five cubes only',
+                  check=task_problem, read_only=False),
     'render': Param(True, 'publish camera images (false: joint states and scenes only)'),
     'frame_id': Param('camera', 'frame_id of the camera images'),
 }
@@ -291,4 +309,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

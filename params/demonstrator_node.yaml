@@ -1,5 +1,5 @@
 # demonstrator_node: performs sentences from /demo/command (see fep_sim_bridge/demonstrator_node.py).
-demonstrator_node:
+/**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
     seed: 0               # first scene seed; a plain sentence gets seed + its earlier count
     grid: train           # train (10x10) or test (8x8) object positions

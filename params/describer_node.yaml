@@ -1,7 +1,7 @@
 # describer_node: describe the last behaviour with a sentence.
-describer_node:
+/**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
-    checkpoint: ''          # empty: fep_language_robot/data/checkpoint.pt (shipped)
+    checkpoint: ''          # empty: the shipped fep_language_robot/pretrained/checkpoint.pt
     iterations: 50          # inference iterations per description
     samples: 5              # stochastic samples per iteration, one batch
     device: auto            # auto, cpu, cuda, cuda:N

@@ -1,5 +1,5 @@
 # player_node: replay a rosbag2 bag onto its topics.
-player_node:
+/**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
     bag: ''                # the bag to play (set it: -p bag:=bags/sample)
     rate: 1.0              # 2.0 plays twice as fast

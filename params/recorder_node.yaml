@@ -1,5 +1,5 @@
 # recorder_node: record topics into a rosbag2 bag (MCAP, zstd chunks).
-recorder_node:
+/**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
     bag: ''                # empty: bags/rosbag2_YYYY_MM_DD-HH_MM_SS
     topics: ['/joint_states', '/camera/image_raw', '/task/episode', '/sim/scene']

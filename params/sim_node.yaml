@@ -1,5 +1,5 @@
 # sim_node: the PyBullet arm in real time (see fep_sim_bridge/sim_node.py).
-sim_node:
+/**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
     rate: 20.0          # Hz of /joint_states and /camera/image_raw
     seed: 0             # scene seed of the start-up layout and of /sim/reset

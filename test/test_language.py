@@ -37,7 +37,9 @@ def test_lenient_forms(text):
 
 @pytest.mark.parametrize('text, fragments', [
     ('put red on orange', ['unknown colour "orange"', 'green, blue, yellow']),
-    ('put red on purple', ['unknown colour "purple"', 'green, blue, yellow']),
+    ('put red on purple', ['a purple cube cannot be the one below', 'green, blue, yellow']),
+    ('put red on red .', ['a red cube cannot be the one below', 'needs Y one of green']),
+    ('grasp ' + 'x' * 100000, ['unknown colour "xxxxxxxxxx', '... (100000 characters)']),
     ('grasp orange', ['unknown colour "orange"', 'red, green, blue, purple, yellow']),
     ('lift red', ['unknown verb "lift"', 'grasp, move, put']),
     ('move red up', ['unknown direction "up"', 'left, right, front, back']),
@@ -54,6 +56,7 @@ def test_errors_name_the_problem(text, fragments):
         L.parse(text)
     for f in fragments:
         assert f in str(e.value)
+    assert len(str(e.value)) < 200
 
 
 def test_decode_refuses_non_sentences():

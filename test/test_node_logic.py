@@ -148,6 +148,9 @@ def test_goal_intake_statuses():
     assert sent[-1]['stage'] == 'queue' and 'rejected' in sent[-1]['reason']
     assert [s['goal_id'] for s in sent] == [1, 2, 3, 4]
     json.loads(ros_msgs.status_json(sent[-1]))
+    assert intake.receive('grasp ' + 'red ' * 25000) is None     # a 100 kB sentence
+    text = ros_msgs.status_json(sent[-1])
+    assert len(text) < 600 and '(100006 characters)' in text
 
 
 def test_plan_points_are_clipped_to_what_the_controller_accepts():
@@ -276,12 +279,46 @@ def test_description_status():
 
 # -- parameters and --help -------------------------------------------------------------------
 
-@pytest.mark.parametrize('module', [planner_node, describer_node])
-def test_params_yaml_matches(module):
+NODES = ['fep_language_robot.planner_node', 'fep_language_robot.describer_node',
+         'fep_sim_bridge.sim_node', 'fep_sim_bridge.demonstrator_node',
+         'fep_sim_bridge.recorder_node', 'fep_sim_bridge.player_node']
+
+
+@pytest.mark.parametrize('name', NODES)
+def test_params_yaml_matches_the_declared_parameters(name):
+    import importlib
+    module = importlib.import_module(name)
     data = yaml.safe_load((ROOT / 'params' / f'{module.NAME}.yaml').read_text())
-    values = data[module.NAME]['ros__parameters']
+    assert list(data) == ['/**'], 'keyed by /** so that renamed nodes keep their values'
+    values = data['/**']['ros__parameters']
     assert values == {k: p.default for k, p in module.PARAMS.items()}
-    assert all(p.description for p in module.PARAMS.values())
+    for key, value in values.items():
+        p = module.PARAMS[key]
+        assert p.description and p.problem(value) is None, key
+        d = p.descriptor()
+        if isinstance(p.default, (int, float)) and not isinstance(p.default, bool):
+            assert p.low is not None, f'{key}: a number without a range'
+            rng = (d.integer_range or d.floating_point_range)[0]
+            assert (rng.from_value, rng.to_value) == (p.low, p.high)
+
+
+def test_param_problems_name_the_reason():
+    from fep_language_robot.node_main import Param, unknown_overrides
+    from fep_sim_bridge import sim_node
+    from fep_sim_bridge.sim import GRIDS
+    assert sim_node.PARAMS['grid'].choices == tuple(GRIDS)
+    assert 'must be in [0.1, 1000.0], got 0.0' in sim_node.PARAMS['rate'].problem(0.0)
+    assert 'must be one of train, test' in sim_node.PARAMS['grid'].problem('moon')
+    assert 'must be in [0, ' in sim_node.PARAMS['seed'].problem(-3)
+    assert 'colour' in sim_node.PARAMS['task'].problem('grasp black .')
+    assert 'with a point: 20.0' in sim_node.PARAMS['rate'].problem(20)
+    assert 'must be in [1, ' in planner_node.PARAMS['iterations'].problem(-5)
+    assert 'not a valid topic name' in planner_node.PARAMS['goal_topic'].problem('/a b')
+    assert 'some of episode' in describer_node.PARAMS['triggers'].problem(['episode', 'x'])
+    assert Param(1, 'x', 0, 2).problem(True) is not None
+    text = unknown_overrides(['itrations', 'use_sim_time', 'qos_overrides./x.depth'],
+                             planner_node.PARAMS)
+    assert text.startswith('unknown parameter itrations (did you mean iterations?)')
 
 
 @pytest.mark.timeout(60)

@@ -1,0 +1,87 @@
+"""Node parameters over ROS: refusals at start-up (one line, exit 1) and at run time (a reason)."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from ros_helpers import DOMAIN, ROOT, stop
+
+pytestmark = pytest.mark.ros
+
+
+def run_node(module, *ros_args, timeout=60):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    return subprocess.run([sys.executable, '-m', module, '--ros-args', *ros_args], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.timeout(120)
+def test_bad_start_up_parameters_give_one_line_and_exit_1():
+    cases = [('fep_sim_bridge.sim_node', 'rate:=0.0', 'parameter rate: must be in [0.1'),
+             ('fep_sim_bridge.sim_node', 'grid:=moon', 'parameter grid: must be one of train'),
+             ('fep_sim_bridge.sim_node', 'seed:=-3', 'parameter seed: must be in [0, '),
+             ('fep_language_robot.planner_node', 'iterations:=-5', 'parameter iterations: '),
+             ('fep_language_robot.planner_node', 'itrations:=10',
+              'unknown parameter itrations (did you mean iterations?)'),
+             ('fep_sim_bridge.player_node', 'rate:=2', 'parameter rate: must be a floating')]
+    for module, param, message in cases:
+        r = run_node(module, '-p', param)
+        name = module.rsplit('.', 1)[1]
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 1, (param, r.stdout, r.stderr)
+        assert lines == [lines[0]] and lines[0].startswith(f'{name}: error: ') \
+            and message in lines[0], (param, r.stderr)
+
+
+@pytest.mark.timeout(90)
+def test_run_time_changes_are_refused_with_a_reason_and_yaml_survives_renames(probe, tmp_path):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import GetParameters, SetParameters
+    data = yaml.safe_load((ROOT / 'params' / 'sim_node.yaml').read_text())
+    data['/**']['ros__parameters'].update(seed=5, render=False)
+    (tmp_path / 'sim.yaml').write_text(yaml.safe_dump(data))
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    sim = subprocess.Popen([sys.executable, '-m', 'fep_sim_bridge.sim_node', '--ros-args', '-r',
+                            '__node:=sim2', '--params-file', str(tmp_path / 'sim.yaml')],
+                           cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    try:
+        node = probe.node
+        setter = node.create_client(SetParameters, '/sim2/set_parameters')
+        getter = node.create_client(GetParameters, '/sim2/get_parameters')
+        probe.spin_until(lambda: setter.service_is_ready() and getter.service_is_ready(), 40,
+                         'the renamed sim_node', [sim])
+
+        def call(client, request):
+            future = client.call_async(request)
+            probe.spin_until(future.done, 10, 'a parameter service reply', [sim])
+            return future.result()
+
+        got = call(getter, GetParameters.Request(names=['seed', 'render'])).values
+        assert (got[0].integer_value, got[1].bool_value) == (5, False)  # the /** file applied
+
+        def value(v):
+            if isinstance(v, float):
+                return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=v)
+            if isinstance(v, int):
+                return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=v)
+            return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=v)
+
+        def set_one(name, v):
+            req = SetParameters.Request(parameters=[Parameter(name=name, value=value(v))])
+            return call(setter, req).results[0]
+        for name, v, reason in (('rate', 5.0, 'read-only'), ('grid', 'moon', 'one of train'),
+                                ('seed', -3, 'out of range'),
+                                ('task', 'put red on red .', 'cannot be the one below')):
+            r = set_one(name, v)
+            assert not r.successful and reason in r.reason, (name, r.reason)
+        assert set_one('seed', 7).successful and set_one('grid', 'test').successful
+        got = call(getter, GetParameters.Request(names=['seed', 'grid', 'rate'])).values
+        assert (got[0].integer_value, got[1].string_value, got[2].double_value) == \
+            (7, 'test', 20.0)
+        assert sim.poll() is None
+    finally:
+        stop(sim)

@@ -29,6 +29,11 @@ TOPIC_TYPES = {'/joint_states': 'sensor_msgs/msg/JointState',
                '/camera/image_raw': 'sensor_msgs/msg/Image',
                '/task/episode': 'std_msgs/msg/String',
                '/sim/scene': 'std_msgs/msg/String'}
+# How each topic is published in this project (reliable, transient local, depth), as sim_node
+# and demonstrator_node do: stored as the offered QoS of bags written offline, and offered by
+# player_node for bags that recorded none.
+TOPIC_QOS = {'/joint_states': (True, False, 10), '/camera/image_raw': (False, False, 5),
+             '/task/episode': (True, False, 10), '/sim/scene': (True, True, 1)}
 # A chunk is closed (compressed, written and flushed to the OS) when it holds this many bytes.
 CHUNK_BYTES = 1 << 20
 METADATA = 'metadata.yaml'
@@ -48,6 +53,17 @@ def typestore():
         from rosbags.typesys import Stores, get_typestore
         _typestore = get_typestore(Stores.ROS2_JAZZY)
     return _typestore
+
+
+def qos_profile(reliable=True, latched=False, depth=10):
+    """Return a rosbags ``Qos`` (keep last ``depth``, other policies default) for a bag."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+    default = QosTime(0, 0)
+    return Qos(QosHistory.KEEP_LAST, int(depth),
+               QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+               QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+               default, default, QosLiveliness.AUTOMATIC, default, False)
 
 
 def serialize(msg, msgtype=None):
@@ -101,10 +117,10 @@ def string_msg(text):
 class BagWriter:
     """Write a rosbag2 bag (MCAP storage, zstd chunks) with rosbags; a context manager.
 
-    ``topics`` ({topic: msgtype}) are registered up front; ``write_raw`` registers others on
-    first use.  Thread-safe.  Leaving the ``with`` block closes the bag even on an exception or
-    Ctrl-C, so an interrupted job leaves a complete bag.  ``flush_s`` (seconds, None = only by
-    size) bounds what a crash can lose.
+    ``topics`` ({topic: msgtype}) are registered up front (with their ``TOPIC_QOS``);
+    ``write_raw`` registers others on first use.  Thread-safe.  Leaving the ``with`` block
+    closes the bag even on an exception or Ctrl-C, so an interrupted job leaves a complete bag.
+    ``flush_s`` (seconds, None = only by size) bounds what a crash can lose.
     """
 
     def __init__(self, path, topics=TOPIC_TYPES, compress=True, chunk_bytes=CHUNK_BYTES,
@@ -127,7 +143,8 @@ class BagWriter:
             raise BagError('this rosbags version has no MCAP chunk control; pin rosbags 0.11')
         self.count = 0
         for topic, msgtype in topics.items():
-            self.add_topic(topic, msgtype)
+            spec = TOPIC_QOS.get(topic)
+            self.add_topic(topic, msgtype, qos=[qos_profile(*spec)] if spec else ())
 
     def add_topic(self, topic, msgtype, msgdef=None, rihs01=None, qos=()):
         """Register ``topic`` with ``msgtype`` (a Jazzy type, or one given by its definition).

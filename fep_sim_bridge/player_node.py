@@ -2,10 +2,17 @@
 
 Messages are published unchanged (their recorded CDR bytes, so header stamps are the recorded
 ones), spaced as recorded divided by ``rate`` (2.0 plays twice as fast).  Every topic is
-published reliable and volatile, which both reliable and best-effort (sensor-data) subscribers
-accept.  With ``publish_clock`` the recorded time goes out on ``/clock`` for nodes that run with
-``use_sim_time``.  Bags cut off by a crash play up to their last complete chunk.  The node exits
-when the bag has been played (unless ``loop``).
+published reliable (which reliable and best-effort subscribers both accept) and with the
+durability recorded in the bag (``offered_qos_profiles``): transient local where every recorded
+publisher offered it (``/sim/scene``), with the recorded depth, so that late and latched
+subscribers get the last message; bags without recorded QoS get this project's (``TOPIC_QOS``).
+
+Start: the player waits (up to ``wait_s`` seconds of wall time) until every topic it plays has
+a matched subscriber, then ``delay_s`` more, and only then starts the bag's clock: so no
+subscriber that was started with it misses the first messages, whatever the ``rate``.  Topics
+still without a subscriber after ``wait_s`` are named in the log.  With ``publish_clock`` the
+recorded time goes out on ``/clock`` for nodes that run with ``use_sim_time``.  Damaged or cut-off
+bags play every intact chunk.  The node exits when the bag has been played (unless ``loop``).
 """
 
 import sys
@@ -13,19 +20,39 @@ import threading
 import time
 
 from fep_language_robot.node_main import Param, ParamError, declare_params, run_node
-from fep_sim_bridge.bags import BagError, bag_summary, read_raw
+from fep_sim_bridge.bags import TOPIC_QOS, BagError, bag_summary, offered_qos, read_raw
 
 NAME = 'player_node'
 PARAMS = {
     'bag': Param('', 'bag directory (or .mcap file) to play'),
     'rate': Param(1.0, 'playback speed: 1.0 as recorded, 2.0 twice as fast', 0.01, 1000.0),
     'topics': Param([''], 'topics to play; [""] plays all'),
-    'delay_s': Param(1.0, 'seconds to wait before playing, so that subscribers connect',
+    'wait_s': Param(10.0, 'seconds (wall time) to wait at most for a subscriber on every '
+                          'played topic before playing', 0.0, 3600.0),
+    'delay_s': Param(0.2, 'seconds (wall time) to wait after that, before the first message',
                      0.0, 3600.0),
     'loop': Param(False, 'play the bag again and again'),
     'publish_clock': Param(False, 'publish the recorded time on /clock'),
     'depth': Param(100, 'publisher queue depth', 1, 100000),
 }
+
+
+def replay_qos(topic, profiles, depth):
+    """Return the rclpy QoSProfile to offer ``topic`` with: reliable, recorded durability.
+
+    ``profiles``: the recorded offers (rosbags ``Qos``); none: this project's ``TOPIC_QOS``.
+    Transient local (with the recorded depth) only if every recorded publisher offered it.
+    """
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosbags.interfaces import QosDurability
+    if profiles:
+        latched = all(p.durability == QosDurability.TRANSIENT_LOCAL for p in profiles)
+        kept = max(int(p.depth) for p in profiles) or 1
+    else:
+        latched, kept = TOPIC_QOS.get(topic, (True, False, depth))[1:]
+    return QoSProfile(depth=kept if latched else depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                  else DurabilityPolicy.VOLATILE))
 
 
 class Playback:
@@ -66,7 +93,6 @@ def make_node():
     """Build the player node (rclpy must be initialised)."""
     import rclpy
     from rclpy.node import Node
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     from fep_sim_bridge.recorder_node import message_class
 
@@ -79,11 +105,14 @@ def make_node():
             self.bag, self.loop = p['bag'], bool(p['loop'])
             topics = [t for t in p['topics'] if t] or None
             summary = bag_summary(self.bag)
-            qos = QoSProfile(depth=int(p['depth']), reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
+            if summary['report']['damaged']:
+                self.get_logger().warn(f'{self.bag} is damaged, playing what is intact: '
+                                       f'{summary["error"]}')
+            recorded = offered_qos(self.bag)
             self.pubs = {}
             for topic, info in summary['topics'].items():
                 if topics is None or topic in topics:
+                    qos = replay_qos(topic, recorded.get(topic), int(p['depth']))
                     self.pubs[topic] = self.create_publisher(message_class(info['type']),
                                                              topic, qos)
             self.clock_pub = None
@@ -92,8 +121,10 @@ def make_node():
                 self.clock_pub = self.create_publisher(Clock, '/clock', 10)
             self.playback = Playback(self.bag, self.send, p['rate'], list(self.pubs))
             self.get_logger().info(f'playing {self.bag} ({", ".join(self.pubs)}) at '
-                                   f'{p["rate"]}x in {p["delay_s"]} s')
-            self.thread = threading.Thread(target=self.run, args=(float(p['delay_s']),),
+                                   f'{p["rate"]}x once every topic has a subscriber (at most '
+                                   f'{p["wait_s"]} s) and {p["delay_s"]} s more')
+            self.thread = threading.Thread(target=self.run,
+                                           args=(float(p['wait_s']), float(p['delay_s'])),
                                            daemon=True)
             self.thread.start()
 
@@ -105,7 +136,17 @@ def make_node():
                 self.clock_pub.publish(msg)
             self.pubs[topic].publish(data)
 
-        def run(self, delay):
+        def unmatched(self):
+            return [t for t, pub in self.pubs.items() if pub.get_subscription_count() == 0]
+
+        def run(self, wait, delay):
+            end = time.monotonic() + wait
+            while self.unmatched() and time.monotonic() < end:
+                if self.playback.stopped.wait(0.02):
+                    return
+            if self.unmatched():
+                self.get_logger().warn(f'no subscriber after {wait} s on '
+                                       f'{", ".join(self.unmatched())}; playing anyway')
             if self.playback.stopped.wait(delay):
                 return
             while True:

@@ -2,7 +2,9 @@
 
 Subscribes raw (the exact CDR bytes, no deserialisation) to each topic once it has a publisher,
 with the publishers' reliability and durability (so a best-effort camera and a latched topic are
-both matched), and writes every message at its receive time.  Chunks are flushed every
+both matched), and writes every message at its receive time.  The publishers' offered QoS go
+into the bag (``offered_qos_profiles`` in ``metadata.yaml``, as rosbag2 stores them), so that
+``player_node`` offers them again.  Chunks are flushed every
 ``flush_s`` seconds, so a bag cut off by a crash is readable up to its last flushed chunk; on
 Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written).
 """
@@ -54,6 +56,26 @@ def subscription_qos(publisher_qos, depth):
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
+def bag_qos(profiles):
+    """Turn rclpy ``QoSProfile``s (the publishers' offers) into rosbags ``Qos`` for the bag."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    def policy(enum, value):
+        try:
+            return enum(int(value))
+        except ValueError:
+            return enum.UNKNOWN
+
+    def duration(d):
+        return QosTime(d.nanoseconds // 10**9, d.nanoseconds % 10**9)
+    return [Qos(policy(QosHistory, q.history), int(q.depth),
+                policy(QosReliability, q.reliability), policy(QosDurability, q.durability),
+                duration(q.deadline), duration(q.lifespan), policy(QosLiveliness, q.liveliness),
+                duration(q.liveliness_lease_duration), bool(q.avoid_ros_namespace_conventions))
+            for q in profiles]
+
+
 def make_node():
     """Build the recorder node (rclpy must be initialised)."""
     from rclpy.node import Node
@@ -91,8 +113,9 @@ def make_node():
                 except (ImportError, AttributeError, ValueError):
                     self.get_logger().error(f'not recording {topic}: cannot import {msgtype}')
                     continue
-                qos = subscription_qos([x.qos_profile for x in pubs], self.depth)
-                self.writer.add_topic(topic, msgtype)
+                offered = [x.qos_profile for x in pubs]
+                qos = subscription_qos(offered, self.depth)
+                self.writer.add_topic(topic, msgtype, qos=bag_qos(offered))
                 self.subs[topic] = self.create_subscription(
                     cls, topic, self.make_callback(topic, msgtype), qos, raw=True)
                 self.get_logger().info(f'recording {topic} ({msgtype}, '

@@ -4,7 +4,8 @@
     bag: ''                # the bag to play (set it: -p bag:=bags/sample)
     rate: 1.0              # 2.0 plays twice as fast
     topics: ['']           # [''] plays every topic
-    delay_s: 1.0
+    wait_s: 10.0           # at most this long for a subscriber on every played topic
+    delay_s: 0.2           # then this much more before the first message
     loop: false
     publish_clock: false
     depth: 100

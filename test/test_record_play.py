@@ -83,6 +83,7 @@ def test_recorder_records_and_survives_sigkill(probe, tmp_path):
 def write_bag(path, n=40):
     t0 = 1_700_000_000 * 10**9
     with bags.BagWriter(path) as w:
+        w.write('/sim/scene', t0, bags.string_msg('{"cubes": []}'))
         w.write('/task/episode', t0, bags.string_msg(json.dumps(
             {'phase': 'start', 'sentence': 'grasp red .', 'seed': 1})))
         for i in range(n):
@@ -101,8 +102,9 @@ def test_player_replays_into_recorder(tmp_path):
     rec = start_node('fep_sim_bridge.recorder_node', f'bag:={dst}')
     player = None
     try:
+        # No start delay needed: the player waits until the recorder has subscribed.
         player = start_node('fep_sim_bridge.player_node', f'bag:={src}', 'rate:=2.0',
-                            'delay_s:=2.5')
+                            'delay_s:=0.0')
         player.wait(30)  # the player ends by itself once the bag is played
         assert player.returncode == 0, player.stdout.read()
         time.sleep(0.5)
@@ -126,6 +128,37 @@ def test_player_replays_into_recorder(tmp_path):
     t = np.array([t for t, _ in replayed['/joint_states']])
     span = (original['/joint_states'][-1][0] - original['/joint_states'][0][0]) / 1e9
     assert (t[-1] - t[0]) / 1e9 == pytest.approx(span / 2.0, rel=0.2)
+    # The recorder stored the QoS the player offered: the recorded ones again.
+    from rosbags.interfaces import QosDurability, QosReliability
+    qos = bags.offered_qos(dst)
+    assert [q.durability for q in qos['/sim/scene']] == [QosDurability.TRANSIENT_LOCAL]
+    assert [q.durability for q in qos['/joint_states']] == [QosDurability.VOLATILE]
+    assert all(q.reliability == QosReliability.RELIABLE for qs in qos.values() for q in qs)
+
+
+@pytest.mark.timeout(60)
+def test_player_offers_recorded_qos_and_loses_nothing_at_rate_4(probe, tmp_path):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    src = tmp_path / 'src'
+    write_bag(src)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)   # as demonstrator_node
+    probe.listen(String, '/sim/scene', latched)
+    probe.listen(JointState, '/joint_states')
+    player = start_node('fep_sim_bridge.player_node', f'bag:={src}', 'rate:=4.0',
+                        'delay_s:=0.0', "topics:=['/sim/scene', '/joint_states']")
+    try:
+        got = probe.got
+        probe.spin_until(lambda: len(got['/joint_states']) == 40 and got['/sim/scene'], 30,
+                         'every replayed message', [player])
+        assert got['/sim/scene'][0][1].data == '{"cubes": []}'
+        assert [m.position[0] for _, m in got['/joint_states']] == [i / 40 for i in range(40)]
+        player.wait(10)
+    finally:
+        out = stop(player)
+    assert player.returncode == 0, out
 
 
 def test_playback_timing_without_ros(tmp_path):
@@ -145,7 +178,7 @@ def test_playback_timing_without_ros(tmp_path):
     pb = Playback(tmp_path / 'b', lambda topic, data, t: sent.append((topic, now[0], t)),
                   rate=4.0, clock=lambda: now[0])
     pb.stopped = FakeEvent()
-    assert pb.play() == 22
+    assert pb.play() == 23
     t0 = sent[0][2]
     for topic, wall, t in sent:
         assert wall == pytest.approx((t - t0) / 1e9 / 4.0)

@@ -2,7 +2,9 @@
 
 import difflib
 import re
+import signal
 import sys
+import threading
 from dataclasses import dataclass
 
 # Parameters rclpy itself declares or reads from the overrides: never "unknown".
@@ -182,9 +184,20 @@ def run_node(node_factory, name, doc, params, argv=None, executor=None, fatal=()
         pass
     finally:
         if node is not None:
+            # From here on the process only closes and exits: further Ctrl-C / SIGTERM (as
+            # ``timeout -s INT`` sends to the whole process group) must not cut a recorder's
+            # bag short, so they are ignored for the rest of the process's life.
+            ignore_signals()
             close = getattr(node, 'close', None)
             if close:
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def ignore_signals():
+    """Ignore SIGINT and SIGTERM from now on (in the main thread; elsewhere nothing)."""
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)

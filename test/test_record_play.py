@@ -184,3 +184,34 @@ def test_playback_timing_without_ros(tmp_path):
         assert wall == pytest.approx((t - t0) / 1e9 / 4.0)
     with pytest.raises(ValueError, match='rate must be > 0'):
         Playback(tmp_path / 'b', print, rate=0)
+
+
+@pytest.mark.timeout(150)
+def test_repeated_signals_during_close_leave_a_complete_bag(probe, tmp_path):
+    from sensor_msgs.msg import JointState
+    path = tmp_path / 'twice'
+    rec = start_node('fep_sim_bridge.recorder_node', f'bag:={path}', "topics:=['/joint_states']")
+    try:
+        pub = probe.node.create_publisher(JointState, '/joint_states', 100)
+        probe.spin_until(lambda: pub.get_subscription_count(), 60, 'the recorder to subscribe',
+                         [rec])
+        for i in range(100):
+            pub.publish(JointState(name=list(JOINT_NAMES), position=[i * 0.01] * 6))
+            probe.spin(0.01)
+        probe.spin(1.0)
+        # Ctrl-C, then more of them while the recorder closes the bag (as timeout -s INT does).
+        end = time.monotonic() + 20.0
+        while rec.poll() is None and time.monotonic() < end:
+            rec.send_signal(signal.SIGINT)
+            time.sleep(0.0005)
+        rec.wait(30)
+        out = rec.stdout.read()
+    finally:
+        stop(rec, signal.SIGKILL)
+    assert rec.returncode == 0 and 'Traceback' not in out, out
+    assert bags.bag_summary(path)['complete'] and (path / 'metadata.yaml').exists()
+    js = [m.position[0] for _, _, m in bags.read_messages(path)]
+    assert len(js) > 10 and np.all(np.diff(js) > 0)  # a loaded machine may drop some on the wire
+    from rosbags.rosbag2 import Reader
+    with Reader(path) as r:                           # rosbags: strict, needs the summary
+        assert r.message_count == len(js)

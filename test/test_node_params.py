@@ -85,3 +85,24 @@ def test_run_time_changes_are_refused_with_a_reason_and_yaml_survives_renames(pr
         assert sim.poll() is None
     finally:
         stop(sim)
+
+
+@pytest.mark.timeout(90)
+def test_readme_sender_reaches_a_late_subscriber(probe):
+    import re
+    import time
+    from std_msgs.msg import String
+    text = (ROOT / 'README.md').read_text()
+    code = re.search(r"python - <<'PY'[^\n]*\n(.*?)\nPY\n", text, re.S).group(1)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    sender = subprocess.Popen([sys.executable, '-c', code], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(2.5)             # the demonstrator comes up late (a loaded machine)
+        probe.listen(String, '/demo/command')
+        probe.spin_until(lambda: len(probe.got['/demo/command']) == 2, 30, 'both commands')
+        sender.wait(30)
+    finally:
+        out = stop(sender)
+    assert sender.returncode == 0, out
+    assert [m.data for _, m in probe.got['/demo/command']] == ['put red on green', 'grasp blue']

@@ -101,7 +101,7 @@ def make_node():
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     from fep_language_robot.joints import JOINT_NAMES
-    from fep_language_robot.language import SentenceError
+    from fep_language_robot.language import SentenceError, shown
     from fep_sim_bridge.demonstrator import PlanError, judge
     from fep_sim_bridge.episode import episode_duration, episode_marker, marker_json
     from fep_sim_bridge.sim import HOME
@@ -162,7 +162,8 @@ def make_node():
                 sentence, seed, grid = parse_command(msg.data, int(self.p['seed']),
                                                      str(self.p['grid']), self.counts)
             except (SentenceError, CommandError) as e:
-                self.fail(msg.data, None, None, f'unknown command "{msg.data}": {e}')
+                text = shown(msg.data, 200)      # a 100 kB command must not fill the logs
+                self.fail(text, None, None, f'unknown command "{text}": {e}')
                 return
             try:
                 self.commands.put_nowait((sentence, seed, grid))

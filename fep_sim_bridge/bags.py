@@ -294,6 +294,8 @@ def read_raw(path, topics=None, report=None):
             raise BagError(f'{fname} vanished while reading') from None
         dmg = salvage.damage
         if dmg.not_mcap:
+            if not fname.stat().st_size:
+                raise BagError(f'{fname} is empty (0 bytes): not an MCAP file yet')
             raise BagError(f'{fname} is not an MCAP file (no MCAP magic and no MCAP record '
                            'in it)')
         report['complete'] &= dmg.complete

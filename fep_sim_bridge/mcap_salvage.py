@@ -271,7 +271,7 @@ class Salvage:
     def _walk(self, buf, n):
         dmg = self.damage
         has_magic = n >= 8 and bytes(buf[:8]) == MAGIC
-        self.summary_ok = self._summary(buf, n)
+        self._summary(buf, n)
         pos = 8
         if not has_magic:
             rec = _record_at(buf, 8, n)

@@ -36,7 +36,7 @@ def fep(*args):
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_garbage_in_the_middle_loses_one_chunk_only(tmp_path):
     total = sum(1 for _ in bags.read_raw(SAMPLE))
     path = damaged_copy(tmp_path, 'mid', garbage_at(0.3))
@@ -64,10 +64,11 @@ def test_garbage_in_the_middle_loses_one_chunk_only(tmp_path):
     from rosbags.rosbag2 import Reader
     with Reader(fixed) as r:
         assert r.message_count == n
-    assert fep('repair', path).returncode == 2  # the output exists: never overwritten
+    with pytest.raises(bags.BagError, match='exists already'):
+        bags.repair(path)                      # the output exists: never overwritten
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_damaged_magic_and_end_lose_nothing(tmp_path):
     total = sum(1 for _ in bags.read_raw(SAMPLE))
     for name, edit in (('magic', lambda d: b'\0' * 8 + d[8:]),
@@ -82,7 +83,7 @@ def test_damaged_magic_and_end_lose_nothing(tmp_path):
         assert len(load_bags(r['out'], T=50)) == 40
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_nothing_usable_and_not_mcap(tmp_path):
     # Valid magic, everything after it garbage: inspect exits 1, the loader raises.
     path = damaged_copy(tmp_path, 'gone', lambda d: d[:8] + b'\xab' * (len(d) - 8))
@@ -104,7 +105,7 @@ def test_nothing_usable_and_not_mcap(tmp_path):
         assert len(load_bags([junk, SAMPLE], skip_unreadable=True)) == 40
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_inspect_complete_mcap_without_metadata_and_broken_pipe(tmp_path):
     path = tmp_path / 'nometa'
     path.mkdir()

@@ -22,6 +22,7 @@ and an ``error`` marker; the node keeps running.
 
 import json
 import queue
+import sys
 import threading
 import time
 
@@ -29,15 +30,19 @@ from fep_language_robot.node_main import Param, declare_params, run_node
 
 NAME = 'demonstrator_node'
 PARAMS = {
-    'seed': Param(0, 'first scene seed; a plain sentence gets seed + its earlier count'),
-    'grid': Param('train', 'object positions: train (10x10) or test (8x8)'),
-    'T': Param(50, 'frames per demo at 10 Hz: the episode lasts (T - 1) / 10 s'),
+    'seed': Param(0, 'first scene seed; a plain sentence gets seed + its earlier count', 0,
+                  2**31 - 1),
+    'grid': Param('train', 'object positions: train (10x10) or test (8x8)',
+                  choices=('train', 'test')),
+    'T': Param(50, 'frames per demo at 10 Hz: the episode lasts (T - 1) / 10 s', 2, 100000),
     'reset_sim': Param(True, 'lay out the scene for every demo (sim_node parameters + '
                              '/sim/reset); false: use the scene as it is'),
     'sim_node': Param('sim_node', 'name of the simulator node whose parameters are set'),
-    'lead_s': Param(0.5, 'seconds from sending a trajectory to its start'),
-    'timeout_s': Param(10.0, 'seconds to wait for the simulator (services, scene)'),
-    'home_tolerance': Param(0.05, 'largest joint error (rad, m) from HOME to start a demo'),
+    'lead_s': Param(0.5, 'seconds from sending a trajectory to its start', 0.0, 60.0),
+    'timeout_s': Param(10.0, 'seconds to wait for the simulator (services, scene)', 0.01,
+                       3600.0),
+    'home_tolerance': Param(0.05, 'largest joint error (rad, m) from HOME to start a demo',
+                            0.0, 10.0),
 }
 # Start marker this much before the motion, end marker this much after, so that the frames at
 # both ends lie between the markers despite delivery jitter.
@@ -97,7 +102,7 @@ def make_node():
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     from fep_language_robot.joints import JOINT_NAMES
-    from fep_language_robot.language import SentenceError
+    from fep_language_robot.language import SentenceError, shown
     from fep_sim_bridge.demonstrator import PlanError, judge
     from fep_sim_bridge.episode import episode_duration, episode_marker, marker_json
     from fep_sim_bridge.sim import HOME
@@ -158,7 +163,8 @@ def make_node():
                 sentence, seed, grid = parse_command(msg.data, int(self.p['seed']),
                                                      str(self.p['grid']), self.counts)
             except (SentenceError, CommandError) as e:
-                self.fail(msg.data, None, None, f'unknown command "{msg.data}": {e}')
+                text = shown(msg.data, 200)      # a 100 kB command must not fill the logs
+                self.fail(text, None, None, f'unknown command "{text}": {e}')
                 return
             try:
                 self.commands.put_nowait((sentence, seed, grid))
@@ -285,4 +291,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

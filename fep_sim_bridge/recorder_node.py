@@ -2,28 +2,35 @@
 
 Subscribes raw (the exact CDR bytes, no deserialisation) to each topic once it has a publisher,
 with the publishers' reliability and durability (so a best-effort camera and a latched topic are
-both matched), and writes every message at its receive time.  Chunks are flushed every
+both matched), and writes every message at its receive time.  The publishers' offered QoS go
+into the bag (``offered_qos_profiles`` in ``metadata.yaml``, as rosbag2 stores them), so that
+``player_node`` offers them again.  Chunks are flushed every
 ``flush_s`` seconds, so a bag cut off by a crash is readable up to its last flushed chunk; on
 Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written).
 """
 
 import importlib
+import sys
 import time
 from pathlib import Path
 
-from fep_language_robot.node_main import Param, declare_params, run_node
-from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagWriter, typestore
+from fep_language_robot.node_main import Param, declare_params, run_node, topic_problem
+from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagError, BagWriter, typestore
 
 NAME = 'recorder_node'
 PARAMS = {
     'bag': Param('', 'output bag directory (must not exist); empty: '
                      'bags/rosbag2_YYYY_MM_DD-HH_MM_SS'),
-    'topics': Param(list(TOPIC_TYPES), 'topics to record'),
-    'flush_s': Param(0.5, 'seconds between flushes: at most this much is lost in a crash'),
-    'chunk_bytes': Param(CHUNK_BYTES, 'MCAP chunk size (bytes) before compression'),
+    'topics': Param(list(TOPIC_TYPES), 'topics to record',
+                    check=lambda ts: next(filter(None, map(topic_problem, ts)), None)),
+    'flush_s': Param(0.5, 'seconds between flushes: at most this much is lost in a crash',
+                     0.01, 3600.0),
+    'chunk_bytes': Param(CHUNK_BYTES, 'MCAP chunk size (bytes) before compression', 1024,
+                         1 << 30),
     'compress': Param(True, 'zstd-compress MCAP chunks'),
-    'discovery_s': Param(0.1, 'seconds between looks for publishers of not yet recorded topics'),
-    'depth': Param(100, 'subscription queue depth'),
+    'discovery_s': Param(0.1, 'seconds between looks for publishers of not yet recorded topics',
+                         0.01, 60.0),
+    'depth': Param(100, 'subscription queue depth', 1, 100000),
 }
 
 
@@ -47,6 +54,26 @@ def subscription_qos(publisher_qos, depth):
         depth=depth,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def bag_qos(profiles):
+    """Turn rclpy ``QoSProfile``s (the publishers' offers) into rosbags ``Qos`` for the bag."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    def policy(enum, value):
+        try:
+            return enum(int(value))
+        except ValueError:
+            return enum.UNKNOWN
+
+    def duration(d):
+        return QosTime(d.nanoseconds // 10**9, d.nanoseconds % 10**9)
+    return [Qos(policy(QosHistory, q.history), int(q.depth),
+                policy(QosReliability, q.reliability), policy(QosDurability, q.durability),
+                duration(q.deadline), duration(q.lifespan), policy(QosLiveliness, q.liveliness),
+                duration(q.liveliness_lease_duration), bool(q.avoid_ros_namespace_conventions))
+            for q in profiles]
 
 
 def make_node():
@@ -86,8 +113,9 @@ def make_node():
                 except (ImportError, AttributeError, ValueError):
                     self.get_logger().error(f'not recording {topic}: cannot import {msgtype}')
                     continue
-                qos = subscription_qos([x.qos_profile for x in pubs], self.depth)
-                self.writer.add_topic(topic, msgtype)
+                offered = [x.qos_profile for x in pubs]
+                qos = subscription_qos(offered, self.depth)
+                self.writer.add_topic(topic, msgtype, qos=bag_qos(offered))
                 self.subs[topic] = self.create_subscription(
                     cls, topic, self.make_callback(topic, msgtype), qos, raw=True)
                 self.get_logger().info(f'recording {topic} ({msgtype}, '
@@ -109,8 +137,8 @@ def make_node():
 
 def main(argv=None):
     """Run the recorder node."""
-    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(BagError,))
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

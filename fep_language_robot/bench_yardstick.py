@@ -14,7 +14,7 @@ import json
 import os
 
 from fep_language_robot.atomic import write_text
-from fep_language_robot.checkpoint import LAST
+from fep_language_robot.checkpoint import LAST, read_checkpoint
 
 SENTENCES = ('grasp red', 'grasp green', 'grasp blue', 'grasp yellow')
 SCENES = 20
@@ -40,9 +40,11 @@ def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_sce
         generate(bag, per_cell=SCENES, cells=list(SENTENCES), grid='train', seed=seed,
                  progress=progress, share=len(SENTENCES))
     data = load_bags(bag)
-    resume = os.path.isfile(os.path.join(run, LAST))
+    last = os.path.join(run, LAST)
+    resume = os.path.isfile(last)
     cfg = load_config(preset, {**OVERRIDES, **(overrides or {})})
-    train(data, cfg, run, seed=seed, epochs=epochs, resume=resume, progress=progress)
+    if not resume or read_checkpoint(last)['epoch'] < epochs:   # a finished run is only probed
+        train(data, cfg, run, seed=seed, epochs=epochs, resume=resume, progress=progress)
     rows = read_metrics(run, epochs)
     report = probe(run, data, plan_scenes=plan_scenes, seed=seed)
     first_below = next((r['epoch'] for r in rows if r['joints'] < JOINT_GOAL), None)

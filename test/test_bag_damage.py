@@ -31,6 +31,20 @@ def garbage_at(fraction, n=16):
     return edit
 
 
+def garbage_in_chunk(fraction, n=16):
+    """Garbage in the middle of the chunk nearest to ``fraction`` of the file (not between)."""
+    from mcap.reader import make_reader
+    with open(SAMPLE / 'sample.mcap', 'rb') as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    size = (SAMPLE / 'sample.mcap').stat().st_size
+    c = min(chunks, key=lambda c: abs(c.chunk_start_offset - fraction * size))
+    k = c.chunk_start_offset + c.chunk_length // 2
+
+    def edit(data):
+        return data[:k] + b'\xab' * n + data[k + n:]
+    return edit
+
+
 def fep(*args):
     return subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', *map(str, args)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -39,7 +53,7 @@ def fep(*args):
 @pytest.mark.timeout(300)
 def test_garbage_in_the_middle_loses_one_chunk_only(tmp_path):
     total = sum(1 for _ in bags.read_raw(SAMPLE))
-    path = damaged_copy(tmp_path, 'mid', garbage_at(0.3))
+    path = damaged_copy(tmp_path, 'mid', garbage_in_chunk(0.3))
     original = (path / 'sample.mcap').read_bytes()
     report = {}
     n = sum(1 for _ in bags.read_raw(path, report=report))

@@ -10,7 +10,8 @@ from fep_language_robot.model.network import Model, to_model_frames, to_uint8_fr
 
 T = 6
 TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
-        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4}
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4,
+        'use_attention': True, 'obs_ratio': 0.1}  # the paper's window and mixing, tested here
 ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2': False},
              'no_attention': {'use_attention': False},
              'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False},

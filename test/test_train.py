@@ -218,7 +218,8 @@ def test_model_info_and_bench_train():
             'language.pb_in', 'proprio.attention.out'} <= names
     assert sum(layer['params'] for layer in info['layers']) == info['total_params']
     r = fep('model-info', '--preset', 'cpu', '--set', 'use_vwm1=false')
-    assert r.returncode == 0 and 'ablation: use_vwm1 = False' in r.stdout
+    ablation = [line for line in r.stdout.splitlines() if line.startswith('ablation: ')]
+    assert r.returncode == 0 and ablation and 'use_vwm1 = False' in ablation[0]
     r = fep('bench', 'train', '--preset', 'cpu', '--batch', '2', '--steps', '1', '--set', 'T=4',
             '--json')
     assert r.returncode == 0, r.stderr

@@ -173,7 +173,7 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
 def plan_contrast(checkpoint, data, scenes, iterations, samples, seed, planner=None):
     """Plan every sentence of each scene from its first frame; return contrast and error."""
     from fep_language_robot.inference import Planner
-    from fep_language_robot.joints import denormalise
+    from fep_language_robot.joints import denormalise, normalise
     if planner is None:
         planner = Planner(checkpoint, iterations=iterations, samples=samples, seed=seed)
     idx = [i for g in scenes for i in g]
@@ -181,7 +181,8 @@ def plan_contrast(checkpoint, data, scenes, iterations, samples, seed, planner=N
     frames0 = data.frames[idx, 0].permute(0, 2, 3, 1).numpy()
     joints0 = denormalise(data.joints[idx, 0].double().numpy(), ranges)
     plans = planner.plan([data.sentences[i] for i in idx], frames0, joints0)
-    norm = {i: torch.as_tensor(planner._joints(p.joints)[1].cpu()) for i, p in zip(idx, plans)}
+    norm = {i: torch.as_tensor(normalise(p.joints, planner.joint_ranges), dtype=torch.float32)
+            for i, p in zip(idx, plans)}
     diffs, errs = [], []
     for g in scenes:
         for a, b in itertools.combinations(g, 2):

@@ -36,6 +36,7 @@ from fep_language_robot.language import N_VOCAB, T_WORDS, parse
 from fep_language_robot.model.config import from_dict
 from fep_language_robot.model.loss import TERMS, free_energy
 from fep_language_robot.model.network import Model, to_model_frames
+from fep_language_robot.probe import generate
 
 METRICS = 'metrics.jsonl'
 CURVES = 'loss_curves.png'
@@ -320,7 +321,6 @@ def free_error(model, table, frames, joints, n=FREE_PROBE):
     With the trained latents (posterior means): the planner's regime, logged every epoch next
     to the loss terms (``fep probe`` measures more, on a checkpoint).
     """
-    from fep_language_robot.probe import generate
     model.eval()
     k = min(n, len(frames))
     gen = generate(model, table['a_mu'][:k], table['a_sigma'][:k], table['pb'][:k],

@@ -36,7 +36,7 @@ test: $(VENV)/.installed
 
 # The closed loop: sim, planner and describer nodes, a few goals, a table and PNGs in runs/demo.
 demo: $(VENV)/.installed
-	$(PY) -m fep_language_robot.demo $(DEMO_ARGS)
+	$(PY) -m fep_language_robot.cli demo $(DEMO_ARGS)
 
 lint: $(VENV)/.installed
 	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py

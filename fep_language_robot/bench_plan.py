@@ -30,6 +30,14 @@ import sys
 import time
 
 import numpy as np
+import torch
+
+from fep_language_robot.core.joints import JOINT_LIMITS, denormalise, normalise
+from fep_language_robot.data import load_bags
+from fep_language_robot.device import pick_device
+from fep_language_robot.inference import DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer, Planner
+from fep_language_robot.model.config import load_config
+from fep_language_robot.model.network import Model
 
 BENCH_GOAL = 'put red on green .'
 BENCH_SEED = 0
@@ -41,20 +49,12 @@ QUALITY_STRIDE = 5
 
 
 def _opts(device, samples, threads, seed=BENCH_SEED):
-    from fep_language_robot.inference import DEFAULT_SAMPLES
     return dict(device=device, samples=samples or DEFAULT_SAMPLES, seed=seed, threads=threads)
 
 
 def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1, threads=None,
           overrides=None, compare=False, checkpoint=None):
     """Time whole plans of a model of ``preset`` (or ``checkpoint``); return a dict of figures."""
-    import torch
-
-    from fep_language_robot.inference import DEFAULT_ITERATIONS, Planner, pick_device
-    from fep_language_robot.joints import JOINT_LIMITS
-    from fep_language_robot.model.config import load_config
-    from fep_language_robot.model.network import Model
-
     dev = pick_device(device)
     iterations = iterations or DEFAULT_ITERATIONS
     opts = _opts(str(dev), samples, threads)
@@ -130,10 +130,6 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
     of ``SETTINGS`` to run.  ``describe``: also describe the demos of those scenes (accuracy,
     free energy, iterations, seconds).
     """
-    from fep_language_robot.data import load_bags
-    from fep_language_robot.inference import DEFAULT_ITERATIONS, Describer, Planner
-    from fep_language_robot.joints import denormalise, normalise
-
     if not os.path.exists(bags):
         raise ValueError(f'quality check: no bags at {bags} (run from the repository root or '
                          'pass --bags)')

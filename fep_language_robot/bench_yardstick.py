@@ -13,8 +13,13 @@ so the benchmark can be stopped and continued, or extended with more epochs.
 import json
 import os
 
-from fep_language_robot.atomic import write_text
 from fep_language_robot.checkpoint import LAST, read_checkpoint
+from fep_language_robot.core.atomic import write_text
+from fep_language_robot.data import load_bags
+from fep_language_robot.model.config import load_config
+from fep_language_robot.probe import format_report, probe
+from fep_language_robot.train import read_metrics, train
+from fep_sim_bridge.dataset import generate
 
 SENTENCES = ('grasp red', 'grasp green', 'grasp blue', 'grasp yellow')
 SCENES = 20
@@ -28,11 +33,6 @@ OVERRIDES = {'obs_ratio': 0.0}
 def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_scenes=2,
               progress=True, log=print):
     """Generate the data if needed, train (or resume) to ``epochs``, probe; return the report."""
-    from fep_language_robot.data import load_bags
-    from fep_language_robot.model.config import load_config
-    from fep_language_robot.probe import probe
-    from fep_language_robot.train import read_metrics, train
-    from fep_sim_bridge.dataset import generate
     bag = os.path.join(out, 'data')
     run = os.path.join(out, 'run')
     if not os.path.exists(bag):
@@ -63,7 +63,6 @@ def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_sce
 
 def format_result(r):
     """Return the benchmark's summary line, then the probe's report."""
-    from fep_language_robot.probe import format_report
     y = r['yardstick']
     contrast = r.get('plans', {}).get('contrast')
     head = (f'yardstick: {"PASSED" if y["passed"] else "not passed"} after {y["epochs"]} epochs '

@@ -20,9 +20,9 @@ import zipfile
 
 import torch
 
-from fep_language_robot.atomic import atomic_path
-from fep_language_robot.joints import JOINT_NAMES
-from fep_language_robot.language import VOCAB
+from fep_language_robot.core.atomic import atomic_path
+from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.core.language import VOCAB
 from fep_language_robot.model.config import from_dict
 from fep_language_robot.model.network import Model
 

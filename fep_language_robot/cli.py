@@ -73,7 +73,7 @@ def cmd_repair(args):
 
 def cmd_dataset(args):
     """Generate demos offline into a new bag and print the summary."""
-    from fep_language_robot.language import SentenceError
+    from fep_language_robot.core.language import SentenceError
     from fep_sim_bridge.bags import BagError
     from fep_sim_bridge.dataset import format_summary, generate
     try:
@@ -213,7 +213,7 @@ def cmd_demo(args):
     """Run the closed loop: simulator, planner and describer nodes, a few goals, a table."""
     from fep_language_robot.demo import DemoError, run_demo
     from fep_language_robot.inference import CheckpointError
-    from fep_language_robot.language import SentenceError
+    from fep_language_robot.core.language import SentenceError
     try:
         run_demo(goals=args.goals, checkpoint=args.checkpoint, seed=args.seed, grid=args.grid,
                  iterations=args.iterations, samples=args.samples, out=args.out,

@@ -35,9 +35,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES, normalise
-from fep_language_robot.language import SentenceError, encode, parse
-from fep_sim_bridge.bags import EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC
+from fep_language_robot.core.episode import check_gripper, parse_marker
+from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES, normalise
+from fep_language_robot.core.language import SentenceError, encode, parse
+from fep_sim_bridge.bag_inspect import overlaps
+from fep_sim_bridge.bags import (EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC, BagError, deserialize,
+                                 pair_episodes, read_raw, storage_files)
 
 DEFAULT_JOINT_TOPIC, DEFAULT_IMAGE_TOPIC, DEFAULT_EPISODE_TOPIC = (JOINT_TOPIC, IMAGE_TOPIC,
                                                                    EPISODE_TOPIC)
@@ -94,7 +97,6 @@ class SequenceData:
 
 def bag_paths(paths):
     """Expand ``paths`` (one or a list) into bags: a folder holding bag folders gives each."""
-    from fep_sim_bridge.bags import storage_files
     if isinstance(paths, (str, Path)):
         paths = [paths]
     out = []
@@ -171,7 +173,6 @@ class _BagIndex:
 
 
 def _index_bag(path, joint_topic, image_topic, episode_topic, report):
-    from fep_sim_bridge.bags import deserialize, parse_marker, read_raw
     idx = _BagIndex(joints={name: ([], []) for name in JOINT_NAMES})
     wanted = set(JOINT_NAMES)
     for m in read_raw(path, report=report):
@@ -210,26 +211,35 @@ def _check_bag(path, idx, joint_topic, image_topic, episode_topic):
                            f'needed: {", ".join(JOINT_NAMES)}')
 
 
-def _window(times, t0, t1):
-    """Return the slice of sorted ``times`` within [t0, t1]."""
-    return slice(int(np.searchsorted(times, t0, 'left')),
-                 int(np.searchsorted(times, t1, 'right')))
+def resample(times, t_start, t_end, T):
+    """Resample messages to T instants: the one rule of the loader, the nodes and evaluation.
+
+    ``times``: sorted message times (ns).  Return (the slice of ``times`` within [t_start,
+    t_end], the indices into ``times`` of the message nearest to each of the ``T`` evenly
+    spaced instants ``sample_times(t_start, t_end, T)``, taken among those in the slice; empty
+    when the slice is).  Callers check that the slice holds at least T messages.
+    """
+    times = np.asarray(times, dtype=np.int64)
+    w = slice(int(np.searchsorted(times, t_start, 'left')),
+              int(np.searchsorted(times, t_end, 'right')))
+    if w.stop <= w.start:
+        return w, np.zeros(0, dtype=np.int64)
+    return w, w.start + nearest(times[w], sample_times(int(t_start), int(t_end), T))
 
 
 def _sample_episode(path, k, ep, idx, T, what):
     """Pick, for each of the T instants, the image ordinal and every joint's value."""
-    targets = sample_times(ep.t_start, ep.t_end, T)
     img_t, img_order = idx.image_times
-    win = _window(img_t, ep.t_start, ep.t_end)
+    win, picks = resample(img_t, ep.t_start, ep.t_end, T)
     n_frames = win.stop - win.start
     if n_frames < T:
         raise DatasetError(f'{path}: episode {k} ({what}) has {n_frames} camera frames between '
                            f'its markers, fewer than T={T}')
-    images = img_order[win][nearest(img_t[win], targets)]
+    images = img_order[picks]
     q = np.empty((T, len(JOINT_NAMES)))
     for j, name in enumerate(JOINT_NAMES):
         t, v = idx.joints[name]
-        w = _window(t, ep.t_start, ep.t_end)
+        w, picks = resample(t, ep.t_start, ep.t_end, T)
         if w.stop - w.start < T:
             raise DatasetError(f'{path}: episode {k} ({what}) has {w.stop - w.start} samples '
                                f'of {name} between its markers, fewer than T={T}')
@@ -237,13 +247,12 @@ def _sample_episode(path, k, ep, idx, T, what):
         if len(bad):
             raise DatasetError(f'{path}: episode {k} ({what}): {name} is {v[w][bad[0]]} at '
                                f'{(t[w][bad[0]] - ep.t_start) / 1e9:.3f} s')
-        q[:, j] = v[w][nearest(t[w], targets)]
+        q[:, j] = v[picks]
     return images, q, n_frames
 
 
 def _decode_images(path, image_topic, wanted, image_size):
     """Second pass: decode the image messages whose ordinals are in ``wanted``."""
-    from fep_sim_bridge.bags import deserialize, read_raw
     out = {}
     for i, m in enumerate(read_raw(path, [image_topic])):
         if i in wanted:
@@ -266,9 +275,6 @@ def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=Tru
     ``skip_unreadable``: skip (with a warning) a bag with nothing readable instead of raising.
     ``warn(text)`` reports damage (default: a ``BagDamageWarning``).
     """
-    from fep_sim_bridge.bag_inspect import overlaps
-    from fep_sim_bridge.bags import BagError, pair_episodes
-    from fep_sim_bridge.episode import check_gripper
     if T < 2:
         raise DatasetError(f'T must be at least 2, got {T}')
     frames, joints, words, sentences, meta = [], [], [], [], []

@@ -8,8 +8,8 @@ would; their logs go to ``OUT/logs/``), then for each goal sentence:
 2. sends the sentence on ``/goal`` and waits for the planner's ``done`` status, its trajectory
    and its imagined frames; the planner executes the plan on the arm;
 3. records the camera while the arm moves, resampled to the plan's T instants with the loader's
-   rule, and judges the task with the demonstrator's success test (``demonstrator.judge``) on
-   the ``/sim/scene`` before and after;
+   rule, and judges the task with the success test (``success.judge``): its goal comes from the
+   sentence and the ``/sim/scene`` before, the verdict from the ``/sim/scene`` after;
 4. waits for the describer's sentence for that trajectory.
 
 It prints a table (sentence, whether the cell was trained or held out, planning seconds, task
@@ -31,9 +31,26 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+import rclpy
+from rcl_interfaces.srv import SetParameters
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
 
-from fep_language_robot.atomic import write_bytes, write_text
+from fep_language_robot.checkpoint import read_checkpoint
+from fep_language_robot.core.atomic import write_bytes, write_text
+from fep_language_robot.core.language import parse
+from fep_language_robot.data import image_to_rgb
+from fep_language_robot.inference import default_checkpoint
+from fep_language_robot.observations import ObservationBuffer, WindowError
+from fep_language_robot.splits import make_split
+from fep_sim_bridge.sim_client import SceneWatcher, lay_out
+from fep_sim_bridge.success import judge, task_goal
 
 DEFAULT_OUT = 'runs/demo'
 # Every FRAME_EVERY-th instant goes into the PNG, each frame upscaled UPSCALE times.
@@ -126,7 +143,6 @@ def montage(imagined, observed, every=FRAME_EVERY, scale=UPSCALE, gap=GAP_PX):
 
 def write_png(path, rgb):
     """Write an RGB uint8 image as PNG atomically (temporary file, then rename)."""
-    import cv2
     ok, data = cv2.imencode('.png', np.ascontiguousarray(rgb[:, :, ::-1]))
     if not ok:
         raise DemoError(f'could not encode {path}')
@@ -210,25 +226,13 @@ class DemoClient:
     """The demo's own ROS node: talks to the simulator, planner and describer."""
 
     def __init__(self, domain):
-        import rclpy
-        from rcl_interfaces.srv import SetParameters
-        from rclpy.executors import MultiThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from rclpy.qos import qos_profile_sensor_data
-        from sensor_msgs.msg import Image, JointState
-        from std_msgs.msg import String
-        from std_srvs.srv import Trigger
-        from trajectory_msgs.msg import JointTrajectory
-
-        from fep_language_robot.observations import ObservationBuffer
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=domain)
         self.node = rclpy.create_node('demo', context=self.ctx)
         n = self.node
         self.lock = threading.Condition()
         self.camera = ObservationBuffer(2000)
-        self.scene = None
-        self.joints = None
+        self.sim = SceneWatcher()
         self.planner_status, self.describer_status = [], []
         self.trajectories, self.imagined = [], []
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -236,7 +240,8 @@ class DemoClient:
         n.create_subscription(Image, '/camera/image_raw', self.on_image, qos_profile_sensor_data)
         n.create_subscription(JointState, '/joint_states', self.on_joints,
                               qos_profile_sensor_data)
-        n.create_subscription(String, '/sim/scene', self.on_scene, latched)
+        n.create_subscription(String, '/sim/scene', lambda m: self.sim.on_scene(m.data),
+                              latched)
         n.create_subscription(String, '/planner/status',
                               lambda m: self.add(self.planner_status, json.loads(m.data)), 100)
         n.create_subscription(String, '/describer/status',
@@ -256,36 +261,28 @@ class DemoClient:
 
     def close(self):
         """Stop spinning and shut the node's context down."""
-        import rclpy
         self.executor.shutdown(timeout_sec=2.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
 
     def now_ns(self):
+        """Return the node's clock in nanoseconds."""
         return self.node.get_clock().now().nanoseconds
 
     def add(self, items, item):
+        """Append ``item`` to a list of received messages and wake the waiters."""
         with self.lock:
             items.append(item)
             self.lock.notify_all()
 
     def on_image(self, msg):
-        from fep_language_robot.data import image_to_rgb
+        """Keep a camera frame."""
         self.camera.add_frame(self.now_ns(), image_to_rgb(msg))
 
     def on_joints(self, msg):
+        """Keep a joint state."""
         self.camera.add_joint_state(self.now_ns(), msg.name, msg.position)
-        pos = dict(zip(msg.name, msg.position))
-        from fep_language_robot.joints import JOINT_NAMES
-        if all(k in pos for k in JOINT_NAMES):
-            with self.lock:
-                self.joints = np.array([pos[k] for k in JOINT_NAMES])
-                self.lock.notify_all()
-
-    def on_scene(self, msg):
-        with self.lock:
-            self.scene = json.loads(msg.data)
-            self.lock.notify_all()
+        self.sim.on_joints(msg.name, msg.position)
 
     def wait(self, cond, timeout_s, what, procs=None):
         """Wait until ``cond()`` (called under the lock) is true; DemoError after timeout_s."""
@@ -304,26 +301,16 @@ class DemoClient:
 
     def lay_out(self, seed, grid, sentence):
         """Set sim_node's layout parameters, reset it, wait for the scene and the arm at home."""
-        from fep_sim_bridge.sim import HOME
-        from fep_sim_bridge.sim_client import reset_sim, scene_matches, set_layout
-        set_layout(self.set_params, seed, grid, sentence, RESET_TIMEOUT_S, DemoError)
-        with self.lock:
-            self.scene, self.joints = None, None
-        reset_sim(self.reset_srv, RESET_TIMEOUT_S, DemoError)
+        scene = lay_out(self.set_params, self.reset_srv, self.sim, seed, grid, sentence,
+                        RESET_TIMEOUT_S, DemoError)
         t_reset = self.now_ns()
-        scene = self.wait(lambda: self.scene if scene_matches(self.scene, seed, grid, sentence)
-                          else None, RESET_TIMEOUT_S, 'the new /sim/scene')
-        self.wait(lambda: self.joints is not None
-                  and np.max(np.abs(self.joints - np.array(HOME))) <= HOME_TOLERANCE,
-                  RESET_TIMEOUT_S, 'the arm at its home pose')
+        self.sim.wait_home(HOME_TOLERANCE, RESET_TIMEOUT_S, DemoError)
         self.camera.wait_latest(t_reset, RESET_TIMEOUT_S)
         return scene
 
 
 def load_split(checkpoint):
     """Return the split a checkpoint was trained on ({'train': [...], 'test': [...]}) or None."""
-    from fep_language_robot.checkpoint import read_checkpoint
-    from fep_language_robot.splits import make_split
     split = read_checkpoint(checkpoint).get('split')
     if not isinstance(split, dict) or 'group' not in split:
         return None
@@ -332,18 +319,13 @@ def load_split(checkpoint):
 
 def run_goal(client, procs, i, sentence, seed, grid, split, out):
     """Plan, execute, judge and describe one goal; return its GoalResult."""
-    from fep_language_robot.observations import WindowError
-    from fep_sim_bridge.demonstrator import PlanError, Planner, judge
     result = GoalResult(sentence=sentence, cell=cell_kind(sentence, split), seed=seed)
     scene0 = client.lay_out(seed, grid, sentence)
-    reference = Planner()   # the demonstrator's plan of this scene says what success means
     try:
-        demo_plan = reference.plan(sentence, scene0)
-    except PlanError as e:
-        result.error = f'no reference for the success test: {e}'
+        goal = task_goal(sentence, scene0)      # what success means in this scene
+    except KeyError as e:
+        result.error = f'no goal for the success test: {e.args[0]}'
         return result
-    finally:
-        reference.close()
     with client.lock:
         n_status, n_desc = len(client.planner_status), len(client.describer_status)
         n_traj, n_img = len(client.trajectories), len(client.imagined)
@@ -364,7 +346,6 @@ def run_goal(client, procs, i, sentence, seed, grid, split, out):
                 and len(client.imagined) >= n_img + T, 10.0, 'the plan\'s messages', procs)
     with client.lock:
         imagined = client.imagined[n_img:n_img + T]
-    from fep_language_robot.data import image_to_rgb
     imagined = np.stack([image_to_rgb(m) for m in imagined])
     t0, duration = status['t0_ns'], status['duration']
     end = t0 + int((duration + SETTLE_S) * 1e9)
@@ -372,9 +353,7 @@ def run_goal(client, procs, i, sentence, seed, grid, split, out):
           f'executing {duration:.1f} s ...', flush=True)
     client.wait(lambda: client.now_ns() >= end, duration + 30.0, 'the end of the execution',
                 procs)
-    with client.lock:
-        scene1 = client.scene
-    result.success, result.reason = judge(demo_plan, scene1)
+    result.success, result.reason = judge(goal, client.sim.scene)
     try:
         observed, _ = client.camera.window(t0, t0 + int(duration * 1e9), T)
     except WindowError as e:
@@ -405,8 +384,6 @@ def _interrupt(signum, frame):
 def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=20, samples=5,
              out=DEFAULT_OUT, domain=None, device='auto'):
     """Run the demo (see the module docstring); return the list of GoalResults."""
-    from fep_language_robot.inference import default_checkpoint
-    from fep_language_robot.language import parse
     checkpoint = checkpoint or default_checkpoint()
     split = load_split(checkpoint)
     goals = [parse(g).sentence for g in (goals or default_goals(split))]
@@ -435,7 +412,8 @@ def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=20, sa
         client = DemoClient(domain)
         client.wait(lambda: client.pub_goal.get_subscription_count() > 0
                     and client.node.count_publishers('/describer/status') > 0
-                    and client.joints is not None, START_TIMEOUT_S, 'the nodes to start', procs)
+                    and client.sim.joints is not None, START_TIMEOUT_S, 'the nodes to start',
+                    procs)
         print(f'nodes up after {time.monotonic() - t_start:.1f} s', flush=True)
         for i, sentence in enumerate(goals):
             results.append(run_goal(client, procs, i, sentence, seed + i, grid, split, out))
@@ -451,13 +429,3 @@ def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=20, sa
     print(f'\n{len(results)} goals in {time.monotonic() - t_start:.0f} s; imagined (top) and '
           f'camera (bottom) frames: {out}/*.png; results: {out / "results.json"}')
     return results
-
-
-def main(argv=None):
-    """Run ``fep demo`` with its default arguments."""
-    from fep_language_robot.cli import main as cli_main
-    return cli_main(['demo'] + list(sys.argv[1:] if argv is None else argv))
-
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -21,18 +21,24 @@ window).  Descriptions run one at a time on a worker thread; at most ``queue_siz
 are rejected with an ``error`` status.  A bad checkpoint stops the node at start-up (exit 1).
 """
 
+from dataclasses import dataclass, field
 import sys
 import threading
-from dataclasses import dataclass, field
 
 import numpy as np
+from rclpy.node import Node
+from std_msgs.msg import Empty, String
+from trajectory_msgs.msg import JointTrajectory
 
-from fep_language_robot.node_main import (Param, declare_params, device_problem, run_node,
-                                          topic_problem)
+from fep_language_robot.checkpoint import CheckpointError
+from fep_language_robot.core.episode import parse_marker
+from fep_language_robot.core.messages import finite, status_json
+from fep_language_robot.core.node_main import (Param, declare_params, device_problem, run_node,
+                                               topic_problem)
+from fep_language_robot.inference import Describer
 from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
-                                             WindowError)
+                                             WindowError, subscribe_observations)
 from fep_language_robot.worker import WorkerThread
-from fep_language_robot.ros_msgs import finite, status_json, subscribe_observations
 
 NAME = 'describer_node'
 TRIGGERS = ('episode', 'trajectory', 'request')
@@ -149,7 +155,6 @@ class Triggers:
 
     def on_marker(self, t_ns, text):
         """Handle an episode marker; return the Job of an episode that ended, else None."""
-        from fep_sim_bridge.bags import parse_marker
         if 'episode' not in self.enabled:
             return None
         marker = parse_marker(text)
@@ -262,82 +267,74 @@ class DescribeWorker(WorkerThread):
 
 def load_describer(p):
     """Build the ``inference.Describer`` from the node's parameters (raises CheckpointError)."""
-    from fep_language_robot.inference import Describer
     return Describer(p['checkpoint'] or None, device=p['device'],
                      iterations=int(p['iterations']), samples=int(p['samples']),
                      seed=int(p['seed']))
 
 
-def make_node():
-    """Build the describer node (rclpy must be initialised)."""
-    from rclpy.node import Node
-    from std_msgs.msg import Empty, String
-    from trajectory_msgs.msg import JointTrajectory
+class DescriberNode(Node):
+    """Describe the windows its triggers cut (see the module doc); ``DescribeWorker`` infers."""
 
-    class DescriberNode(Node):
-        def __init__(self):
-            super().__init__(NAME)
-            p = declare_params(self, PARAMS)
-            self.describer = load_describer(p)
-            T, dt = int(self.describer.T), float(self.describer.dt)
-            self.image_size = int(self.describer.image_size)
-            self.triggers = Triggers(T, dt, p['settle_s'], p['triggers'])
-            self.buffer = ObservationBuffer(p['buffer_messages'], p['image_topic'],
-                                            p['joint_topic'])
-            self.pub_sentence = self.create_publisher(String, p['sentence_topic'], 10)
-            self.pub_status = self.create_publisher(String, p['status_topic'], STATUS_DEPTH)
-            self.worker = DescribeWorker(self.describer, self.buffer, self.send, self.now_ns, T,
-                                         p['queue_size'], p['max_edge_gap_s'])
-            subscribe_observations(self, self.buffer, p['image_topic'], p['joint_topic'],
-                                   self.image_size)
-            self.create_subscription(String, p['episode_topic'], self.on_marker, 10)
-            self.create_subscription(JointTrajectory, p['command_topic'], self.on_trajectory,
-                                     10)
-            self.create_subscription(Empty, p['request_topic'], self.on_request, 10)
-            self.worker.start()
-            ckpt = p['checkpoint'] or 'the shipped checkpoint'
-            self.get_logger().info(
-                f'describing on {", ".join(p["triggers"])} with {ckpt} ({p["iterations"]} '
-                f'iterations x {p["samples"]} samples, T={T})')
+    def __init__(self):
+        super().__init__(NAME)
+        p = declare_params(self, PARAMS)
+        self.describer = load_describer(p)
+        T, dt = int(self.describer.T), float(self.describer.dt)
+        self.image_size = int(self.describer.image_size)
+        self.triggers = Triggers(T, dt, p['settle_s'], p['triggers'])
+        self.buffer = ObservationBuffer(p['buffer_messages'], p['image_topic'],
+                                        p['joint_topic'])
+        self.pub_sentence = self.create_publisher(String, p['sentence_topic'], 10)
+        self.pub_status = self.create_publisher(String, p['status_topic'], STATUS_DEPTH)
+        self.worker = DescribeWorker(self.describer, self.buffer, self.send, self.now_ns, T,
+                                     p['queue_size'], p['max_edge_gap_s'])
+        subscribe_observations(self, self.buffer, p['image_topic'], p['joint_topic'],
+                               self.image_size)
+        self.create_subscription(String, p['episode_topic'], self.on_marker, 10)
+        self.create_subscription(JointTrajectory, p['command_topic'], self.on_trajectory,
+                                 10)
+        self.create_subscription(Empty, p['request_topic'], self.on_request, 10)
+        self.worker.start()
+        ckpt = p['checkpoint'] or 'the shipped checkpoint'
+        self.get_logger().info(
+            f'describing on {", ".join(p["triggers"])} with {ckpt} ({p["iterations"]} '
+            f'iterations x {p["samples"]} samples, T={T})')
 
-        def now_ns(self):
-            return self.get_clock().now().nanoseconds
+    def now_ns(self):
+        return self.get_clock().now().nanoseconds
 
-        def on_marker(self, msg):
-            self.worker.submit(self.triggers.on_marker(self.now_ns(), msg.data))
+    def on_marker(self, msg):
+        self.worker.submit(self.triggers.on_marker(self.now_ns(), msg.data))
 
-        def on_trajectory(self, msg):
-            if not msg.points:
-                return
-            last = msg.points[-1].time_from_start
-            self.worker.submit(self.triggers.on_trajectory(
-                self.now_ns(), last.sec + last.nanosec * 1e-9))
+    def on_trajectory(self, msg):
+        if not msg.points:
+            return
+        last = msg.points[-1].time_from_start
+        self.worker.submit(self.triggers.on_trajectory(
+            self.now_ns(), last.sec + last.nanosec * 1e-9))
 
-        def on_request(self, msg):
-            self.worker.submit(self.triggers.on_request(self.now_ns()))
+    def on_request(self, msg):
+        self.worker.submit(self.triggers.on_request(self.now_ns()))
 
-        def send(self, d):
-            if not self.context.ok():
-                return
-            text = status_json(d)
-            if d['state'] == 'done':
-                self.get_logger().info(f'{d["trigger"]}: "{d["sentence"]}" (confidence '
-                                       f'{d["confidence"]:.2f})')
-                self.pub_sentence.publish(String(data=d['sentence']))
-            else:
-                self.get_logger().error(f'{d["trigger"]}: {d["reason"]}')
-            self.pub_status.publish(String(data=text))
+    def send(self, d):
+        if not self.context.ok():
+            return
+        text = status_json(d)
+        if d['state'] == 'done':
+            self.get_logger().info(f'{d["trigger"]}: "{d["sentence"]}" (confidence '
+                                   f'{d["confidence"]:.2f})')
+            self.pub_sentence.publish(String(data=d['sentence']))
+        else:
+            self.get_logger().error(f'{d["trigger"]}: {d["reason"]}')
+        self.pub_status.publish(String(data=text))
 
-        def close(self):
-            self.worker.stop()
-
-    return DescriberNode()
+    def close(self):
+        self.worker.stop()
 
 
 def main(argv=None):
     """Run the describer node; exit status 1 with a clear message for a bad checkpoint."""
-    from fep_language_robot.checkpoint import CheckpointError
-    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(CheckpointError,))
+    return run_node(DescriberNode, NAME, __doc__, PARAMS, argv, fatal=(CheckpointError,))
 
 
 if __name__ == '__main__':

@@ -6,11 +6,11 @@ For every cell (a sentence) and each of ``per_cell`` scenes (scene seeds ``seed`
 
 1. The demonstrator's reference: ``fep_sim_bridge.dataset.DemoRunner`` runs the scripted demo
    of the scene exactly as ``fep dataset`` records it, and its frames and joints are resampled to
-   the model's T frames with the loader's rule (``data.sample_times`` / ``data.nearest``).
+   the model's T frames with the loader's rule (``data.resample``).
 2. The plan: the scene is laid out again in the same ``ArmSim`` (bit-identical), the first
    observation (camera frame and joint state at the episode start) is all the planner gets, and
    the planned trajectory (T points, ``Plan.dt`` apart) is executed by the simulator's
-   trajectory follower; the demonstrator's success test (``demonstrator.judge``) decides.
+   trajectory follower; the success test (``success.judge``) decides.
 3. Errors of the plan against the reference from the same scene (paper Table S1): visual error
    = mean squared error of the imagined frames 1..T-1 against the demonstrator's, pixels in
    [0, 1]; proprioceptive error = mean absolute error of the joints 1..T-1 normalised with the
@@ -41,8 +41,17 @@ import time
 
 import numpy as np
 
-from fep_language_robot.atomic import write_text
-from fep_language_robot.joints import normalise
+from fep_language_robot.core.atomic import write_text
+from fep_language_robot.core.episode import DATA_RATE_HZ, DEFAULT_T, GRIDS
+from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
+from fep_language_robot.core.language import SentenceError
+from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bags, resample
+from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, CheckpointError,
+                                          Describer, Planner, default_checkpoint)
+from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
+from fep_sim_bridge.demonstrator import PlanError
+from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
+from fep_sim_bridge.success import judge
 
 # Scenes tried per cell beyond ``per_cell`` when demonstrator demos fail.
 MAX_EXTRA_SCENES = 10
@@ -57,15 +66,13 @@ def resample_demo(messages, T):
     the nearest frame and joint state recorded between the markers are taken (the loader's
     rule).
     """
-    from fep_language_robot.data import nearest, sample_times
     marks = [(t, json.loads(p)) for topic, t, kind, p in messages if topic == '/task/episode']
     t0 = next(t for t, m in marks if m['phase'] == 'start')
     t1 = next(t for t, m in marks if m['phase'] == 'end')
-    targets = sample_times(t0, t1, T)
 
     def pick(topic):
-        rows = [(t, p) for tp, t, kind, p in messages if tp == topic and t0 <= t <= t1]
-        idx = nearest([t for t, _ in rows], targets)
+        rows = [(t, p) for tp, t, kind, p in messages if tp == topic]
+        _, idx = resample([t for t, _ in rows], t0, t1, T)
         return [rows[i][1] for i in idx]
     frames = np.stack(pick('/camera/image_raw'))
     joints = np.stack([q for q, _ in pick('/joint_states')])
@@ -82,7 +89,6 @@ def start_scene(messages):
 
 def observe_start(sim, sentence, seed, grid):
     """Lay out the scene and run the lead-in as a recording does; return (frame, joints)."""
-    from fep_sim_bridge.dataset import LEAD_TICKS, STEPS_PER_TICK
     sim.reset(seed, grid, sentence)
     sim.step(LEAD_TICKS * STEPS_PER_TICK)
     return sim.render(), sim.joint_state()[0]
@@ -90,9 +96,6 @@ def observe_start(sim, sentence, seed, grid):
 
 def execute(sim, plan, demo_plan):
     """Execute a model ``Plan`` from the current state; return (success, reason)."""
-    from fep_language_robot.joints import JOINT_NAMES
-    from fep_sim_bridge.demonstrator import judge
-    from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError
     times = np.arange(len(plan.joints)) * plan.dt
     try:
         traj = Trajectory(JOINT_NAMES, times, plan.joints)
@@ -100,7 +103,7 @@ def execute(sim, plan, demo_plan):
         return False, f'not executable: {e}'
     sim.follow(traj)
     sim.step(int(round(traj.duration * PHYSICS_HZ)))
-    return judge(demo_plan, sim.scene())
+    return judge(demo_plan.goal, sim.scene())
 
 
 def replay(sim, demo_joints, demo_plan, dt):
@@ -109,9 +112,6 @@ def replay(sim, demo_joints, demo_plan, dt):
     Return (success, reason, frames (T, H, W, 3), joints (T, J)): the camera and the joint state
     at each of the T instants of the execution.
     """
-    from fep_language_robot.joints import JOINT_NAMES
-    from fep_sim_bridge.demonstrator import judge
-    from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError
     try:
         traj = Trajectory(JOINT_NAMES, np.arange(len(demo_joints)) * dt, demo_joints)
     except TrajectoryError as e:
@@ -123,7 +123,7 @@ def replay(sim, demo_joints, demo_plan, dt):
         sim.step(steps)
         frames.append(sim.render())
         joints.append(sim.joint_state()[0])
-    ok, reason = judge(demo_plan, sim.scene())
+    ok, reason = judge(demo_plan.goal, sim.scene())
     return ok, reason, np.stack(frames), np.stack(joints)
 
 
@@ -134,9 +134,6 @@ def bag_demos(bags, T):
     carry the seed, grid and cells of this simulator's markers, and its cells must be today's
     layout of (seed, grid, sentence), so that the scene can be laid out again.
     """
-    from fep_language_robot.data import DatasetError, load_bags
-    from fep_language_robot.joints import denormalise
-    from fep_sim_bridge.sim import layout
     data = load_bags(bags, T=T)
     q = denormalise(data.joints.double().numpy(), data.joint_ranges.double().numpy())
     scenes = []
@@ -162,10 +159,6 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
     ``seed``) on ``grid``, or the demos of ``bags``.  ``checkpoint`` (optional) gives T, the
     joint ranges of the errors and the tags.
     """
-    from fep_language_robot.data import compute_joint_ranges
-    from fep_sim_bridge.dataset import DemoRunner, cell_tasks
-    from fep_sim_bridge.episode import DATA_RATE_HZ, DEFAULT_T
-    from fep_sim_bridge.sim import GRIDS
     if grid not in GRIDS:
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
     if int(per_cell) < 1:
@@ -174,7 +167,6 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
     started = time.perf_counter()
     T, ranges, trained = DEFAULT_T, None, None
     if checkpoint is not None:
-        from fep_language_robot.inference import Planner
         model = Planner(os.fspath(checkpoint), device='cpu')
         T, ranges, trained = model.T, model.joint_ranges, set(model.sentences)
     runner = DemoRunner(T)
@@ -232,8 +224,6 @@ def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
     Return scenes (sentence, seed, grid, frames, joints resampled to T, demo_plan, frame0,
     q0); a scene whose demo fails is replaced by the next seed.
     """
-    from fep_sim_bridge.dataset import START_NS
-    from fep_sim_bridge.demonstrator import PlanError
     scenes = []
     for task in tasks:
         kept, tried = 0, 0
@@ -269,10 +259,6 @@ def tag_of(sentence, trained, grid):
 def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, iterations=None,
              samples=None, device='auto', batch=DEFAULT_BATCH, log=None):
     """Run the evaluation (see the module docstring); return the report as a dict."""
-    from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer,
-                                              Planner, default_checkpoint)
-    from fep_sim_bridge.dataset import DemoRunner, cell_tasks
-    from fep_sim_bridge.sim import GRIDS
     if grid not in GRIDS:
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
     if int(per_cell) < 1:
@@ -383,8 +369,6 @@ def markdown(report):
 
 def run_from_cli(args, error):
     """Run ``fep evaluate`` from parsed arguments; raise ``error`` for user errors."""
-    from fep_language_robot.inference import CheckpointError
-    from fep_language_robot.language import SentenceError
 
     def log(text):
         if not args.json:

@@ -11,7 +11,7 @@ enter the plan or the choice of the best iteration.  It minimises the expected f
 
     L^g = language_weight * L_S + k * binding + w-weighted KL        (paper eq. 29)
 
-with the term functions of training (``model.loss``).  Every iteration rolls out ``samples``
+(``model.loss.goal_free_energy``, next to training's).  Every iteration rolls out ``samples``
 posterior samples of each goal in one batch (A and PB expanded over the samples) and scores a
 goal by the mean of its samples' L^g; the A and PB of the iteration with the smallest L^g are
 kept.  The final plan is generated from them with the posterior means (``sample=False``): a
@@ -23,7 +23,7 @@ same plan as planned alone with the same seed, up to float rounding of batched k
 
 Description (``Describer.describe``) explains an observed sequence: it minimises the free energy
 of vision and joints, ``vision_weight * L_v + joint_weight * L_m + k * binding + KL`` (paper
-eq. 30; plain MSE, without the focal weighting, which is a training aid), with the rollout fed
+eq. 30, ``model.loss.observation_free_energy``), with the rollout fed
 the observed frames and joints as in training (``obs_ratio``, default the checkpoint's); the
 best iteration is the one with the smallest of that loss (the sentence is never looked at).  The
 sentence is decoded from the language LSTM with the best PB: the most probable word at each of
@@ -57,11 +57,12 @@ import numpy as np
 import torch
 
 from fep_language_robot.checkpoint import CheckpointError, load_checkpoint
-from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES, denormalise, normalise
-from fep_language_robot.language import SentenceError, VOCAB, decode, encode, parse
+from fep_language_robot.core.episode import DATA_RATE_HZ
+from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES, denormalise, normalise
+from fep_language_robot.core.language import SentenceError, VOCAB, decode, encode, parse
+from fep_language_robot.device import pick_device
 from fep_language_robot.model import loss as L
 from fep_language_robot.model.network import to_model_frames, to_uint8_frames
-from fep_sim_bridge.episode import DATA_RATE_HZ
 
 __all__ = ['CheckpointError', 'Plan', 'Planner', 'Description', 'Describer',
            'default_checkpoint', 'SentenceError']
@@ -123,19 +124,6 @@ class Description:
     terms: dict = field(default_factory=dict)
     best_iteration: int = 0
     history: list = field(default_factory=list)
-
-
-def pick_device(device):
-    """Return a torch.device for ``auto`` (CUDA when present), ``cpu``, ``cuda`` or ``cuda:N``."""
-    if device in (None, 'auto'):
-        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as e:
-        raise ValueError(f'unknown device "{device}": {e}') from None
-    if dev.type == 'cuda' and not torch.cuda.is_available():
-        raise ValueError(f'device "{device}" asked for, but CUDA is not available here')
-    return dev
 
 
 def resize_frames(frames, size):
@@ -387,12 +375,8 @@ class Planner(_Inference):
 
         def goal_loss(a_mu, a_sigma, pb, eps):
             out = self.model.rollout(a_mu, a_sigma, pb, frames_k, joints_k, eps=eps)
-            terms = {'language': cfg.language_weight * L.language_error(out.word_logits,
-                                                                        words_k),
-                     'binding': cfg.k * L.binding_error(out.pb_tilde, pb),
-                     'kl': L.kl_term(out, cfg.w, cfg.w_first)}
-            terms = {key: self._mean_over_samples(v) for key, v in terms.items()}
-            return terms['language'] + terms['binding'] + terms['kl'], terms
+            terms = L.goal_free_energy(cfg, out, words_k, pb, self._mean_over_samples)
+            return terms.pop('total'), terms
 
         (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
             self._plan_start(tasks, x0, j0, words), goal_loss, progress)
@@ -476,12 +460,9 @@ class Describer(_Inference):
         def obs_loss(a_mu, a_sigma, pb, eps):
             out = self.model.rollout(a_mu, a_sigma, pb, frames_k, joints_k,
                                      obs_ratio=self.obs_ratio, eps=eps)
-            terms = {'vision': cfg.vision_weight * L.vision_error(out.frames, frames_k[:, 1:]),
-                     'joints': cfg.joint_weight * L.joint_error(out.joint_logp, target_codes),
-                     'binding': cfg.k * L.binding_error(out.pb_tilde, pb),
-                     'kl': L.kl_term(out, cfg.w, cfg.w_first)}
-            terms = {key: self._mean_over_samples(v) for key, v in terms.items()}
-            return sum(terms.values()), terms
+            terms = L.observation_free_energy(cfg, out, frames_k[:, 1:], target_codes, pb,
+                                              self._mean_over_samples)
+            return terms.pop('total'), terms
 
         start = self._variables(n)
         if self.start == 'model':

@@ -4,12 +4,13 @@
 its receive time (ns on the node's clock, the one clock both topics share, as bag time is for
 the loader).  The planner takes the latest of each (``latest`` / ``wait_latest``); the describer
 cuts a window of the past into ``T`` frames with the loader's resampling rule
-(``fep_language_robot.data``: T evenly spaced instants from the window's start to its end, the
+(``data.resample``: T evenly spaced instants from the window's start to its end, the
 nearest message in time among those received inside the window, at least T of each).
 
 Joint states are picked by name in ``JOINT_NAMES`` order; joints may come in separate messages
 (each joint keeps its last value) and other joints are ignored.  A joint vector is stored once
-every model joint has been heard of.  Plain Python (no ROS), thread-safe.
+every model joint has been heard of.  Plain Python (no ROS), thread-safe;
+``subscribe_observations`` wires a node's camera and joint subscriptions into a buffer.
 """
 
 import threading
@@ -17,14 +18,18 @@ import time
 from collections import deque
 
 import numpy as np
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Image, JointState
 
-from fep_language_robot.data import _window, nearest, sample_times
-from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.data import DatasetError, image_to_rgb, resample
 
 # A window must hold a message this close (seconds) to each of its ends, so that a buffer that
 # no longer reaches back to the window's start (or a topic that stopped) is not resampled into
 # a sequence of repeated frames.
 DEFAULT_MAX_EDGE_GAP_S = 0.25
+# Seconds between two warnings about unusable camera frames or joint states.
+WARN_EVERY_S = 5.0
 
 
 class SilentTopicError(RuntimeError):
@@ -128,13 +133,12 @@ class ObservationBuffer:
                               'starts')
         with self._cond:
             frames, joints = list(self.frames), list(self.joints)
-        targets = sample_times(int(t0_ns), int(t1_ns), T)
         picked = []
         gap_ns = int(max_edge_gap_s * 1e9)
         for topic, buf, what in ((self.image_topic, frames, 'camera frames'),
                                  (self.joint_topic, joints, 'joint states')):
             times = np.array([t for t, _ in buf], dtype=np.int64)
-            w = _window(times, t0_ns, t1_ns)
+            w, idx = resample(times, t0_ns, t1_ns, T)
             n = w.stop - w.start
             span = f'{(t1_ns - t0_ns) / 1e9:.2f} s window'
             if n < T:
@@ -146,6 +150,30 @@ class ObservationBuffer:
                     f'not enough data: {topic} covers only {(first - t0_ns) / 1e9:.2f} .. '
                     f'{(last - t0_ns) / 1e9:.2f} s of the {span} (the buffer holds the last '
                     f'{len(buf)} messages)')
-            idx = w.start + nearest(times[w], targets)
             picked.append([buf[i][1] for i in idx])
         return np.stack(picked[0]), np.stack(picked[1])
+
+
+def subscribe_observations(node, buffer, image_topic, joint_topic, image_size=None):
+    """Feed ``buffer`` with ``node``'s camera frames and joint states, at their receive times.
+
+    Both topics use sensor-data QoS; frames are resized to ``image_size`` (None: as they come).
+    Unusable messages are dropped with a throttled warning.
+    """
+    def now_ns():
+        return node.get_clock().now().nanoseconds
+
+    def on_image(msg):
+        try:
+            buffer.add_frame(now_ns(), image_to_rgb(msg, image_size))
+        except DatasetError as e:
+            node.get_logger().warning(f'camera frame ignored: {e}',
+                                      throttle_duration_sec=WARN_EVERY_S)
+
+    def on_joints(msg):
+        if not buffer.add_joint_state(now_ns(), msg.name, msg.position):
+            node.get_logger().warning('joint state ignored: names and positions differ or a '
+                                      'value is not finite', throttle_duration_sec=WARN_EVERY_S)
+
+    node.create_subscription(Image, image_topic, on_image, qos_profile_sensor_data)
+    node.create_subscription(JointState, joint_topic, on_joints, qos_profile_sensor_data)

@@ -25,22 +25,30 @@ joint topic gets an ``error`` naming it.  A checkpoint that is missing, corrupt 
 vocabulary stops the node at start-up with a clear message and exit status 1.
 """
 
+from collections import deque
+from dataclasses import dataclass
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
 
-from fep_language_robot.joints import JOINT_LIMITS
-from fep_language_robot.language import SentenceError, parse, shown
-from fep_language_robot.node_main import (Param, declare_params, device_problem, run_node,
-                                          topic_problem)
-from fep_language_robot.observations import ObservationBuffer, SilentTopicError
+from fep_language_robot.checkpoint import CheckpointError
+from fep_language_robot.core.joints import JOINT_LIMITS
+from fep_language_robot.core.language import SentenceError, parse, shown
+from fep_language_robot.core.messages import (finite, image_msg, seconds_ns, status_json,
+                                              trajectory_msg)
+from fep_language_robot.core.node_main import (Param, declare_params, device_problem, run_node,
+                                               topic_problem)
+from fep_language_robot.inference import Planner
+from fep_language_robot.observations import (ObservationBuffer, SilentTopicError,
+                                             subscribe_observations)
 from fep_language_robot.worker import WorkerThread
-from fep_language_robot.ros_msgs import (finite, image_fields, seconds_ns, status_json,
-                                         subscribe_observations, time_fields)
+
 
 NAME = 'planner_node'
 PARAMS = {
@@ -285,86 +293,70 @@ class PlanWorker(WorkerThread):
 
 def load_planner(p):
     """Build the ``inference.Planner`` from the node's parameters (raises CheckpointError)."""
-    from fep_language_robot.inference import Planner
     return Planner(p['checkpoint'] or None, device=p['device'], iterations=int(p['iterations']),
                    samples=int(p['samples']), seed=int(p['seed']))
 
 
-def make_node():
-    """Build the planner node (rclpy must be initialised)."""
-    from builtin_interfaces.msg import Duration
-    from rclpy.node import Node
-    from sensor_msgs.msg import Image
-    from std_msgs.msg import String
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+class PlannerNode(Node):
+    """Plan the goals of ``goal_topic`` (see the module doc); ``PlanWorker`` does the work."""
 
-    class PlannerNode(Node):
-        def __init__(self):
-            super().__init__(NAME)
-            p = declare_params(self, PARAMS)
-            self.planner = load_planner(p)
-            self.observations = ObservationBuffer(8, p['image_topic'], p['joint_topic'])
-            self.queue = GoalQueue(p['queue_size'])
-            self.pub_traj = self.create_publisher(JointTrajectory, p['trajectory_topic'], 10)
-            self.pub_img = self.create_publisher(Image, p['imagined_topic'], IMAGINED_DEPTH)
-            self.pub_status = self.create_publisher(String, p['status_topic'], STATUS_DEPTH)
-            self.pub_cmd = (self.create_publisher(JointTrajectory, p['command_topic'], 10)
-                            if p['execute'] else None)
-            self.intake = GoalIntake(self.queue, self.send_status, self.now_ns)
-            self.worker = PlanWorker(
-                self.planner, self.queue, self.observations, self.send_plan, self.send_status,
-                self.now_ns, execute=p['execute'], settle_s=p['settle_s'],
-                max_age_s=p['max_age_s'], observation_timeout_s=p['observation_timeout_s'],
-                progress_every=p['progress_every'])
-            self.create_subscription(String, p['goal_topic'],
-                                     lambda m: self.intake.receive(m.data), 10)
-            subscribe_observations(self, self.observations, p['image_topic'], p['joint_topic'])
-            self.worker.start()
-            ckpt = p['checkpoint'] or 'the shipped checkpoint'
-            self.get_logger().info(
-                f'planning goals from {p["goal_topic"]} with {ckpt} ({p["iterations"]} '
-                f'iterations x {p["samples"]} samples); execute={p["execute"]}')
+    def __init__(self):
+        super().__init__(NAME)
+        p = declare_params(self, PARAMS)
+        self.planner = load_planner(p)
+        self.observations = ObservationBuffer(8, p['image_topic'], p['joint_topic'])
+        self.queue = GoalQueue(p['queue_size'])
+        self.pub_traj = self.create_publisher(JointTrajectory, p['trajectory_topic'], 10)
+        self.pub_img = self.create_publisher(Image, p['imagined_topic'], IMAGINED_DEPTH)
+        self.pub_status = self.create_publisher(String, p['status_topic'], STATUS_DEPTH)
+        self.pub_cmd = (self.create_publisher(JointTrajectory, p['command_topic'], 10)
+                        if p['execute'] else None)
+        self.intake = GoalIntake(self.queue, self.send_status, self.now_ns)
+        self.worker = PlanWorker(
+            self.planner, self.queue, self.observations, self.send_plan, self.send_status,
+            self.now_ns, execute=p['execute'], settle_s=p['settle_s'],
+            max_age_s=p['max_age_s'], observation_timeout_s=p['observation_timeout_s'],
+            progress_every=p['progress_every'])
+        self.create_subscription(String, p['goal_topic'],
+                                 lambda m: self.intake.receive(m.data), 10)
+        subscribe_observations(self, self.observations, p['image_topic'], p['joint_topic'])
+        self.worker.start()
+        ckpt = p['checkpoint'] or 'the shipped checkpoint'
+        self.get_logger().info(
+            f'planning goals from {p["goal_topic"]} with {ckpt} ({p["iterations"]} '
+            f'iterations x {p["samples"]} samples); execute={p["execute"]}')
 
-        def now_ns(self):
-            return self.get_clock().now().nanoseconds
+    def now_ns(self):
+        return self.get_clock().now().nanoseconds
 
-        def send_status(self, d):
-            if not self.context.ok():
-                return
-            text = status_json(d)
-            if d['state'] == 'error':
-                self.get_logger().error(text)
-            elif d['state'] != 'progress':
-                self.get_logger().info(text)
-            self.pub_status.publish(String(data=text))
+    def send_status(self, d):
+        if not self.context.ok():
+            return
+        text = status_json(d)
+        if d['state'] == 'error':
+            self.get_logger().error(text)
+        elif d['state'] != 'progress':
+            self.get_logger().info(text)
+        self.pub_status.publish(String(data=text))
 
-        def send_plan(self, plan, t0_ns):
-            msg = JointTrajectory(joint_names=list(self.planner.joint_names))
-            msg.header.stamp.sec, msg.header.stamp.nanosec = time_fields(t0_ns)
-            points = plan_points(plan)
-            for t, q in points:
-                sec, nanosec = time_fields(seconds_ns(t))
-                msg.points.append(JointTrajectoryPoint(
-                    positions=q, time_from_start=Duration(sec=sec, nanosec=nanosec)))
-            if self.pub_cmd is not None:
-                self.pub_cmd.publish(msg)
-            self.pub_traj.publish(msg)
-            for (t, _), rgb in zip(points, plan.frames):
-                img = Image(**image_fields(rgb))
-                img.header.stamp.sec, img.header.stamp.nanosec = time_fields(t0_ns + seconds_ns(t))
-                img.header.frame_id = 'imagined'
-                self.pub_img.publish(img)
+    def send_plan(self, plan, t0_ns):
+        """Publish a plan's trajectory (and command) and its imagined frames, starting t0_ns."""
+        points = plan_points(plan)
+        msg = trajectory_msg(self.planner.joint_names, [t for t, _ in points],
+                             [q for _, q in points], t0_ns)
+        if self.pub_cmd is not None:
+            self.pub_cmd.publish(msg)
+        self.pub_traj.publish(msg)
+        for (t, _), rgb in zip(points, plan.frames):
+            self.pub_img.publish(image_msg(rgb, t0_ns + seconds_ns(t), 'imagined'))
 
-        def close(self):
-            self.worker.stop()
-
-    return PlannerNode()
+    def close(self):
+        self.worker.stop()
 
 
 def main(argv=None):
     """Run the planner node; exit status 1 with a clear message for a bad checkpoint."""
-    from fep_language_robot.checkpoint import CheckpointError
-    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(CheckpointError,))
+    return run_node(PlannerNode, NAME, __doc__, PARAMS, argv, fatal=(CheckpointError,))
 
 
 if __name__ == '__main__':

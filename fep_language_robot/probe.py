@@ -28,7 +28,9 @@ import numpy as np
 import torch
 
 from fep_language_robot.checkpoint import load_checkpoint
-from fep_language_robot.language import decode
+from fep_language_robot.core.joints import denormalise, normalise
+from fep_language_robot.core.language import decode
+from fep_language_robot.inference import Planner
 from fep_language_robot.model import loss as L
 from fep_language_robot.model.network import to_model_frames
 
@@ -172,8 +174,6 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
 
 def plan_contrast(checkpoint, data, scenes, iterations, samples, seed, planner=None):
     """Plan every sentence of each scene from its first frame; return contrast and error."""
-    from fep_language_robot.inference import Planner
-    from fep_language_robot.joints import denormalise, normalise
     if planner is None:
         planner = Planner(checkpoint, iterations=iterations, samples=samples, seed=seed)
     idx = [i for g in scenes for i in g]

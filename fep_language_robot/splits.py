@@ -18,7 +18,7 @@ verb of the group has at least one training cell.
 import hashlib
 from dataclasses import dataclass
 
-from fep_language_robot.language import NOUNS, Task, VERBS
+from fep_language_robot.core.language import NOUNS, Task, VERBS
 
 GROUPS = {
     'A': (NOUNS, VERBS),

@@ -29,14 +29,17 @@ import time
 import torch
 import torch.distributed as dist
 
-from fep_language_robot.atomic import atomic_path, write_text
 from fep_language_robot.checkpoint import (LAST, CheckpointError, atomic_save, make_checkpoint,
                                            read_checkpoint)
-from fep_language_robot.language import N_VOCAB, T_WORDS, parse
-from fep_language_robot.model.config import from_dict
+from fep_language_robot.core.atomic import atomic_path, write_text
+from fep_language_robot.core.language import N_VOCAB, T_WORDS, parse
+from fep_language_robot.data import DatasetError, load_bags
+from fep_language_robot.device import pick_device
+from fep_language_robot.model.config import ConfigError, from_dict, load_config
 from fep_language_robot.model.loss import TERMS, free_energy
 from fep_language_robot.model.network import Model, to_model_frames
 from fep_language_robot.probe import generate
+from fep_language_robot.splits import make_split
 
 METRICS = 'metrics.jsonl'
 CURVES = 'loss_curves.png'
@@ -87,7 +90,6 @@ def select_split(data, group=None, seed=0):
     """Return (data of the training cells of ``group``, split info), or all data if no group."""
     if group is None:
         return data, None
-    from fep_language_robot.splits import make_split
     try:
         split = make_split(group, seed)
     except ValueError as e:
@@ -242,13 +244,6 @@ def dist_env():
     if world <= 1:
         return 0, 1, 0
     return int(os.environ['RANK']), world, int(os.environ.get('LOCAL_RANK', '0'))
-
-
-def pick_device(local_rank=0):
-    """Return CUDA (the local rank's GPU) when present, else the CPU."""
-    if torch.cuda.is_available():
-        return torch.device('cuda', local_rank % torch.cuda.device_count())
-    return torch.device('cpu')
 
 
 def epoch_batches(n, batch_size, seed, epoch, world):
@@ -406,7 +401,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
 
     if world > 1 and not dist.is_initialized():
         dist.init_process_group('nccl' if torch.cuda.is_available() else 'gloo')
-    device = pick_device(local_rank)
+    device = pick_device(local_rank=local_rank)
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(seed)
@@ -494,8 +489,6 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
 
 def run_from_cli(args, error):
     """Run ``fep train`` from parsed arguments; raise ``error`` (CliError) on bad input."""
-    from fep_language_robot.data import DatasetError, load_bags
-    from fep_language_robot.model.config import ConfigError, load_config
     try:
         cfg = load_config(args.preset, args.set or [])
         check_out(args.out, args.resume)
@@ -540,7 +533,7 @@ def bench_train(cfg, batch, steps=3, seed=0):
     """Time ``steps`` training steps (after one warm-up) at ``batch``; return the figures."""
     if batch < 1 or steps < 1:
         raise ValueError('batch and steps must be at least 1')
-    device = pick_device()
+    device = pick_device(local_rank=0)
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(seed)

@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from fep_sim_bridge.bags import bag_summary, deserialize, pair_episodes, parse_marker, read_raw
-from fep_sim_bridge.bags import EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC, TOPIC_TYPES
+from fep_language_robot.core.episode import parse_marker
+from fep_sim_bridge.bags import (EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC, TOPIC_TYPES, bag_summary,
+                                 deserialize, pair_episodes, read_raw)
 
 
 def inspect_bag(path, image_topic=IMAGE_TOPIC, episode_topic=EPISODE_TOPIC,

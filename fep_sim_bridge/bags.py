@@ -13,7 +13,6 @@ damaged file and reports what it skipped, and ``repair`` writes such a bag's mes
 complete bag.
 """
 
-import json
 import os
 import shutil
 import threading
@@ -22,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from fep_sim_bridge.mcap_salvage import Salvage
 
 # The topics of a recording (other names: the --*-topic options and topic parameters).
 JOINT_TOPIC, IMAGE_TOPIC, EPISODE_TOPIC = '/joint_states', '/camera/image_raw', '/task/episode'
@@ -269,7 +270,6 @@ def read_raw(path, topics=None, report=None):
     ``cut_off``, ``error`` (one line) and ``channels`` ({topic: mcap_salvage.Channel}).  A file
     that is not MCAP at all raises BagError.  sqlite3 bags are read with rosbags.
     """
-    from fep_sim_bridge.mcap_salvage import Salvage
     storage, files = storage_files(path)
     wanted = None if topics is None else set(topics)
     report = {} if report is None else report
@@ -436,17 +436,6 @@ def _channel_qos(channel):
         return parse_qos(channel.metadata.get('offered_qos_profiles', ''))
     except (ReaderError, KeyError, TypeError, ValueError):
         return []
-
-
-def parse_marker(text):
-    """Parse an ``/task/episode`` marker (JSON with at least ``phase``); None if it is not one."""
-    try:
-        marker = json.loads(text)
-    except (json.JSONDecodeError, TypeError):
-        return None
-    if not isinstance(marker, dict) or marker.get('phase') not in ('start', 'end'):
-        return None
-    return marker
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Offline datasets: demos generated with ``ArmSim`` stepped directly, written as a rosbag2 bag.
 
 The bag holds exactly what a live recording of ``sim_node`` + ``demonstrator_node`` +
-``recorder_node`` holds (same topics, types, rates and markers, see ``fep_sim_bridge.episode``),
+``recorder_node`` holds (same topics, types, rates and markers, see ``core.episode``),
 only generated faster than real time:
 
 - ``/joint_states`` (``sensor_msgs/JointState``, the 6 joints in ``JOINT_NAMES`` order, position
@@ -25,7 +25,7 @@ layout it shares (``sim.shares_scene``: the same five cubes as draw 0 of the sce
 otherwise opens a scene on the next unused seed it shares (seeds it would not share are
 skipped and stay unused).  Scene seeds therefore run ``seed``, ``seed + 1``, ... over the whole
 bag, about demos / ``share`` of them; ``share`` 1 gives every scene one sentence.  A failed demo
-(its success test fails, see ``demonstrator.judge``) is not written, counted as rejected, and
+(its success test fails, see ``success.judge``) is not written, counted as rejected, and
 its cell tries again in the next round (at most ``per_cell + MAX_EXTRA_ATTEMPTS`` attempts per
 cell).  Rounds visit every cell, so a bag cut short by Ctrl-C holds about as many demos of
 every cell.  Only whole, successful demos are ever written, and the bag is closed properly on
@@ -37,12 +37,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from fep_language_robot.joints import JOINT_NAMES
-from fep_language_robot.language import ALL_TASKS, parse
-from fep_sim_bridge.demonstrator import PlanError, Planner, judge
-from fep_sim_bridge.episode import (DEFAULT_T, LIVE_RATE_HZ, episode_marker, marker_json,
-                                    scene_json)
+from fep_language_robot.core.episode import (DEFAULT_T, GRIDS, LIVE_RATE_HZ, episode_marker,
+                                             marker_json, scene_json)
+from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.core.language import ALL_TASKS, parse
+from fep_sim_bridge.bags import BagError, BagWriter, image_msg, joint_state_msg, string_msg
+from fep_sim_bridge.demonstrator import PlanError, ScriptedPlanner
 from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, shares_scene
+from fep_sim_bridge.success import judge
 
 START_NS = 1_000_000_000
 LEAD_TICKS = 4
@@ -65,7 +67,7 @@ class DemoRunner:
         self.T = int(T)
         self.render = render
         self.sim = ArmSim()
-        self.planner = Planner()
+        self.planner = ScriptedPlanner()
 
     def close(self):
         """Release both PyBullet connections."""
@@ -109,7 +111,7 @@ class DemoRunner:
             if k < n_ticks:
                 sim.step(STEPS_PER_TICK)
                 t += TICK_NS
-        ok, reason = judge(plan, sim.scene())
+        ok, reason = judge(plan.goal, sim.scene())
         end = episode_marker('end', sentence, seed, grid, cells, self.T, success=ok,
                              reason=reason)
         out.append(('/task/episode', t, 'text', marker_json(end)))
@@ -118,7 +120,6 @@ class DemoRunner:
 
 def write_messages(writer, messages):
     """Write ``DemoRunner`` messages into a ``bags.BagWriter``."""
-    from fep_sim_bridge.bags import image_msg, joint_state_msg, string_msg
     for topic, t_ns, kind, payload in messages:
         if kind == 'joints':
             msg = joint_state_msg(t_ns, JOINT_NAMES, payload[0], payload[1])
@@ -175,8 +176,6 @@ def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, pr
     Raises ``SentenceError`` for a bad cell, ``ValueError`` for a bad grid or count and
     ``bags.BagError`` if ``out`` exists.
     """
-    from fep_sim_bridge.bags import BagError, BagWriter
-    from fep_sim_bridge.sim import GRIDS
     if grid not in GRIDS:
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
     if int(per_cell) < 1:

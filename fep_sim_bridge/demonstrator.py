@@ -1,7 +1,7 @@
-"""The scripted demonstrator: a joint trajectory for each of the 40 tasks, and its success test.
+"""The scripted demonstrator: a joint trajectory for each of the 40 tasks by inverse kinematics.
 
-``Planner.plan(task, scene)`` turns a sentence and the scene dict of ``/sim/scene`` (see
-``fep_sim_bridge.episode``) into a ``Plan``: times and the 6 joint positions in ``JOINT_NAMES``
+``ScriptedPlanner.plan(task, scene)`` turns a sentence and the scene dict of ``/sim/scene`` (see
+``core.episode``) into a ``ScriptedPlan``: times and the 6 joint positions in ``JOINT_NAMES``
 order.  The same plan runs offline (``ArmSim.follow``) and live (sent to ``sim_node`` on
 ``/arm_controller/joint_trajectory``), so both give the same motion.  The planner owns its own
 DIRECT PyBullet connection holding a kinematic copy of the arm (no physics), used for inverse
@@ -21,27 +21,23 @@ so it becomes exactly T frames at the data rate.  Tasks that finish earlier (gra
 final pose until the end.  For another T every phase is scaled by the same factor
 duration / 4.9 s (so T = 50 is the reference speed; much smaller T makes the arm faster).
 
-Success tests on the final state (``judge``), in the style of Ravens and CALVIN:
-
-- grasp X: X's centre at least ``GRASP_MIN_Z`` above the table and X touching both fingers.
-- move X D: X within ``MOVE_TOL`` (horizontal) of its start moved ``MOVE_DISTANCE`` along D,
-  resting on the table (centre within ``REST_TOL`` of half a cube, touching the table),
-  tilted less than ``TILT_MAX_DEG``, not touching the hand or fingers.
-- put X on Y: X within ``MOVE_TOL`` (horizontal) of Y, its centre one cube size above Y's
-  (within ``REST_TOL``), tilted less than ``TILT_MAX_DEG``, released (not touching the hand).
+Its success test is ``fep_sim_bridge.success`` (``judge`` of the plan's ``goal``), which judges
+any motion of the arm, this planner's or the model's.  (The model's own planner is
+``fep_language_robot.inference.Planner``.)
 """
 
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
-from fep_language_robot.language import parse
-from fep_sim_bridge.episode import DEFAULT_T, cube, episode_duration
+from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES
+from fep_language_robot.core.language import parse
+from fep_language_robot.core.episode import DEFAULT_T, cube, episode_duration
 # PyBullet comes through sim, which imports it with its start-up banner silenced.
 from fep_sim_bridge.sim import (ARM_JOINTS, CUBE_SIZE, GRASP_LINK, GRIPPER_OPEN, HOME,
-                                PHYSICS_HZ, Trajectory, bullet_client, move_target, panda_urdf,
-                                pybullet, quiet_stdout, tilt_deg)
+                                PHYSICS_HZ, Trajectory, bullet_client, panda_urdf, pybullet,
+                                quiet_stdout)
+from fep_sim_bridge.success import Goal, judge, task_goal
 
 POINT_RATE_HZ = 40.0
 # Phases: (name, seconds at the reference duration).
@@ -66,20 +62,13 @@ IK_ITERATIONS = 100
 IK_REFINES = 8
 IK_TOLERANCE = 1e-4
 
-# Success thresholds.
-GRASP_MIN_Z = 0.10
-MOVE_TOL = 0.02
-REST_TOL = 0.005
-TILT_MAX_DEG = 10.0
-HAND = ('panda_hand', 'panda_leftfinger', 'panda_rightfinger')
-
 
 class PlanError(ValueError):
     """A task the demonstrator cannot plan in this scene; the message says why."""
 
 
 @dataclass
-class Plan:
+class ScriptedPlan:
     """A demo's joint trajectory and what regenerates and judges it."""
 
     sentence: str
@@ -89,9 +78,7 @@ class Plan:
     T: int
     times: np.ndarray                 # (N,) seconds from the start
     positions: np.ndarray             # (N, 6) in JOINT_NAMES order
-    moved: str                        # id of the cube the arm carries
-    target: tuple = None              # (x, y) where it should end (move), else None
-    base: str = None                  # id of the cube below (put), else None
+    goal: Goal                        # what the task asks of the scene (``success``)
     phases: list = field(default_factory=list)   # (name, start s, end s)
 
     @property
@@ -120,8 +107,11 @@ def phase_table(action, duration):
     return out
 
 
-class Planner:
-    """Inverse kinematics on a kinematic copy of the arm in its own PyBullet connection."""
+class ScriptedPlanner:
+    """The demonstrator's planner: inverse kinematics on a kinematic copy of the arm.
+
+    It owns its own DIRECT PyBullet connection (no physics).
+    """
 
     def __init__(self):
         with quiet_stdout():
@@ -180,21 +170,17 @@ class Planner:
         return q
 
     def waypoints(self, task, scene):
-        """Return the grasp point at the end of every phase and the plan's judge data."""
-        moved = task.noun
-        src = np.array(cube(scene, moved)['position'])
+        """Return the grasp point at the end of every phase and the task's ``Goal``."""
+        goal = task_goal(task, scene)
+        src = np.array(cube(scene, goal.moved)['position'])
         half = CUBE_SIZE / 2
         above = src + [0, 0, APPROACH_HEIGHT]
         grip = src + [0, 0, GRIP_OFFSET]
         carried = np.array([src[0], src[1], CARRY_Z + GRIP_OFFSET])
-        target, base = None, None
         if task.action == 'move':
-            target = move_target(src[:2], task.direction)
-            rest = np.array([target[0], target[1], half])
+            rest = np.array([goal.target[0], goal.target[1], half])
         elif task.action == 'put':
-            base = task.base + '2' if task.base == task.noun else task.base
-            b = np.array(cube(scene, base)['position'])
-            rest = b + [0, 0, CUBE_SIZE]
+            rest = np.array(cube(scene, goal.base)['position']) + [0, 0, CUBE_SIZE]
         else:
             rest = None
         points = {'reach': above, 'descend': grip, 'close': grip, 'lift': carried}
@@ -203,7 +189,7 @@ class Planner:
             points.update({'carry': np.array([rest[0], rest[1], carried[2]]), 'lower': release,
                            'open': release, 'retreat': release + [0, 0, RETREAT_HEIGHT]})
             points['hold'] = points['retreat']
-        return points, moved, target, base
+        return points, goal
 
     def plan(self, task, scene, T=DEFAULT_T):
         """Plan ``task`` (sentence or ``Task``) in ``scene`` (a scene dict), starting at HOME.
@@ -212,7 +198,7 @@ class Planner:
         """
         task = parse(task)
         try:
-            points, moved, target, base = self.waypoints(task, scene)
+            points, goal = self.waypoints(task, scene)
         except KeyError as e:
             raise PlanError(str(e.args[0]))
         duration = episode_duration(T)
@@ -230,10 +216,9 @@ class Planner:
             q = self.ik(point, q)
             positions[k, :5] = q
             positions[k, 5] = gripper_at(name, s)
-        return Plan(sentence=task.sentence, seed=scene['seed'], grid=scene['grid'],
-                    cells={c['id']: list(c['cell']) for c in scene['cubes']}, T=int(T),
-                    times=times, positions=positions, moved=moved, target=target, base=base,
-                    phases=phases)
+        return ScriptedPlan(sentence=task.sentence, seed=scene['seed'], grid=scene['grid'],
+                            cells={c['id']: list(c['cell']) for c in scene['cubes']}, T=int(T),
+                            times=times, positions=positions, goal=goal, phases=phases)
 
 
 def gripper_at(phase, s):
@@ -248,40 +233,6 @@ def gripper_at(phase, s):
     if phase in ('retreat', 'hold'):
         return GRIPPER_OPEN
     return GRIPPER_CLOSED
-
-
-def judge(plan, final_scene):
-    """Return (success, reason) for a plan's task on the final scene dict."""
-    task = parse(plan.sentence)
-    c = cube(final_scene, plan.moved)
-    p = np.array(c['position'])
-    touching = set(c['touching'])
-    tilt = tilt_deg(c['orientation'])
-    half = CUBE_SIZE / 2
-    if task.action == 'grasp':
-        if p[2] < GRASP_MIN_Z:
-            return False, f'{plan.moved} at {p[2]:.3f} m, below {GRASP_MIN_Z} m'
-        if not {'panda_leftfinger', 'panda_rightfinger'} <= touching:
-            return False, f'{plan.moved} not held by both fingers (touching {sorted(touching)})'
-        return True, 'held'
-    if touching & set(HAND):
-        return False, f'{plan.moved} still touches the hand'
-    if tilt > TILT_MAX_DEG:
-        return False, f'{plan.moved} tilted {tilt:.1f} deg'
-    if task.action == 'move':
-        d = float(np.hypot(*(p[:2] - np.array(plan.target))))
-        if d > MOVE_TOL:
-            return False, f'{plan.moved} {d * 100:.1f} cm from its target'
-        if abs(p[2] - half) > REST_TOL or 'table' not in touching:
-            return False, f'{plan.moved} not resting on the table (z {p[2]:.3f} m)'
-        return True, 'moved'
-    b = np.array(cube(final_scene, plan.base)['position'])
-    d = float(np.hypot(*(p[:2] - b[:2])))
-    if d > MOVE_TOL:
-        return False, f'{plan.moved} {d * 100:.1f} cm off {plan.base}'
-    if abs(p[2] - b[2] - CUBE_SIZE) > REST_TOL:
-        return False, f'{plan.moved} not resting on {plan.base} (dz {p[2] - b[2]:.3f} m)'
-    return True, 'stacked'
 
 
 def run_offline(sim, planner, sentence, seed, grid, T=DEFAULT_T, settle_steps=0, on_tick=None,
@@ -307,5 +258,5 @@ def run_offline(sim, planner, sentence, seed, grid, T=DEFAULT_T, settle_steps=0,
         k += 1
         if on_tick:
             on_tick(k)
-    ok, reason = judge(plan, sim.scene())
+    ok, reason = judge(plan.goal, sim.scene())
     return plan, ok, reason

@@ -8,12 +8,12 @@ Takes a sentence on ``/demo/command`` (``std_msgs/String``: ``grasp red``, or JS
    ``seed`` + the number of earlier commands of the same sentence (sentences sent with one
    seed share its scene, ``sim.layout``); a ``fep dataset`` demo is reproduced by sending the
    sentence, seed and grid of its marker as JSON;
-2. plans it (``demonstrator.Planner``, the planner ``fep dataset`` uses) from the latest
+2. plans it (``demonstrator.ScriptedPlanner``, the planner ``fep dataset`` uses) from the latest
    ``/sim/scene`` and sends the trajectory on ``/arm_controller/joint_trajectory``, stamped to
    start ``lead_s`` seconds later;
-3. publishes ``/task/episode`` markers (JSON, ``episode.episode_marker``): ``start`` at the
+3. publishes ``/task/episode`` markers (JSON, ``core.episode.episode_marker``): ``start`` at the
    trajectory's start and ``end`` (T - 1) / 10 Hz later, with ``success`` judged
-   (``demonstrator.judge``) from the scene observed then.  The markers lie ``MARKER_MARGIN_S``
+   (``success.judge``) from the scene observed then.  The markers lie ``MARKER_MARGIN_S``
    outside the motion so that the first and last frames fall between them.
 
 Unknown sentences, impossible scenes and a simulator that does not answer get a clear log line
@@ -26,7 +26,23 @@ import sys
 import threading
 import time
 
-from fep_language_robot.node_main import Param, declare_params, run_node
+from rcl_interfaces.srv import SetParameters
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from fep_language_robot.core.episode import GRIDS, episode_duration, episode_marker, marker_json
+from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.core.language import SentenceError, parse, shown
+from fep_language_robot.core.messages import trajectory_msg
+from fep_language_robot.core.node_main import Param, declare_params, run_node
+from fep_sim_bridge.demonstrator import PlanError, ScriptedPlanner
+from fep_sim_bridge.sim_client import SceneWatcher, lay_out
+from fep_sim_bridge.success import judge
 
 NAME = 'demonstrator_node'
 PARAMS = {
@@ -61,8 +77,6 @@ def parse_command(text, seed, grid, counts):
 
     Raises ``SentenceError`` for an unknown sentence, ``CommandError`` for bad JSON fields.
     """
-    from fep_language_robot.language import parse
-    from fep_sim_bridge.sim import GRIDS
     text = text.strip()
     if text.startswith('{'):
         try:
@@ -88,206 +102,137 @@ def parse_command(text, seed, grid, counts):
     return sentence, int(demo_seed), grid
 
 
-def make_node():
-    """Build the demonstrator node (rclpy must be initialised)."""
-    import numpy as np
-    from rcl_interfaces.srv import SetParameters
-    from rclpy.callback_groups import ReentrantCallbackGroup
-    from rclpy.node import Node
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from rclpy.time import Time
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import String
-    from std_srvs.srv import Trigger
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+class DemonstratorNode(Node):
+    """Perform the sentences of ``/demo/command`` one after another (see the module doc)."""
 
-    from fep_language_robot.joints import JOINT_NAMES
-    from fep_language_robot.language import SentenceError, shown
-    from fep_sim_bridge.demonstrator import PlanError, judge
-    from fep_sim_bridge.episode import episode_duration, episode_marker, marker_json
-    from fep_sim_bridge.sim import HOME
-    from fep_sim_bridge.sim_client import reset_sim, scene_matches, set_layout
+    def __init__(self):
+        super().__init__(NAME)
+        self.p = declare_params(self, PARAMS)
+        self.T = int(self.p['T'])
+        episode_duration(self.T)   # validates T
+        group = ReentrantCallbackGroup()
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.watcher = SceneWatcher()
+        self.create_subscription(String, '/sim/scene', self.on_scene, latched,
+                                 callback_group=group)
+        self.create_subscription(JointState, '/joint_states',
+                                 lambda m: self.watcher.on_joints(m.name, m.position), 10,
+                                 callback_group=group)
+        self.create_subscription(String, '/demo/command', self.on_command, 10,
+                                 callback_group=group)
+        self.pub_traj = self.create_publisher(JointTrajectory,
+                                              '/arm_controller/joint_trajectory', 10)
+        self.pub_episode = self.create_publisher(String, '/task/episode', 10)
+        sim = str(self.p['sim_node']).strip('/')
+        self.set_params = self.create_client(SetParameters, f'/{sim}/set_parameters',
+                                             callback_group=group)
+        self.reset = self.create_client(Trigger, '/sim/reset', callback_group=group)
+        self.counts = {}
+        self.commands = queue.Queue(MAX_QUEUE)
+        self.stopping = threading.Event()
+        self.worker = threading.Thread(target=self.work, name='demonstrator', daemon=True)
+        self.worker.start()
+        self.get_logger().info('waiting for sentences on /demo/command')
 
-    class DemonstratorNode(Node):
-        def __init__(self):
-            super().__init__(NAME)
-            self.p = declare_params(self, PARAMS)
-            self.T = int(self.p['T'])
-            episode_duration(self.T)   # validates T
-            group = ReentrantCallbackGroup()
-            latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.lock = threading.Lock()
-            self.scene, self.joints = None, None
-            self.scene_event = threading.Condition(self.lock)
-            self.create_subscription(String, '/sim/scene', self.on_scene, latched,
-                                     callback_group=group)
-            self.create_subscription(JointState, '/joint_states', self.on_joints, 10,
-                                     callback_group=group)
-            self.create_subscription(String, '/demo/command', self.on_command, 10,
-                                     callback_group=group)
-            self.pub_traj = self.create_publisher(JointTrajectory,
-                                                  '/arm_controller/joint_trajectory', 10)
-            self.pub_episode = self.create_publisher(String, '/task/episode', 10)
-            sim = str(self.p['sim_node']).strip('/')
-            self.set_params = self.create_client(SetParameters, f'/{sim}/set_parameters',
-                                                 callback_group=group)
-            self.reset = self.create_client(Trigger, '/sim/reset', callback_group=group)
-            self.counts = {}
-            self.commands = queue.Queue(MAX_QUEUE)
-            self.stopping = threading.Event()
-            self.worker = threading.Thread(target=self.work, name='demonstrator', daemon=True)
-            self.worker.start()
-            self.get_logger().info('waiting for sentences on /demo/command')
+    # -- callbacks (executor threads) --------------------------------------------------------
 
-        # -- callbacks (executor threads) ----------------------------------------------------
+    def on_scene(self, msg):
+        """Keep the latest scene."""
+        try:
+            self.watcher.on_scene(msg.data)
+        except ValueError as e:
+            self.get_logger().error(f'ignored {e}')
 
-        def on_scene(self, msg):
-            try:
-                scene = json.loads(msg.data)
-            except json.JSONDecodeError as e:
-                self.get_logger().error(f'ignored a /sim/scene that is not JSON: {e}')
-                return
-            with self.scene_event:
-                self.scene = scene
-                self.scene_event.notify_all()
+    def on_command(self, msg):
+        """Queue a command, or publish an error marker for one that cannot be performed."""
+        try:
+            sentence, seed, grid = parse_command(msg.data, int(self.p['seed']),
+                                                 str(self.p['grid']), self.counts)
+        except (SentenceError, CommandError) as e:
+            text = shown(msg.data, 200)      # a 100 kB command must not fill the logs
+            self.fail(text, None, None, f'unknown command "{text}": {e}')
+            return
+        try:
+            self.commands.put_nowait((sentence, seed, grid))
+        except queue.Full:
+            self.fail(sentence, seed, grid, f'{MAX_QUEUE} commands queued already')
+            return
+        self.get_logger().info(f'queued "{sentence}" (seed {seed}, grid {grid})')
 
-        def on_joints(self, msg):
-            pos = dict(zip(msg.name, msg.position))
-            if all(n in pos for n in JOINT_NAMES):
-                with self.lock:
-                    self.joints = np.array([pos[n] for n in JOINT_NAMES])
+    def fail(self, sentence, seed, grid, error):
+        """Log ``error`` and publish it as an ``error`` marker."""
+        self.get_logger().error(error)
+        self.publish_marker(episode_marker('error', sentence, seed, grid, {}, self.T,
+                                           success=False, reason=error, source='live',
+                                           error=error))
 
-        def on_command(self, msg):
-            try:
-                sentence, seed, grid = parse_command(msg.data, int(self.p['seed']),
-                                                     str(self.p['grid']), self.counts)
-            except (SentenceError, CommandError) as e:
-                text = shown(msg.data, 200)      # a 100 kB command must not fill the logs
-                self.fail(text, None, None, f'unknown command "{text}": {e}')
-                return
-            try:
-                self.commands.put_nowait((sentence, seed, grid))
-            except queue.Full:
-                self.fail(sentence, seed, grid, f'{MAX_QUEUE} commands queued already')
-                return
-            self.get_logger().info(f'queued "{sentence}" (seed {seed}, grid {grid})')
+    def publish_marker(self, marker):
+        """Publish an episode marker on ``/task/episode``."""
+        self.pub_episode.publish(String(data=marker_json(marker)))
 
-        def fail(self, sentence, seed, grid, error):
-            self.get_logger().error(error)
-            marker = episode_marker('error', sentence, seed, grid, {}, self.T, success=False,
-                                    reason=error, source='live', error=error)
-            self.pub_episode.publish(String(data=marker_json(marker)))
+    # -- the worker thread: one demo at a time -----------------------------------------------
 
-        # -- the worker thread: one demo at a time ------------------------------------------
-
-        def work(self):
-            from fep_sim_bridge.demonstrator import Planner
-            planner = Planner()    # its PyBullet connection belongs to this thread
-            try:
-                while not self.stopping.is_set():
-                    try:
-                        sentence, seed, grid = self.commands.get(timeout=0.2)
-                    except queue.Empty:
-                        continue
-                    try:
-                        self.perform(planner, sentence, seed, grid)
-                    except (CommandError, PlanError) as e:
-                        self.fail(sentence, seed, grid, f'"{sentence}" (seed {seed}): {e}')
-            finally:
-                planner.close()
-
-        def lay_out(self, sentence, seed, grid):
-            """Set the simulator's layout parameters, reset it and return the new scene."""
-            timeout = float(self.p['timeout_s'])
-            set_layout(self.set_params, seed, grid, sentence, timeout, CommandError)
-            with self.lock:
-                self.scene, self.joints = None, None
-            reset_sim(self.reset, timeout, CommandError)
-            return self.wait_scene(lambda s: scene_matches(s, seed, grid, sentence))
-
-        def wait_scene(self, ok):
-            timeout = float(self.p['timeout_s'])
-            with self.scene_event:
-                if not self.scene_event.wait_for(
-                        lambda: self.scene is not None and ok(self.scene), timeout):
-                    raise CommandError(f'no matching /sim/scene within {timeout} s')
-                return self.scene
-
-        def wait_home(self):
-            """Wait for joint states at the home pose (those from before a reset may linger)."""
-            tol = float(self.p['home_tolerance'])
-            deadline = time.monotonic() + HOME_WAIT_S
-            err = None
-            while time.monotonic() < deadline and not self.stopping.is_set():
-                with self.lock:
-                    joints = self.joints
-                if joints is not None:
-                    err = float(np.max(np.abs(joints - np.array(HOME))))
-                    if err <= tol:
-                        return
-                time.sleep(0.01)
-            if err is None:
-                raise CommandError('no /joint_states from the simulator')
-            raise CommandError(f'the arm is {err:.3f} from its home pose (tolerance {tol}); '
-                               'reset the simulator first')
-
-        def sleep_until(self, t_ns):
+    def work(self):
+        """Perform queued commands until the node closes."""
+        planner = ScriptedPlanner()    # its PyBullet connection belongs to this thread
+        try:
             while not self.stopping.is_set():
-                left = (t_ns - self.get_clock().now().nanoseconds) * 1e-9
-                if left <= 0:
-                    return
-                time.sleep(min(left, 0.05))
+                try:
+                    sentence, seed, grid = self.commands.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                try:
+                    self.perform(planner, sentence, seed, grid)
+                except (CommandError, PlanError) as e:
+                    self.fail(sentence, seed, grid, f'"{sentence}" (seed {seed}): {e}')
+        finally:
+            planner.close()
 
-        def perform(self, planner, sentence, seed, grid):
-            if bool(self.p['reset_sim']):
-                scene = self.lay_out(sentence, seed, grid)
-            else:
-                scene = self.wait_scene(lambda s: True)
-                seed, grid = scene['seed'], scene['grid']
-            self.wait_home()
-            plan = planner.plan(sentence, scene, self.T)
-            start_ns = self.get_clock().now().nanoseconds + int(float(self.p['lead_s']) * 1e9)
-            self.pub_traj.publish(trajectory_msg(plan, start_ns))
-            cells = plan.cells
-            margin = int(MARKER_MARGIN_S * 1e9)
-            self.sleep_until(start_ns - margin)
-            marker = episode_marker('start', sentence, seed, grid, cells, self.T,
-                                    source='live')
-            self.pub_episode.publish(String(data=marker_json(marker)))
-            self.get_logger().info(f'performing "{sentence}" (seed {seed}, grid {grid})')
-            self.sleep_until(start_ns + int(plan.duration * 1e9) + margin)
-            with self.lock:
-                final = self.scene
-            ok, reason = judge(plan, final)
-            marker = episode_marker('end', sentence, seed, grid, cells, self.T, success=ok,
-                                    reason=reason, source='live')
-            self.pub_episode.publish(String(data=marker_json(marker)))
-            log = self.get_logger().info if ok else self.get_logger().warn
-            log(f'"{sentence}" (seed {seed}): {"success" if ok else "failure"}: {reason}')
+    def sleep_until(self, t_ns):
+        """Sleep until the node's clock reads ``t_ns`` (or the node closes)."""
+        while not self.stopping.is_set():
+            left = (t_ns - self.get_clock().now().nanoseconds) * 1e-9
+            if left <= 0:
+                return
+            time.sleep(min(left, 0.05))
 
-        def close(self):
-            self.stopping.set()
-            self.worker.join(5.0)
+    def perform(self, planner, sentence, seed, grid):
+        """Lay out, plan, send and mark one demo; judge it from the scene at its end."""
+        timeout = float(self.p['timeout_s'])
+        if bool(self.p['reset_sim']):
+            scene = lay_out(self.set_params, self.reset, self.watcher, seed, grid, sentence,
+                            timeout, CommandError)
+        else:
+            scene = self.watcher.wait_scene(lambda s: True, timeout, CommandError)
+            seed, grid = scene['seed'], scene['grid']
+        self.watcher.wait_home(float(self.p['home_tolerance']), HOME_WAIT_S, CommandError,
+                               self.stopping)
+        plan = planner.plan(sentence, scene, self.T)
+        start_ns = self.get_clock().now().nanoseconds + int(float(self.p['lead_s']) * 1e9)
+        self.pub_traj.publish(trajectory_msg(JOINT_NAMES, plan.times, plan.positions,
+                                             start_ns))
+        margin = int(MARKER_MARGIN_S * 1e9)
+        self.sleep_until(start_ns - margin)
+        self.publish_marker(episode_marker('start', sentence, seed, grid, plan.cells, self.T,
+                                           source='live'))
+        self.get_logger().info(f'performing "{sentence}" (seed {seed}, grid {grid})')
+        self.sleep_until(start_ns + int(plan.duration * 1e9) + margin)
+        ok, reason = judge(plan.goal, self.watcher.scene)
+        self.publish_marker(episode_marker('end', sentence, seed, grid, plan.cells, self.T,
+                                           success=ok, reason=reason, source='live'))
+        log = self.get_logger().info if ok else self.get_logger().warn
+        log(f'"{sentence}" (seed {seed}): {"success" if ok else "failure"}: {reason}')
 
-    def trajectory_msg(plan, start_ns):
-        msg = JointTrajectory()
-        msg.header.stamp = Time(nanoseconds=start_ns).to_msg()
-        msg.joint_names = list(JOINT_NAMES)
-        for t, q in zip(plan.times, plan.positions):
-            pt = JointTrajectoryPoint()
-            pt.positions = [float(x) for x in q]
-            ns = int(round(float(t) * 1e9))
-            pt.time_from_start.sec, pt.time_from_start.nanosec = ns // 10**9, ns % 10**9
-            msg.points.append(pt)
-        return msg
-
-    return DemonstratorNode()
+    def close(self):
+        """Stop the worker thread."""
+        self.stopping.set()
+        self.worker.join(5.0)
 
 
 def main(argv=None):
     """Run the demonstrator node."""
-    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+    return run_node(DemonstratorNode, NAME, __doc__, PARAMS, argv)
 
 
 if __name__ == '__main__':

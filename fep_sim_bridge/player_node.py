@@ -19,8 +19,16 @@ import sys
 import threading
 import time
 
-from fep_language_robot.node_main import Param, ParamError, declare_params, run_node
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import QosDurability
+from rosgraph_msgs.msg import Clock
+
+from fep_language_robot.core.node_main import Param, ParamError, declare_params, run_node
 from fep_sim_bridge.bags import TOPIC_QOS, BagError, bag_summary, offered_qos, read_raw
+from fep_sim_bridge.recorder_node import message_class
+
 
 NAME = 'player_node'
 PARAMS = {
@@ -43,8 +51,6 @@ def replay_qos(topic, profiles, depth):
     ``profiles``: the recorded offers (rosbags ``Qos``); none: this project's ``TOPIC_QOS``.
     Transient local (with the recorded depth) only if every recorded publisher offered it.
     """
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from rosbags.interfaces import QosDurability
     if profiles:
         latched = all(p.durability == QosDurability.TRANSIENT_LOCAL for p in profiles)
         kept = max(int(p.depth) for p in profiles) or 1
@@ -89,85 +95,76 @@ class Playback:
         self.stopped.set()
 
 
-def make_node():
-    """Build the player node (rclpy must be initialised)."""
-    import rclpy
-    from rclpy.node import Node
+class PlayerNode(Node):
+    """Play a bag on its topics at its recorded pace (see the module doc)."""
 
-    from fep_sim_bridge.recorder_node import message_class
+    def __init__(self):
+        super().__init__(NAME)
+        p = declare_params(self, PARAMS)
+        if not p['bag']:
+            raise ParamError('parameter bag: set the bag to play (-p bag:=PATH)')
+        self.bag, self.loop = p['bag'], bool(p['loop'])
+        topics = [t for t in p['topics'] if t] or None
+        summary = bag_summary(self.bag)
+        if summary['report']['damaged']:
+            self.get_logger().warn(f'{self.bag} is damaged, playing what is intact: '
+                                   f'{summary["error"]}')
+        recorded = offered_qos(self.bag)
+        self.pubs = {}
+        for topic, info in summary['topics'].items():
+            if topics is None or topic in topics:
+                qos = replay_qos(topic, recorded.get(topic), int(p['depth']))
+                self.pubs[topic] = self.create_publisher(message_class(info['type']),
+                                                         topic, qos)
+        self.clock_pub = None
+        if p['publish_clock']:
+            self.clock_pub = self.create_publisher(Clock, '/clock', 10)
+        self.playback = Playback(self.bag, self.send, p['rate'], list(self.pubs))
+        self.get_logger().info(f'playing {self.bag} ({", ".join(self.pubs)}) at '
+                               f'{p["rate"]}x once every topic has a subscriber (at most '
+                               f'{p["wait_s"]} s) and {p["delay_s"]} s more')
+        self.thread = threading.Thread(target=self.run,
+                                       args=(float(p['wait_s']), float(p['delay_s'])),
+                                       daemon=True)
+        self.thread.start()
 
-    class PlayerNode(Node):
-        def __init__(self):
-            super().__init__(NAME)
-            p = declare_params(self, PARAMS)
-            if not p['bag']:
-                raise ParamError('parameter bag: set the bag to play (-p bag:=PATH)')
-            self.bag, self.loop = p['bag'], bool(p['loop'])
-            topics = [t for t in p['topics'] if t] or None
-            summary = bag_summary(self.bag)
-            if summary['report']['damaged']:
-                self.get_logger().warn(f'{self.bag} is damaged, playing what is intact: '
-                                       f'{summary["error"]}')
-            recorded = offered_qos(self.bag)
-            self.pubs = {}
-            for topic, info in summary['topics'].items():
-                if topics is None or topic in topics:
-                    qos = replay_qos(topic, recorded.get(topic), int(p['depth']))
-                    self.pubs[topic] = self.create_publisher(message_class(info['type']),
-                                                             topic, qos)
-            self.clock_pub = None
-            if p['publish_clock']:
-                from rosgraph_msgs.msg import Clock
-                self.clock_pub = self.create_publisher(Clock, '/clock', 10)
-            self.playback = Playback(self.bag, self.send, p['rate'], list(self.pubs))
-            self.get_logger().info(f'playing {self.bag} ({", ".join(self.pubs)}) at '
-                                   f'{p["rate"]}x once every topic has a subscriber (at most '
-                                   f'{p["wait_s"]} s) and {p["delay_s"]} s more')
-            self.thread = threading.Thread(target=self.run,
-                                           args=(float(p['wait_s']), float(p['delay_s'])),
-                                           daemon=True)
-            self.thread.start()
+    def send(self, topic, data, t_ns):
+        if self.clock_pub is not None:
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = t_ns // 10**9, t_ns % 10**9
+            self.clock_pub.publish(msg)
+        self.pubs[topic].publish(data)
 
-        def send(self, topic, data, t_ns):
-            if self.clock_pub is not None:
-                from rosgraph_msgs.msg import Clock
-                msg = Clock()
-                msg.clock.sec, msg.clock.nanosec = t_ns // 10**9, t_ns % 10**9
-                self.clock_pub.publish(msg)
-            self.pubs[topic].publish(data)
+    def unmatched(self):
+        return [t for t, pub in self.pubs.items() if pub.get_subscription_count() == 0]
 
-        def unmatched(self):
-            return [t for t, pub in self.pubs.items() if pub.get_subscription_count() == 0]
-
-        def run(self, wait, delay):
-            end = time.monotonic() + wait
-            while self.unmatched() and time.monotonic() < end:
-                if self.playback.stopped.wait(0.02):
-                    return
-            if self.unmatched():
-                self.get_logger().warn(f'no subscriber after {wait} s on '
-                                       f'{", ".join(self.unmatched())}; playing anyway')
-            if self.playback.stopped.wait(delay):
+    def run(self, wait, delay):
+        end = time.monotonic() + wait
+        while self.unmatched() and time.monotonic() < end:
+            if self.playback.stopped.wait(0.02):
                 return
-            while True:
-                self.playback.play()
-                if not self.loop or self.playback.stopped.is_set():
-                    break
-            self.get_logger().info(f'played {self.playback.count} messages')
-            if not self.playback.stopped.is_set():
-                time.sleep(0.2)  # let the last messages leave before shutting down
-                rclpy.try_shutdown(context=self.context)
+        if self.unmatched():
+            self.get_logger().warn(f'no subscriber after {wait} s on '
+                                   f'{", ".join(self.unmatched())}; playing anyway')
+        if self.playback.stopped.wait(delay):
+            return
+        while True:
+            self.playback.play()
+            if not self.loop or self.playback.stopped.is_set():
+                break
+        self.get_logger().info(f'played {self.playback.count} messages')
+        if not self.playback.stopped.is_set():
+            time.sleep(0.2)  # let the last messages leave before shutting down
+            rclpy.try_shutdown(context=self.context)
 
-        def close(self):
-            self.playback.stop()
-            self.thread.join(timeout=2.0)
-
-    return PlayerNode()
+    def close(self):
+        self.playback.stop()
+        self.thread.join(timeout=2.0)
 
 
 def main(argv=None):
     """Run the player node."""
-    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(BagError,))
+    return run_node(PlayerNode, NAME, __doc__, PARAMS, argv, fatal=(BagError,))
 
 
 if __name__ == '__main__':

@@ -10,12 +10,18 @@ Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written).
 """
 
 import importlib
+from pathlib import Path
 import sys
 import time
-from pathlib import Path
 
-from fep_language_robot.node_main import Param, declare_params, run_node, topic_problem
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                QosTime)
+
+from fep_language_robot.core.node_main import Param, declare_params, run_node, topic_problem
 from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagError, BagWriter, typestore
+
 
 NAME = 'recorder_node'
 PARAMS = {
@@ -47,7 +53,6 @@ def message_class(msgtype):
 
 def subscription_qos(publisher_qos, depth):
     """Return a QoS that matches every publisher: reliable, latched only if all of them are."""
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in publisher_qos)
     latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in publisher_qos)
     return QoSProfile(
@@ -58,8 +63,6 @@ def subscription_qos(publisher_qos, depth):
 
 def bag_qos(profiles):
     """Turn rclpy ``QoSProfile``s (the publishers' offers) into rosbags ``Qos`` for the bag."""
-    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                    QosReliability, QosTime)
 
     def policy(enum, value):
         try:
@@ -76,68 +79,64 @@ def bag_qos(profiles):
             for q in profiles]
 
 
-def make_node():
-    """Build the recorder node (rclpy must be initialised)."""
-    from rclpy.node import Node
+class RecorderNode(Node):
+    """Record the topics as they appear into one bag (see the module doc)."""
 
-    class RecorderNode(Node):
-        def __init__(self):
-            super().__init__(NAME)
-            p = declare_params(self, PARAMS)
-            self.path = Path(p['bag'] or default_bag_name())
-            self.depth = int(p['depth'])
-            self.pending = list(dict.fromkeys(p['topics']))
-            self.subs = {}
-            self.writer = BagWriter(self.path, topics={}, compress=bool(p['compress']),
-                                    chunk_bytes=int(p['chunk_bytes']),
-                                    flush_s=float(p['flush_s']))
-            self.create_timer(float(p['discovery_s']), self.discover)
-            self.create_timer(float(p['flush_s']), self.writer.flush)
-            self.get_logger().info(f'recording {", ".join(self.pending)} into {self.path}')
-            self.discover()
+    def __init__(self):
+        super().__init__(NAME)
+        p = declare_params(self, PARAMS)
+        self.path = Path(p['bag'] or default_bag_name())
+        self.depth = int(p['depth'])
+        self.pending = list(dict.fromkeys(p['topics']))
+        self.subs = {}
+        self.writer = BagWriter(self.path, topics={}, compress=bool(p['compress']),
+                                chunk_bytes=int(p['chunk_bytes']),
+                                flush_s=float(p['flush_s']))
+        self.create_timer(float(p['discovery_s']), self.discover)
+        self.create_timer(float(p['flush_s']), self.writer.flush)
+        self.get_logger().info(f'recording {", ".join(self.pending)} into {self.path}')
+        self.discover()
 
-        def discover(self):
-            """Subscribe to each pending topic that now has publishers."""
-            for topic in list(self.pending):
-                pubs = self.get_publishers_info_by_topic(topic)
-                if not pubs:
-                    continue
-                self.pending.remove(topic)
-                msgtype = pubs[0].topic_type
-                if msgtype not in typestore().types:
-                    self.get_logger().error(f'not recording {topic}: type {msgtype} is not a '
-                                            'Jazzy message type known to rosbags')
-                    continue
-                try:
-                    cls = message_class(msgtype)
-                except (ImportError, AttributeError, ValueError):
-                    self.get_logger().error(f'not recording {topic}: cannot import {msgtype}')
-                    continue
-                offered = [x.qos_profile for x in pubs]
-                qos = subscription_qos(offered, self.depth)
-                self.writer.add_topic(topic, msgtype, qos=bag_qos(offered))
-                self.subs[topic] = self.create_subscription(
-                    cls, topic, self.make_callback(topic, msgtype), qos, raw=True)
-                self.get_logger().info(f'recording {topic} ({msgtype}, '
-                                       f'{qos.reliability.name.lower()}, '
-                                       f'{qos.durability.name.lower()})')
+    def discover(self):
+        """Subscribe to each pending topic that now has publishers."""
+        for topic in list(self.pending):
+            pubs = self.get_publishers_info_by_topic(topic)
+            if not pubs:
+                continue
+            self.pending.remove(topic)
+            msgtype = pubs[0].topic_type
+            if msgtype not in typestore().types:
+                self.get_logger().error(f'not recording {topic}: type {msgtype} is not a '
+                                        'Jazzy message type known to rosbags')
+                continue
+            try:
+                cls = message_class(msgtype)
+            except (ImportError, AttributeError, ValueError):
+                self.get_logger().error(f'not recording {topic}: cannot import {msgtype}')
+                continue
+            offered = [x.qos_profile for x in pubs]
+            qos = subscription_qos(offered, self.depth)
+            self.writer.add_topic(topic, msgtype, qos=bag_qos(offered))
+            self.subs[topic] = self.create_subscription(
+                cls, topic, self.make_callback(topic, msgtype), qos, raw=True)
+            self.get_logger().info(f'recording {topic} ({msgtype}, '
+                                   f'{qos.reliability.name.lower()}, '
+                                   f'{qos.durability.name.lower()})')
 
-        def make_callback(self, topic, msgtype):
-            def callback(data):
-                self.writer.write_raw(topic, self.get_clock().now().nanoseconds, data, msgtype)
-            return callback
+    def make_callback(self, topic, msgtype):
+        def callback(data):
+            self.writer.write_raw(topic, self.get_clock().now().nanoseconds, data, msgtype)
+        return callback
 
-        def close(self):
-            """Finish the bag (called by run_node on shutdown)."""
-            self.writer.close()
-            self.get_logger().info(f'{self.writer.count} messages in {self.path}')
-
-    return RecorderNode()
+    def close(self):
+        """Finish the bag (called by run_node on shutdown)."""
+        self.writer.close()
+        self.get_logger().info(f'{self.writer.count} messages in {self.path}')
 
 
 def main(argv=None):
     """Run the recorder node."""
-    return run_node(make_node, NAME, __doc__, PARAMS, argv, fatal=(BagError,))
+    return run_node(RecorderNode, NAME, __doc__, PARAMS, argv, fatal=(BagError,))
 
 
 if __name__ == '__main__':

@@ -89,9 +89,10 @@ with quiet_stdout((1, 2)):
 import pybullet_data  # noqa: E402
 from pybullet_utils import bullet_client  # noqa: E402
 
-from fep_language_robot.atomic import write_text  # noqa: E402
-from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
-from fep_language_robot.language import NOUNS, parse  # noqa: E402
+from fep_language_robot.core.atomic import write_text  # noqa: E402
+from fep_language_robot.core.episode import GRIDS, scene_changed, scene_dict  # noqa: E402
+from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
+from fep_language_robot.core.language import NOUNS, parse  # noqa: E402
 
 PHYSICS_HZ = 240
 SOLVER_ITERATIONS = 50
@@ -111,7 +112,6 @@ COLOUR_RGBA = {'red': (0.9, 0.1, 0.1, 1.0), 'green': (0.1, 0.75, 0.15, 1.0),
                'yellow': (0.95, 0.85, 0.1, 1.0)}
 # Cube centres: cell centres of a grid over this rectangle (metres, robot frame).
 WORKSPACE = {'x': (0.38, 0.62), 'y': (-0.16, 0.16)}
-GRIDS = {'train': 10, 'test': 8}
 MIN_SPACING = 0.10
 MOVE_DISTANCE = 0.10
 DIRECTION_VECTORS = {'front': (1.0, 0.0), 'back': (-1.0, 0.0),
@@ -505,8 +505,7 @@ class ArmSim:
         return sorted(names)
 
     def scene(self):
-        """Return the scene as a JSON-able dict (see ``fep_sim_bridge.episode.scene_dict``)."""
-        from fep_sim_bridge.episode import scene_dict
+        """Return the scene as a JSON-able dict (see ``core.episode.scene_dict``)."""
         cubes = []
         for cid, body in self.cubes.items():
             p, q = self.client.getBasePositionAndOrientation(body)
@@ -522,7 +521,6 @@ class ArmSim:
         since ``last_scene`` (``episode.scene_changed``), else None; ``last`` is the scene to
         compare the next tick with.  Shared by ``sim_node`` and ``fep dataset``.
         """
-        from fep_sim_bridge.episode import scene_changed
         q, v = self.joint_state()
         rgb = self.render() if render else None
         scene = self.scene()

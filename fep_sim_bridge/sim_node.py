@@ -2,7 +2,7 @@
 
 Publishes ``/joint_states`` (``sensor_msgs/JointState``: the 6 joints by name, position and
 velocity) and ``/camera/image_raw`` (``sensor_msgs/Image`` rgb8 64x64, sensor-data QoS) at
-``rate`` Hz, and ``/sim/scene`` (``std_msgs/String`` JSON, see ``fep_sim_bridge.episode``;
+``rate`` Hz, and ``/sim/scene`` (``std_msgs/String`` JSON, see ``core.episode``;
 reliable, transient local so late subscribers get the last one) after every reset and at a
 tick whenever it changed.  Executes ``trajectory_msgs/JointTrajectory`` from
 ``/arm_controller/joint_trajectory`` as a joint trajectory controller does (positions
@@ -21,14 +21,27 @@ import sys
 import threading
 import time
 
-from fep_language_robot.node_main import Param, declare_params, run_node
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from fep_language_robot.core.episode import GRIDS, scene_json
+from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.core.language import SentenceError, parse
+from fep_language_robot.core.messages import image_msg, stamp
+from fep_language_robot.core.node_main import Param, declare_params, run_node
+from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, Trajectory, TrajectoryError
+
 
 NAME = 'sim_node'
 
 
 def task_problem(text):
     """Return why ``text`` is no task sentence (None for a sentence or empty)."""
-    from fep_language_robot.language import SentenceError, parse
     try:
         if text.strip():
             parse(text)
@@ -65,7 +78,6 @@ class SimLoop:
 
     def __init__(self, publish, rate=20.0, seed=0, grid='train', task=None, render=True,
                  log=None, clock=time.monotonic):
-        from fep_sim_bridge.sim import PHYSICS_HZ
         if not rate > 0:
             raise ValueError(f'rate must be > 0, got {rate}')
         self.publish, self.rate, self.render = publish, float(rate), render
@@ -116,7 +128,6 @@ class SimLoop:
         return scene
 
     def _run(self):
-        from fep_sim_bridge.sim import ArmSim
         try:
             self.sim = ArmSim()
             self.sim.reset(*self.first)
@@ -174,7 +185,6 @@ def trajectory_from_msg(msg):
 
     Raises ``TrajectoryError`` naming the problem.
     """
-    from fep_sim_bridge.sim import Trajectory, TrajectoryError
     if not msg.points:
         raise TrajectoryError('empty trajectory: no points')
     names = list(msg.joint_names)
@@ -188,124 +198,102 @@ def trajectory_from_msg(msg):
     return Trajectory(names, times, positions), (stamp or None)
 
 
-def make_node():
-    """Build the simulator node (rclpy must be initialised)."""
-    from rclpy.callback_groups import ReentrantCallbackGroup
-    from rclpy.node import Node
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-    from sensor_msgs.msg import Image, JointState
-    from std_msgs.msg import String
-    from std_srvs.srv import Trigger
-    from trajectory_msgs.msg import JointTrajectory
+class SimNode(Node):
+    """The simulator as a robot driver (see the module doc); ``SimLoop`` does the work."""
 
-    from fep_language_robot.joints import JOINT_NAMES
-    from fep_language_robot.language import SentenceError, parse
-    from fep_sim_bridge.episode import scene_json
-    from fep_sim_bridge.sim import TrajectoryError
+    def __init__(self):
+        super().__init__(NAME)
+        self.p = declare_params(self, PARAMS)
+        self.pub_joints = self.create_publisher(JointState, '/joint_states', 10)
+        self.pub_image = self.create_publisher(Image, '/camera/image_raw',
+                                               qos_profile_sensor_data)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub_scene = self.create_publisher(String, '/sim/scene', latched)
+        seed, grid, task = self.layout_params()
+        self.loop = SimLoop(self.on_tick, rate=float(self.p['rate']), seed=seed, grid=grid,
+                            task=task, render=bool(self.p['render']), log=self.log)
+        self.create_subscription(JointTrajectory, '/arm_controller/joint_trajectory',
+                                 self.on_trajectory, 10)
+        self.create_service(Trigger, '/sim/reset', self.on_reset,
+                            callback_group=ReentrantCallbackGroup())
+        self.get_logger().info(f'simulating at {self.p["rate"]} Hz: seed {seed}, grid '
+                               f'{grid}, task {task or "none"}')
 
-    class SimNode(Node):
-        def __init__(self):
-            super().__init__(NAME)
-            self.p = declare_params(self, PARAMS)
-            self.pub_joints = self.create_publisher(JointState, '/joint_states', 10)
-            self.pub_image = self.create_publisher(Image, '/camera/image_raw',
-                                                   qos_profile_sensor_data)
-            latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.pub_scene = self.create_publisher(String, '/sim/scene', latched)
+    def log(self, level, text):
+        getattr(self.get_logger(), level)(text)
+
+    def layout_params(self):
+        """Return (seed, grid, task) from the parameters; ValueError if one is bad."""
+        seed = int(self.get_parameter('seed').value)
+        grid = str(self.get_parameter('grid').value)
+        text = str(self.get_parameter('task').value).strip()
+        task = parse(text).sentence if text else None
+        if grid not in GRIDS:
+            raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
+        return seed, grid, task
+
+    def on_tick(self, q, v, rgb, scene):
+        if not self.context.ok():
+            return        # shutting down: the loop stops next
+        try:
+            self.publish_tick(q, v, rgb, scene)
+        except Exception:
+            if self.context.ok():
+                raise
+
+    def publish_tick(self, q, v, rgb, scene):
+        if scene is not None:
+            self.pub_scene.publish(String(data=scene_json(scene)))
+        if q is None:
+            return
+        now_ns = self.get_clock().now().nanoseconds
+        js = JointState()
+        js.header.stamp = stamp(now_ns)
+        js.name = list(JOINT_NAMES)
+        js.position = [float(x) for x in q]
+        js.velocity = [float(x) for x in v]
+        self.pub_joints.publish(js)
+        if rgb is not None:
+            self.pub_image.publish(image_msg(rgb, now_ns, str(self.p['frame_id'])))
+
+    def on_trajectory(self, msg):
+        try:
+            traj, stamp_ns = trajectory_from_msg(msg)
+        except (TrajectoryError, ValueError) as e:
+            self.get_logger().error(f'rejected trajectory: {e}')
+            return
+        start = None
+        if stamp_ns is not None:
+            ahead = (stamp_ns - self.get_clock().now().nanoseconds) * 1e-9
+            if ahead > 0:
+                start = self.loop.clock() + ahead
+        self.loop.follow(traj, start)
+        self.get_logger().info(f'following {len(traj.times)} points over '
+                               f'{traj.duration:.2f} s'
+                               + (f', starting in {ahead:.3f} s' if start else ''))
+
+    def on_reset(self, request, response):
+        try:
             seed, grid, task = self.layout_params()
-            self.loop = SimLoop(self.on_tick, rate=float(self.p['rate']), seed=seed, grid=grid,
-                                task=task, render=bool(self.p['render']), log=self.log)
-            self.create_subscription(JointTrajectory, '/arm_controller/joint_trajectory',
-                                     self.on_trajectory, 10)
-            self.create_service(Trigger, '/sim/reset', self.on_reset,
-                                callback_group=ReentrantCallbackGroup())
-            self.get_logger().info(f'simulating at {self.p["rate"]} Hz: seed {seed}, grid '
-                                   f'{grid}, task {task or "none"}')
-
-        def log(self, level, text):
-            getattr(self.get_logger(), level)(text)
-
-        def layout_params(self):
-            """Return (seed, grid, task) from the parameters; ValueError if one is bad."""
-            seed = int(self.get_parameter('seed').value)
-            grid = str(self.get_parameter('grid').value)
-            text = str(self.get_parameter('task').value).strip()
-            task = parse(text).sentence if text else None
-            from fep_sim_bridge.sim import GRIDS
-            if grid not in GRIDS:
-                raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
-            return seed, grid, task
-
-        def on_tick(self, q, v, rgb, scene):
-            if not self.context.ok():
-                return        # shutting down: the loop stops next
-            try:
-                self.publish_tick(q, v, rgb, scene)
-            except Exception:
-                if self.context.ok():
-                    raise
-
-        def publish_tick(self, q, v, rgb, scene):
-            if scene is not None:
-                self.pub_scene.publish(String(data=scene_json(scene)))
-            if q is None:
-                return
-            stamp = self.get_clock().now().to_msg()
-            js = JointState()
-            js.header.stamp = stamp
-            js.name = list(JOINT_NAMES)
-            js.position = [float(x) for x in q]
-            js.velocity = [float(x) for x in v]
-            self.pub_joints.publish(js)
-            if rgb is not None:
-                img = Image()
-                img.header.stamp = stamp
-                img.header.frame_id = str(self.p['frame_id'])
-                img.height, img.width = int(rgb.shape[0]), int(rgb.shape[1])
-                img.encoding, img.is_bigendian, img.step = 'rgb8', 0, int(rgb.shape[1]) * 3
-                img.data = rgb.tobytes()
-                self.pub_image.publish(img)
-
-        def on_trajectory(self, msg):
-            try:
-                traj, stamp_ns = trajectory_from_msg(msg)
-            except (TrajectoryError, ValueError) as e:
-                self.get_logger().error(f'rejected trajectory: {e}')
-                return
-            start = None
-            if stamp_ns is not None:
-                ahead = (stamp_ns - self.get_clock().now().nanoseconds) * 1e-9
-                if ahead > 0:
-                    start = self.loop.clock() + ahead
-            self.loop.follow(traj, start)
-            self.get_logger().info(f'following {len(traj.times)} points over '
-                                   f'{traj.duration:.2f} s'
-                                   + (f', starting in {ahead:.3f} s' if start else ''))
-
-        def on_reset(self, request, response):
-            try:
-                seed, grid, task = self.layout_params()
-                scene = self.loop.reset(seed, grid, task)
-            except (SentenceError, ValueError, RuntimeError, TimeoutError) as e:
-                response.success, response.message = False, f'reset failed: {e}'
-                self.get_logger().error(response.message)
-                return response
-            response.success = True
-            response.message = (f'seed {seed}, grid {grid}, task {task or "none"}: '
-                                + ', '.join(f'{c["id"]} {c["cell"]}' for c in scene['cubes']))
-            self.get_logger().info(f'reset: {response.message}')
+            scene = self.loop.reset(seed, grid, task)
+        except (SentenceError, ValueError, RuntimeError, TimeoutError) as e:
+            response.success, response.message = False, f'reset failed: {e}'
+            self.get_logger().error(response.message)
             return response
+        response.success = True
+        response.message = (f'seed {seed}, grid {grid}, task {task or "none"}: '
+                            + ', '.join(f'{c["id"]} {c["cell"]}' for c in scene['cubes']))
+        self.get_logger().info(f'reset: {response.message}')
+        return response
 
-        def close(self):
-            self.loop.stop()
-
-    return SimNode()
+    def close(self):
+        self.loop.stop()
 
 
 def main(argv=None):
     """Run the simulator node."""
-    return run_node(make_node, NAME, __doc__, PARAMS, argv)
+    return run_node(SimNode, NAME, __doc__, PARAMS, argv)
 
 
 if __name__ == '__main__':

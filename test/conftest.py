@@ -14,9 +14,9 @@ def sim():
 
 @pytest.fixture(scope='module')
 def planner():
-    """Return a demonstrator ``Planner``, shared by the tests of a module."""
-    from fep_sim_bridge.demonstrator import Planner
-    p = Planner()
+    """Return a demonstrator ``ScriptedPlanner``, shared by the tests of a module."""
+    from fep_sim_bridge.demonstrator import ScriptedPlanner
+    p = ScriptedPlanner()
     yield p
     p.close()
 

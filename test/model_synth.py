@@ -8,7 +8,7 @@ visual and the proprioceptive streams depend on the sentence and on the start st
 import torch
 
 from fep_language_robot.data import SequenceData
-from fep_language_robot.language import encode
+from fep_language_robot.core.language import encode
 
 SENTENCES = ('grasp red .', 'move green left .', 'put blue on yellow .', 'move yellow back .')
 COLOURS = {'red': (220, 40, 40), 'green': (40, 200, 60), 'blue': (40, 60, 220),

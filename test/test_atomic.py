@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from fep_language_robot.atomic import atomic_path, write_text
+from fep_language_robot.core.atomic import atomic_path, write_text
 
 
 def test_write_replaces_whole_file(tmp_path):

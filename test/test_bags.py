@@ -13,7 +13,7 @@ import pytest
 
 from fep_language_robot.data import (DatasetError, MIN_SPAN, RANGE_MARGIN, compute_joint_ranges,
                                      load_bags, sample_times)
-from fep_language_robot.joints import JOINT_NAMES, denormalise
+from fep_language_robot.core.joints import JOINT_NAMES, denormalise
 from fep_sim_bridge import bags
 
 ROOT = Path(__file__).resolve().parents[1]

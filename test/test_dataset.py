@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fep_language_robot.joints import JOINT_NAMES
-from fep_sim_bridge.bags import TOPIC_TYPES, bag_summary, pair_episodes, parse_marker, \
-    read_messages
+from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.core.episode import parse_marker
+from fep_sim_bridge.bags import TOPIC_TYPES, bag_summary, pair_episodes, read_messages
 from fep_sim_bridge.dataset import DemoRunner, generate
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,12 +4,13 @@ the success test's thresholds one at a time."""
 import numpy as np
 import pytest
 
-from fep_language_robot.joints import JOINT_LIMITS
-from fep_language_robot.language import ALL_TASKS
-from fep_sim_bridge.demonstrator import (GRASP_MIN_Z, MOVE_TOL, REST_TOL, TILT_MAX_DEG, Plan,
-                                         PlanError, Planner, judge, phase_table, run_offline)
-from fep_sim_bridge.episode import episode_duration
-from fep_sim_bridge.sim import CUBE_SIZE, HOME
+from fep_language_robot.core.episode import episode_duration
+from fep_language_robot.core.joints import JOINT_LIMITS
+from fep_language_robot.core.language import ALL_TASKS
+from fep_sim_bridge.demonstrator import PlanError, ScriptedPlanner, phase_table, run_offline
+from fep_sim_bridge.sim import CUBE_SIZE, HOME, MOVE_DISTANCE
+from fep_sim_bridge.success import (GRASP_MIN_Z, MOVE_TOL, REST_TOL, TILT_MAX_DEG, Goal, judge,
+                                    task_goal)
 
 
 @pytest.mark.slow
@@ -47,10 +48,24 @@ def test_judge_rejects_a_demo_that_did_not_happen(sim, planner):
         sim.step(10)
         scene = sim.scene()
         plan = planner.plan(sentence, scene)
-        ok, reason = judge(plan, scene)           # the arm never moved
+        ok, reason = judge(plan.goal, scene)      # the arm never moved
         assert not ok and reason
     plan = planner.plan('grasp red', scene)
-    assert str(GRASP_MIN_Z) in judge(plan, scene)[1]
+    assert str(GRASP_MIN_Z) in judge(plan.goal, scene)[1]
+
+
+def test_goal_comes_from_the_sentence_and_the_scene(sim):
+    # No planner: the goal is read off the start scene (what demo and evaluate judge with).
+    sim.reset(1, 'train', 'put blue on blue')
+    scene = sim.scene()
+    red = next(c for c in scene['cubes'] if c['id'] == 'red')['position']
+    assert task_goal('move red left', scene) == Goal('move red left .', 'red',
+                                                     (red[0], red[1] + MOVE_DISTANCE))
+    assert task_goal('put blue on blue', scene) == Goal('put blue on blue .', 'blue', None,
+                                                        'blue2')
+    assert task_goal('grasp red', scene) == Goal('grasp red .', 'red')
+    with pytest.raises(KeyError, match='no cube "green2"'):
+        task_goal('put green on green', scene)
 
 
 def test_plan_errors_name_the_problem(sim, planner):
@@ -66,7 +81,7 @@ def test_plan_errors_name_the_problem(sim, planner):
 def test_same_scene_gives_the_same_plan(sim, planner):
     sim.reset(3, 'test', 'put yellow on green')
     a = planner.plan('put yellow on green', sim.scene())
-    other = Planner()
+    other = ScriptedPlanner()
     try:
         b = other.plan('put yellow on green', sim.scene())
     finally:
@@ -100,12 +115,10 @@ def final_scene(position, orientation=LEVEL, touching=('table',)):
             'cubes': cubes}
 
 
-def hand_plan(sentence):
-    """A plan with only what ``judge`` reads: the sentence, the moved cube, target and base."""
+def hand_goal(sentence):
+    """The goal ``judge`` reads: the sentence, the moved cube, target and base."""
     verb = sentence.split()[0]
-    return Plan(sentence=sentence, seed=0, grid='train', cells={}, T=50,
-                times=np.zeros(1), positions=np.zeros((1, 6)), moved='red',
-                target=TARGET_XY if verb == 'move' else None,
+    return Goal(sentence=sentence, moved='red', target=TARGET_XY if verb == 'move' else None,
                 base='blue' if verb == 'put' else None)
 
 
@@ -154,5 +167,5 @@ THRESHOLD_CASES = [
                          THRESHOLD_CASES)
 def test_success_thresholds_one_at_a_time(sentence, position, orientation, touching, ok,
                                           reason):
-    got, why = judge(hand_plan(sentence), final_scene(position, orientation, touching))
+    got, why = judge(hand_goal(sentence), final_scene(position, orientation, touching))
     assert got is ok and reason in why, why

@@ -16,8 +16,8 @@ import torch
 
 from fep_language_robot.inference import (CheckpointError, Describer, Planner,
                                           default_checkpoint)
-from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES, denormalise
-from fep_language_robot.language import SentenceError, VOCAB
+from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES, denormalise
+from fep_language_robot.core.language import SentenceError, VOCAB
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_synth import make_data  # noqa: E402
@@ -160,7 +160,7 @@ def test_early_stop_per_goal_keeps_batch_equal_to_alone(trained):
 def _old_planner_losses(planner, goal, frames0, q0):
     """The planning loop before issue 9, kept as the reference: zeros, all iterations."""
     import torch
-    from fep_language_robot.language import encode, parse
+    from fep_language_robot.core.language import encode, parse
     from fep_language_robot.model import loss as L
     cfg, k, model = planner.cfg, planner.samples, planner.model
     _, x0 = planner._frames(frames0)
@@ -203,7 +203,7 @@ def test_model_start_is_the_prior_and_the_fitted_trained_pb(trained):
     """start='model': PB from the table's mean PB of the sentence, refitted; A at the prior."""
     import torch
     from fep_language_robot.model import loss as L
-    from fep_language_robot.language import encode, parse
+    from fep_language_robot.core.language import encode, parse
     path, data = trained
     new = Planner(path, device='cpu')
     old = Planner(path, device='cpu', start='zero', patience=0)

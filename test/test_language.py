@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fep_language_robot import language as L
+from fep_language_robot.core import language as L
 
 
 def test_grid_has_40_cells_and_20_word_vocabulary():

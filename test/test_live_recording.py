@@ -17,8 +17,9 @@ import time
 import numpy as np
 import pytest
 
+from fep_language_robot.core.episode import parse_marker
+from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES
 from fep_language_robot.data import load_bags
-from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
 from fep_sim_bridge import bags
 from ros_helpers import ROOT, Probe, start_node, stop
 
@@ -91,7 +92,7 @@ def episode_joints(bag, k):
     markers, joints = [], []
     for topic, t, msg in bags.read_messages(bag, ['/task/episode', '/joint_states']):
         if topic == '/task/episode':
-            marker = bags.parse_marker(msg.data)
+            marker = parse_marker(msg.data)
             if marker is not None:
                 markers.append((t, marker))
         else:

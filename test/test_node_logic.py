@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import yaml
 
-from fep_language_robot import describer_node, planner_node, ros_msgs
-from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot import describer_node, planner_node
+from fep_language_robot.core import messages
+from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.observations import ObservationBuffer, SilentTopicError, WindowError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,14 +148,14 @@ def test_goal_intake_statuses():
     assert intake.receive('grasp green') is None
     assert sent[-1]['stage'] == 'queue' and 'rejected' in sent[-1]['reason']
     assert [s['goal_id'] for s in sent] == [1, 2, 3, 4]
-    json.loads(ros_msgs.status_json(sent[-1]))
+    json.loads(messages.status_json(sent[-1]))
     assert intake.receive('grasp ' + 'red ' * 25000) is None     # a 100 kB sentence
-    text = ros_msgs.status_json(sent[-1])
+    text = messages.status_json(sent[-1])
     assert len(text) < 600 and '(100006 characters)' in text
 
 
 def test_plan_points_are_clipped_to_what_the_controller_accepts():
-    from fep_language_robot.joints import JOINT_LIMITS, JOINT_NAMES
+    from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES
     from fep_sim_bridge.sim import Trajectory
     joints = np.tile(JOINT_LIMITS.mean(axis=1), (50, 1))
     joints[0, 5] = 0.0407          # an observed start: the finger a little past its 0.04 m
@@ -167,7 +168,7 @@ def test_plan_points_are_clipped_to_what_the_controller_accepts():
 
 
 def test_plan_points_and_message_fields():
-    from fep_language_robot.joints import JOINT_LIMITS
+    from fep_language_robot.core.joints import JOINT_LIMITS
     lo, hi = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
     joints = lo + (hi - lo) * np.linspace(0, 1, 50 * 6).reshape(50, 6)
     plan = SimpleNamespace(joints=joints, dt=0.1)
@@ -175,15 +176,21 @@ def test_plan_points_and_message_fields():
     assert len(points) == 50 and points[0] == (0.0, joints[0].tolist())
     times = [t for t, _ in points]
     assert times[-1] == pytest.approx(4.9) and np.all(np.diff(times) > 0)
-    ns = [ros_msgs.seconds_ns(t) for t in times]
+    ns = [messages.seconds_ns(t) for t in times]
     assert ns[:3] == [0, 100 * MS, 200 * MS] and ns[-1] == 4900 * MS
-    assert ros_msgs.time_fields(1_700_000_000_123_456_789) == (1_700_000_000, 123_456_789)
+    assert messages.time_fields(1_700_000_000_123_456_789) == (1_700_000_000, 123_456_789)
     img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
-    f = ros_msgs.image_fields(img)
-    assert (f['height'], f['width'], f['step'], f['encoding']) == (4, 5, 15, 'rgb8')
-    assert f['data'] == img.tobytes()
+    m = messages.image_msg(img, 1_700_000_000_123_456_789, 'imagined')
+    assert (m.height, m.width, m.step, m.encoding) == (4, 5, 15, 'rgb8')
+    assert bytes(m.data) == img.tobytes() and m.header.frame_id == 'imagined'
+    assert (m.header.stamp.sec, m.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
     with pytest.raises(ValueError):
-        ros_msgs.image_fields(np.zeros((4, 4), np.uint8))
+        messages.image_msg(np.zeros((4, 4), np.uint8), 0)
+    traj = messages.trajectory_msg(['a', 'b'], times[:2], [[1, 2], [3, 4]], 5 * 10**9 + 7)
+    assert list(traj.joint_names) == ['a', 'b'] and traj.header.stamp.sec == 5
+    assert traj.header.stamp.nanosec == 7 and list(traj.points[1].positions) == [3.0, 4.0]
+    d = traj.points[1].time_from_start
+    assert (d.sec, d.nanosec) == (0, 100 * MS)
 
 
 def test_worker_reports_the_silent_topic_and_waits_for_execution():
@@ -303,9 +310,9 @@ def test_params_yaml_matches_the_declared_parameters(name):
 
 
 def test_param_problems_name_the_reason():
-    from fep_language_robot.node_main import Param, unknown_overrides
+    from fep_language_robot.core.node_main import Param, unknown_overrides
     from fep_sim_bridge import sim_node
-    from fep_sim_bridge.sim import GRIDS
+    from fep_language_robot.core.episode import GRIDS
     assert sim_node.PARAMS['grid'].choices == tuple(GRIDS)
     assert 'must be in [0.1, 1000.0], got 0.0' in sim_node.PARAMS['rate'].problem(0.0)
     assert 'must be one of train, test' in sim_node.PARAMS['grid'].problem('moon')
@@ -371,7 +378,7 @@ def test_demo_montage_and_table(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_run_node_reports_fatal_errors_with_exit_status_1(capsys):
-    from fep_language_robot.node_main import run_node
+    from fep_language_robot.core.node_main import run_node
 
     def bad_node():
         raise FileNotFoundError('no checkpoint at x.pt')

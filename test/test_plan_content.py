@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from fep_language_robot.inference import Describer, Planner
-from fep_language_robot.joints import denormalise
+from fep_language_robot.core.joints import denormalise
 from fep_language_robot.model.config import load_config
 from fep_language_robot.train import train
 

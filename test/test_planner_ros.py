@@ -12,7 +12,7 @@ import os
 import numpy as np
 import pytest
 
-from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.core.joints import JOINT_NAMES
 from ros_helpers import DOMAIN, Probe, start_node, stop
 
 TINY_T = 10

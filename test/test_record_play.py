@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.core.joints import JOINT_NAMES
 from fep_sim_bridge import bags
 from ros_helpers import start_node, stop
 

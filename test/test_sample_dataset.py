@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fep_language_robot.language import ALL_TASKS
+from fep_language_robot.core.language import ALL_TASKS
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / 'bags' / 'sample'
@@ -33,7 +33,7 @@ def test_fep_inspect_lists_40_successful_episodes():
 def test_sample_loads_and_matches_the_generator(tmp_path):
     from fep_language_robot.data import load_bags
     from fep_sim_bridge import bags
-    from fep_sim_bridge.episode import GRIPPER_SEMANTICS
+    from fep_language_robot.core.episode import GRIPPER_SEMANTICS
     from fep_sim_bridge.sim import five_cubes
     data = load_bags(SAMPLE)
     assert data.frames.shape == (40, 50, 3, 64, 64) and data.joints.shape == (40, 50, 6)

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from fep_language_robot.joints import JOINT_NAMES
-from fep_language_robot.language import ALL_TASKS, parse
-from fep_sim_bridge.sim import (CUBE_SIZE, GRIDS, HOME, IMAGE_SIZE, MIN_SPACING, PHYSICS_HZ,
+from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.core.language import ALL_TASKS, parse
+from fep_language_robot.core.episode import GRIDS
+from fep_sim_bridge.sim import (CUBE_SIZE, HOME, IMAGE_SIZE, MIN_SPACING, PHYSICS_HZ,
                                 ArmSim, Trajectory, TrajectoryError, five_cubes, grid_positions,
                                 in_workspace, layout, move_target, shares_scene, task_fits)
 
@@ -95,7 +96,7 @@ def test_coupled_fingers_stay_symmetric_while_a_cube_is_carried(sim, planner):
     # The recorded gripper value is the commanded opening: closed while carrying.
     assert max(commands) == 0.0
     red = next(c for c in sim.scene()['cubes'] if c['id'] == 'red')
-    assert np.hypot(*(np.array(red['position'][:2]) - plan.target)) < 0.01
+    assert np.hypot(*(np.array(red['position'][:2]) - plan.goal.target)) < 0.01
 
 
 def test_directions_are_in_the_robot_frame():

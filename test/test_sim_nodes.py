@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from fep_language_robot.joints import JOINT_NAMES
+from fep_language_robot.core.joints import JOINT_NAMES
 from ros_helpers import start_node, stop
 
 pytestmark = pytest.mark.ros

@@ -1,4 +1,9 @@
-"""The free energy of equation 31, each term returned separately.
+"""The three free energies, each term returned separately with the total.
+
+- ``free_energy``: training, equation 31 (every modality, the network's weights learn);
+- ``goal_free_energy``: planning, equation 29 (the goal sentence, binding and complexity);
+- ``observation_free_energy``: description, equation 30 (the observed frames and joints,
+  binding and complexity).
 
 Reductions (the paper writes sums without saying over what; these are the choices, all summed over
 the rollout steps and averaged over the batch):
@@ -15,7 +20,9 @@ the rollout steps and averaged over the batch):
 - kl: sum over z of KL(q || p) at each step, weighted by ``w_first`` at step 1 and ``w`` after
   (true Gaussian KL with standard deviations; the authors' code mixed variances and stds).
 
-``total`` is vision_weight * L_v + joint_weight * L_m + language_weight * L_S + L_pb + kl.
+``total`` is vision_weight * L_v + joint_weight * L_m + language_weight * L_S + L_pb + kl
+(eq. 31), language_weight * L_S + L_pb + kl (eq. 29), vision_weight * L_v + joint_weight * L_m
++ L_pb + kl (eq. 30; plain MSE, without the focal weighting, which is a training aid).
 """
 
 import torch
@@ -118,3 +125,36 @@ def free_energy(cfg, out, frames, codes, words, pb, focal=True, batch_total=None
     terms['total'] = (cfg.vision_weight * terms['vision'] + cfg.joint_weight * terms['joints']
                       + cfg.language_weight * terms['language'] + terms['binding'] + terms['kl'])
     return terms
+
+
+def _total(terms, reduce):
+    """Return ``terms`` reduced by ``reduce`` (None: as they are) with their sum as ``total``."""
+    if reduce is not None:
+        terms = {k: reduce(v) for k, v in terms.items()}
+    total = None
+    for v in terms.values():
+        total = v if total is None else total + v
+    return dict(terms, total=total)
+
+
+def goal_free_energy(cfg, out, words, pb, reduce=None):
+    """Return the planner's free energy (eq. 29) per sequence: its weighted terms and ``total``.
+
+    ``out``: a ``Rollout``; ``words`` (B, 5) the goal sentence; ``pb`` (B, pb_dim).
+    ``reduce``: applied to each term (B,) before the total (e.g. a mean over samples).
+    """
+    return _total({'language': cfg.language_weight * language_error(out.word_logits, words),
+                   'binding': cfg.k * binding_error(out.pb_tilde, pb),
+                   'kl': kl_term(out, cfg.w, cfg.w_first)}, reduce)
+
+
+def observation_free_energy(cfg, out, frames, codes, pb, reduce=None):
+    """Return the describer's free energy (eq. 30) per sequence: its weighted terms and ``total``.
+
+    ``frames`` (B, S, 3, N, N) the observed frames 1..S in [-1, 1]; ``codes`` (B, S, J, R) their
+    joint codes; ``pb`` (B, pb_dim); ``reduce`` as in ``goal_free_energy``.
+    """
+    return _total({'vision': cfg.vision_weight * vision_error(out.frames, frames),
+                   'joints': cfg.joint_weight * joint_error(out.joint_logp, codes),
+                   'binding': cfg.k * binding_error(out.pb_tilde, pb),
+                   'kl': kl_term(out, cfg.w, cfg.w_first)}, reduce)

@@ -1,4 +1,4 @@
-"""The one place where scene and episode JSON are built, shared by the nodes and ``fep dataset``.
+"""The one place where scene and episode JSON are built and read, shared by nodes and tools.
 
 Scene (``/sim/scene``, ``std_msgs/String``), from ``scene_dict``::
 
@@ -31,8 +31,10 @@ import json
 
 import numpy as np
 
-from fep_language_robot.language import parse
+from fep_language_robot.core.language import parse
 
+# The scene grids: cube centres on the cells of a 10x10 (train) or 8x8 (test) grid.
+GRIDS = {'train': 10, 'test': 8}
 # The data rate of datasets and the default number of frames per demo (issue conventions).
 DATA_RATE_HZ = 10.0
 DEFAULT_T = 50
@@ -58,8 +60,6 @@ def episode_duration(T=DEFAULT_T):
 
 def scene_dict(seed, grid, task, time, cubes):
     """Build the scene dict (see the module docstring) from the simulator's cube list."""
-    from fep_sim_bridge.sim import GRIDS
-
     def r(v):
         return [round(float(x), SCENE_DECIMALS) for x in v]
     return {'seed': int(seed), 'grid': grid, 'grid_size': GRIDS[grid],
@@ -116,6 +116,17 @@ def episode_marker(phase, sentence, seed, grid, cells, T=DEFAULT_T, success=None
 def marker_json(marker):
     """Serialise an episode marker to the text of a ``/task/episode`` message."""
     return json.dumps(marker, sort_keys=True)
+
+
+def parse_marker(text):
+    """Parse an ``/task/episode`` marker (JSON with at least ``phase``); None if it is not one."""
+    try:
+        marker = json.loads(text)
+    except (json.JSONDecodeError, TypeError):
+        return None
+    if not isinstance(marker, dict) or marker.get('phase') not in ('start', 'end'):
+        return None
+    return marker
 
 
 def check_gripper(marker):

@@ -18,7 +18,8 @@ from fep_language_robot.core.atomic import write_text
 from fep_language_robot.data import load_bags
 from fep_language_robot.model.config import load_config
 from fep_language_robot.probe import format_report, probe
-from fep_language_robot.train import read_metrics, train
+from fep_language_robot.train import train
+from fep_language_robot.training.metrics import read_metrics
 from fep_sim_bridge.dataset import generate
 
 SENTENCES = ('grasp red', 'grasp green', 'grasp blue', 'grasp yellow')

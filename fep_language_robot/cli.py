@@ -136,7 +136,7 @@ def cmd_train(args):
 
 def cmd_bench_train(args):
     """Time training steps and print seconds per sequence and peak memory."""
-    from fep_language_robot.train import bench_train, format_bench
+    from fep_language_robot.training.bench import bench_train, format_bench
     r = bench_train(_config(args), args.batch, steps=args.steps)
     print(json.dumps(r) if args.json else format_bench(r))
 
@@ -170,7 +170,7 @@ def cmd_bench_yardstick(args):
     from fep_language_robot.bench_yardstick import format_result, yardstick
     from fep_language_robot.data import DatasetError
     from fep_language_robot.model.config import ConfigError, parse_overrides
-    from fep_language_robot.train import TrainError
+    from fep_language_robot.training.checks import TrainError
     if args.epochs < 1:
         raise CliError(f'--epochs must be at least 1, got {args.epochs}')
     try:

@@ -1,5 +1,6 @@
-# A small model of the paper's structure for this 2-core CPU.  Keys: see
-# fep_language_robot/model/config.py; override any of them with --set key=value.
+# A small model of the paper's structure for this 2-core CPU: paper.yaml with only the keys
+# below changed.  Keys: see fep_language_robot/model/config.py; override any of them with
+# --set key=value.
 #
 # Sized by measurement on the shared 2-core CPU (torch 2.13 CPU build, 1 thread, load 2-3 from
 # other jobs), `fep bench train --preset cpu --batch 20`:
@@ -29,33 +30,26 @@
 #   keypoints: soft-argmax positions of the visual maps into the proprioceptive layers;
 #   batch 10, lr 3e-3: more updates per epoch (the joint loss stays at the mean trajectory for
 #   about 500 updates before the scene and the sentence start to shape it).
+base: paper
 obs_ratio: 0.0
 pb_drive: true
 pb_per_sentence: true
 pb_init_std: 1.0
 use_attention: false
 keypoints: true
-T: 50
-image_size: 64
-glimpse_size: 40
 vision_channels: [4, 8, 8]
 kernel: 3
 deconv_kernel: 4
 conv_mode: fused
 proprio_units: [64, 64, 32]
-n_ref: 10
 readout_hidden: 64
 d_dim: 64
 z_dim: 10
 tau: 10.0
-lang_units: 40
-pb_dim: 10
-w: 0.05
 k: 1.0
 epochs: 50
 batch_size: 10
 lr: 3.0e-3
 lr_table: 3.0e-2
-grad_clip: 0.2
 checkpoint_every: 5
 num_threads: 1

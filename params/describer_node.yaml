@@ -1,7 +1,7 @@
 # describer_node: describe the last behaviour with a sentence.
 /**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
-    checkpoint: ''          # empty: the shipped fep_language_robot/pretrained/checkpoint.pt
+    checkpoint: ''          # empty: the checkpoint shipped in the package (inference.default_checkpoint)
     iterations: 50          # inference iterations per description
     samples: 5              # stochastic samples per iteration, one batch
     device: auto            # auto, cpu, cuda, cuda:N

@@ -1,7 +1,7 @@
 # planner_node: plan a joint trajectory and imagined frames from a goal sentence.
 /**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
-    checkpoint: ''          # empty: the shipped fep_language_robot/pretrained/checkpoint.pt
+    checkpoint: ''          # empty: the checkpoint shipped in the package (inference.default_checkpoint)
     execute: true           # also send each plan to /arm_controller/joint_trajectory
     iterations: 50          # planning iterations per goal
     samples: 5              # stochastic samples per iteration, one batch

@@ -131,7 +131,7 @@ def test_splits_select_sentences_not_scenes(bag):
     """A1 seed 0 holds out "grasp blue": its demo goes, its scene's other sentences stay."""
     from fep_language_robot.data import load_bags
     from fep_language_robot.splits import make_split
-    from fep_language_robot.train import select_split
+    from fep_language_robot.training.checks import select_split
     out, _ = bag
     data = load_bags([out])
     assert 'grasp blue .' in [t.sentence for t in make_split('A1', 0).test]

@@ -1,12 +1,17 @@
 """The free-energy model: shapes, gradients, ablations, rollout modes and configuration."""
 
+from pathlib import Path
+
 import pytest
 import torch
+import yaml
 
 from fep_language_robot.model.attention import Attention, VWM2Transform
 from fep_language_robot.model.config import ConfigError, load_config, parse_overrides
 from fep_language_robot.model.loss import TERMS, free_energy, gaussian_kl
 from fep_language_robot.model.network import Model, to_model_frames, to_uint8_frames
+
+ROOT = Path(__file__).resolve().parents[1]
 
 T = 6
 TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
@@ -209,6 +214,12 @@ def test_config_presets_overrides_and_errors():
     assert (paper.grad_clip, paper.epochs) == (0.2, 5000)
     assert (paper.d_dim, paper.z_dim, paper.lang_units, paper.pb_dim) == (256, 20, 40, 10)
     assert paper.vision_channels == [16, 32, 64] and paper.proprio_units == [256, 128, 64]
+    cpu = yaml.safe_load((ROOT / 'params' / 'cpu.yaml').read_text())
+    assert cpu.pop('base') == 'paper'   # an overlay: only the keys that differ from paper.yaml
+    same = {k: v for k, v in cpu.items() if getattr(paper, k) == v}
+    assert not same, f'cpu.yaml repeats paper values: {same}'
+    assert {k: getattr(load_config('cpu'), k) for k in cpu} == cpu
+    assert load_config('cpu').T == paper.T == 50 and load_config('cpu').n_ref == 10
     cfg = load_config('cpu', ['w=0.1', 'vision_channels=[2, 4, 4]', 'use_vwm1=false', 'tau=5'])
     assert cfg.w == 0.1 and cfg.vision_channels == [2, 4, 4] and cfg.use_vwm1 is False
     assert isinstance(cfg.tau, float)

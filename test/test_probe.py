@@ -8,7 +8,7 @@ from fep_language_robot.checkpoint import atomic_save, make_checkpoint
 from fep_language_robot.model.config import load_config
 from fep_language_robot.model.network import Model
 from fep_language_robot.probe import format_report, probe
-from fep_language_robot.train import init_table
+from fep_language_robot.training.table import init_table
 
 TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'num_threads': 1,

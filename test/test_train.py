@@ -13,7 +13,8 @@ from model_synth import make_data
 
 from fep_language_robot.checkpoint import export_checkpoint, load_checkpoint, read_checkpoint
 from fep_language_robot.model.config import load_config
-from fep_language_robot.train import TrainError, check_data, train
+from fep_language_robot.train import train
+from fep_language_robot.training.checks import TrainError, check_data
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / 'bags' / 'sample'
@@ -255,7 +256,7 @@ def test_ddp_two_processes_match_one_process(tmp_path):
 @pytest.mark.timeout(120)
 def test_one_pb_per_sentence_stays_tied_and_apart(tmp_path):
     """pb_per_sentence: the sequences of a sentence share one PB row through training."""
-    from fep_language_robot.train import sentence_groups, tie_pb_grads
+    from fep_language_robot.training.table import sentence_groups, tie_pb_grads
     data = make_data(6, 5, seed=2, sentences=('grasp red .', 'grasp blue .'))
     cfg = load_config('cpu', dict(TINY, pb_per_sentence=True, pb_init_std=1.0, batch_size=2))
     train(data, cfg, str(tmp_path / 'run'), epochs=3, progress=False)

@@ -221,14 +221,30 @@ def parse_overrides(items):
     return out
 
 
-def load_config(preset='paper', overrides=None):
-    """Read ``params/<preset>.yaml`` and apply ``overrides`` (a dict or ``key=value`` strings)."""
+def preset_values(preset, _seen=()):
+    """Return the key: value mapping of a preset, its ``base`` preset's keys under its own.
+
+    A preset file may name ``base: <preset>`` and list only the keys it changes (``cpu.yaml``
+    overlays ``paper.yaml``); keys no file names keep the ``Config`` defaults.
+    """
     path = preset_path(preset)
     with open(path) as f:
         values = yaml.safe_load(f) or {}
     if not isinstance(values, dict):
         raise ConfigError(f'{path} must hold a mapping of key: value')
+    base = values.pop('base', None)
     from_dict(values, where=path)
+    if base is None:
+        return values
+    if base in _seen or base == preset:
+        raise ConfigError(f'{path}: base "{base}" leads back to itself')
+    return dict(preset_values(str(base), _seen + (preset,)), **values)
+
+
+def load_config(preset='paper', overrides=None):
+    """Read ``params/<preset>.yaml`` and apply ``overrides`` (a dict or ``key=value`` strings)."""
+    path = preset_path(preset)
+    values = preset_values(preset)
     if overrides is not None and not isinstance(overrides, dict):
         overrides = parse_overrides(overrides)
     values.update(overrides or {})

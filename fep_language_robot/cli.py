@@ -212,7 +212,7 @@ def cmd_probe(args):
 def cmd_demo(args):
     """Run the closed loop: simulator, planner and describer nodes, a few goals, a table."""
     from fep_language_robot.demo import DemoError, run_demo
-    from fep_language_robot.inference import CheckpointError
+    from fep_language_robot.checkpoint import CheckpointError
     from fep_language_robot.core.language import SentenceError
     try:
         run_demo(goals=args.goals, checkpoint=args.checkpoint, seed=args.seed, grid=args.grid,

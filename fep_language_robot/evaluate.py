@@ -41,13 +41,14 @@ import time
 
 import numpy as np
 
+from fep_language_robot.checkpoint import CheckpointError
 from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.episode import DATA_RATE_HZ, DEFAULT_T, GRIDS
 from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
 from fep_language_robot.core.language import SentenceError
 from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bags, resample
-from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, CheckpointError,
-                                          Describer, Planner, default_checkpoint)
+from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer, Planner,
+                                          default_checkpoint)
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
 from fep_sim_bridge.demonstrator import PlanError
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from fep_language_robot.inference import (CheckpointError, Describer, Planner,
-                                          default_checkpoint)
+from fep_language_robot.checkpoint import CheckpointError
 from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES, denormalise
+from fep_language_robot.inference import Describer, Planner, default_checkpoint
 from fep_language_robot.core.language import SentenceError, VOCAB
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -118,4 +118,38 @@ def test_layers_are_checked_on_the_real_graph():
     assert layer('fep_language_robot.core.language') == 0 and layer('fep_sim_bridge.sim') == 1
     assert layer('fep_language_robot.inference') == 2 and layer('fep_sim_bridge.sim_node') == 3
     assert ('fep_language_robot.core.language', False) in g['fep_sim_bridge.sim']
-    assert ('fep_language_robot.inference', True) in g['fep_language_robot.cli']
+    assert ('fep_language_robot.train', True) in g['fep_language_robot.cli']
+
+
+# Names a module may pass on although another module defines them, and why.
+PASSED_ON = {('fep_sim_bridge.sim', 'pybullet'): 'imported with its start-up banner silenced',
+             ('fep_sim_bridge.sim', 'bullet_client'): 'imported after pybullet, silenced'}
+
+
+def top_level_names(path):
+    """Return the names a module defines itself (functions, classes, assignments)."""
+    names = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            names.update(n.id for t in targets for n in ast.walk(t) if isinstance(n, ast.Name))
+    return names
+
+
+def test_every_name_is_imported_from_its_home():
+    # One name per thing: nobody imports a name through a module that only imports it itself.
+    known = modules()
+    defined = {m: top_level_names(p) for m, p in known.items()}
+    files = list(known.values()) + sorted((ROOT / 'test').glob('*.py'))
+    wrong = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not (isinstance(node, ast.ImportFrom) and node.module in known):
+                continue
+            for a in node.names:
+                if (f'{node.module}.{a.name}' not in known and a.name not in defined[node.module]
+                        and (node.module, a.name) not in PASSED_ON):
+                    wrong.append(f'{path.relative_to(ROOT)}: {a.name} from {node.module}')
+    assert not wrong, 'names imported through another module:\n' + '\n'.join(wrong)

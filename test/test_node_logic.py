@@ -1,4 +1,4 @@
-"""The planner and describer nodes' logic, without ROS: buffers, queues, statuses, messages."""
+"""The nodes' logic, without ROS: buffers, queues, statuses, messages, commands, the scene."""
 
 import json
 import subprocess
@@ -386,3 +386,51 @@ def test_run_node_reports_fatal_errors_with_exit_status_1(capsys):
     assert capsys.readouterr().err == 'x_node: error: no checkpoint at x.pt\n'
     with pytest.raises(FileNotFoundError):
         run_node(bad_node, 'x_node', 'doc', {}, ['x_node'])
+
+
+def test_demonstrator_commands_parse_and_count_seeds():
+    from fep_language_robot.core.language import SentenceError
+    from fep_sim_bridge.demonstrator_node import CommandError, parse_command
+    counts = {}
+    assert parse_command('grasp red', 4, 'train', counts) == ('grasp red .', 4, 'train')
+    assert parse_command('grasp red .', 4, 'train', counts) == ('grasp red .', 5, 'train')
+    assert parse_command('{"sentence": "move blue left", "seed": 9, "grid": "test"}', 4,
+                         'train', counts) == ('move blue left .', 9, 'test')
+    for text, error, why in (('{"seed": 1}', CommandError, 'needs "sentence"'),
+                             ('{"sentence": "grasp red", "seed": "x"}', CommandError,
+                              'seed must be an integer'),
+                             ('{"sentence": "grasp red", "grid": "moon"}', CommandError,
+                              'unknown grid "moon"'),
+                             ('{not json', CommandError, 'not valid JSON'),
+                             ('fly red', SentenceError, '')):
+        with pytest.raises(error, match=why):
+            parse_command(text, 0, 'train', counts)
+
+
+def test_scene_watcher_waits_for_the_scene_and_the_arm_at_home():
+    from fep_sim_bridge.sim import HOME
+    from fep_sim_bridge.sim_client import SceneWatcher, scene_matches
+    w = SceneWatcher()
+    with pytest.raises(ValueError, match='not JSON'):
+        w.on_scene('{')
+    with pytest.raises(TimeoutError, match='no /joint_states'):
+        w.wait_home(0.05, 0.05, TimeoutError)
+    w.on_joints(['panda_joint1'], [0.0])              # not every joint: not kept
+    assert w.joints is None
+    far = np.array(HOME) + [0.2, 0, 0, 0, 0, 0]
+    w.on_joints(list(JOINT_NAMES)[::-1], far[::-1])   # by name, any order
+    with pytest.raises(TimeoutError, match='0.200 from its home pose'):
+        w.wait_home(0.05, 0.05, TimeoutError)
+    threading.Timer(0.05, lambda: w.on_joints(JOINT_NAMES, HOME)).start()
+    w.wait_home(0.05, 10.0, TimeoutError)
+    assert np.allclose(w.joints, HOME)
+    w.on_scene(json.dumps({'seed': 2, 'grid': 'test', 'task': None}))
+    later = json.dumps({'seed': 3, 'grid': 'test', 'task': 'grasp red .'})
+    threading.Timer(0.05, lambda: w.on_scene(later)).start()
+    scene = w.wait_scene(lambda s: scene_matches(s, 3, 'test', 'grasp red .'), 10.0,
+                         TimeoutError)
+    assert scene['seed'] == 3
+    w.clear()
+    assert w.scene is None and w.joints is None
+    with pytest.raises(TimeoutError, match='no matching /sim/scene within 0.05 s'):
+        w.wait_scene(lambda s: True, 0.05, TimeoutError)

@@ -21,7 +21,7 @@ Conventions (``load_bags``):
 - Other topics are ignored.  Missing topics or joints, episodes with fewer than ``T`` messages
   of a topic, NaN and unknown sentences raise ``DatasetError`` naming the bag and problem.
 - Bags of this project's simulator recorded with the old gripper semantics (uncoupled fingers,
-  measured finger position; ``episode.check_gripper``) are refused with ``DatasetError``.
+  measured finger position; ``core.episode.check_gripper``) are refused with ``DatasetError``.
 - Damaged bags: every intact chunk is read; episodes that overlap a part that could not be read
   are skipped, and a warning names the bag, the parts and the counts.  A bag with nothing
   readable (or not a bag at all) raises ``DatasetError``, or with ``skip_unreadable`` is skipped
@@ -32,6 +32,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -142,7 +143,6 @@ def image_to_rgb(msg, size=None):
                            f'{data.size} bytes')
     img = data[:h * step].reshape(h, step)[:, :w * ch].reshape(h, w, ch)[:, :, order]
     if size is not None and (h, w) != (size, size):
-        import cv2
         img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(img)
 

@@ -21,9 +21,9 @@ window).  Descriptions run one at a time on a worker thread; at most ``queue_siz
 are rejected with an ``error`` status.  A bad checkpoint stops the node at start-up (exit 1).
 """
 
-from dataclasses import dataclass, field
 import sys
 import threading
+from dataclasses import dataclass, field
 
 import numpy as np
 from rclpy.node import Node

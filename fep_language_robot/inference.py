@@ -53,13 +53,14 @@ import os
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
 from fep_language_robot.checkpoint import CheckpointError, load_checkpoint
 from fep_language_robot.core.episode import DATA_RATE_HZ
 from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES, denormalise, normalise
-from fep_language_robot.core.language import SentenceError, VOCAB, decode, encode, parse
+from fep_language_robot.core.language import VOCAB, SentenceError, decode, encode, parse
 from fep_language_robot.device import pick_device
 from fep_language_robot.model import loss as L
 from fep_language_robot.model.network import to_model_frames, to_uint8_frames
@@ -137,7 +138,6 @@ def resize_frames(frames, size):
                          f'{frames.shape}')
     if frames.shape[-3:-1] == (size, size):
         return np.ascontiguousarray(frames)
-    import cv2
     flat = frames.reshape(-1, *frames.shape[-3:])
     out = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in flat])
     return out.reshape(*frames.shape[:-3], size, size, 3)

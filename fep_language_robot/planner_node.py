@@ -25,11 +25,11 @@ joint topic gets an ``error`` naming it.  A checkpoint that is missing, corrupt 
 vocabulary stops the node at start-up with a clear message and exit status 1.
 """
 
-from collections import deque
-from dataclasses import dataclass
 import sys
 import threading
 import time
+from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 from rclpy.node import Node
@@ -48,7 +48,6 @@ from fep_language_robot.inference import Planner
 from fep_language_robot.observations import (ObservationBuffer, SilentTopicError,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
-
 
 NAME = 'planner_node'
 PARAMS = {

@@ -21,6 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                QosTime)
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
+from rosbags.rosbag2.errors import ReaderError
+from rosbags.rosbag2.metadata import parse_qos
+from rosbags.typesys import Stores, get_typestore
 
 from fep_sim_bridge.mcap_salvage import Salvage
 
@@ -51,15 +58,12 @@ def typestore():
     """Return the ROS 2 Jazzy message typestore of rosbags (created once)."""
     global _typestore
     if _typestore is None:
-        from rosbags.typesys import Stores, get_typestore
         _typestore = get_typestore(Stores.ROS2_JAZZY)
     return _typestore
 
 
 def qos_profile(reliable=True, latched=False, depth=10):
     """Return a rosbags ``Qos`` (keep last ``depth``, other policies default) for a bag."""
-    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                    QosReliability, QosTime)
     default = QosTime(0, 0)
     return Qos(QosHistory.KEEP_LAST, int(depth),
                QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
@@ -126,7 +130,6 @@ class BagWriter:
 
     def __init__(self, path, topics=TOPIC_TYPES, compress=True, chunk_bytes=CHUNK_BYTES,
                  flush_s=None):
-        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
         self.path = Path(path)
         if self.path.exists():
             raise BagError(f'{self.path} exists already; bags are never overwritten')
@@ -252,7 +255,6 @@ def _read_metadata(path):
     meta = Path(path) / METADATA
     if not meta.exists():
         return None
-    import yaml
     try:
         return yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
     except (yaml.YAMLError, KeyError, TypeError) as e:
@@ -312,7 +314,6 @@ def read_raw(path, topics=None, report=None):
 
 
 def _read_sqlite(path, wanted):
-    from rosbags.rosbag2 import Reader
     with Reader(path) as reader:
         conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
         for conn, t, data in reader.messages(connections=conns):
@@ -354,8 +355,6 @@ def offered_qos(path):
     From ``metadata.yaml`` (``offered_qos_profiles``) when it is there, else from the MCAP
     channels' metadata; topics recorded without QoS get ``[]``.
     """
-    from rosbags.rosbag2.errors import ReaderError
-    from rosbags.rosbag2.metadata import parse_qos
     path = Path(path)
     found = {}
     meta = _read_metadata(path) if path.is_dir() else None
@@ -430,8 +429,6 @@ def repair(path, out=None):
 
 
 def _channel_qos(channel):
-    from rosbags.rosbag2.errors import ReaderError
-    from rosbags.rosbag2.metadata import parse_qos
     try:
         return parse_qos(channel.metadata.get('offered_qos_profiles', ''))
     except (ReaderError, KeyError, TypeError, ValueError):

@@ -37,6 +37,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+from tqdm import tqdm
+
 from fep_language_robot.core.episode import (DEFAULT_T, GRIDS, LIVE_RATE_HZ, episode_marker,
                                              marker_json, scene_json)
 from fep_language_robot.core.joints import JOINT_NAMES
@@ -148,7 +151,6 @@ def scene_groups(tasks, grid, next_seed, share, order_seed):
     Return ([(scene seed, [tasks])], the next unused seed).  ``order_seed`` seeds the order in
     which the tasks are taken.
     """
-    import numpy as np
     order = [tasks[i] for i in np.random.default_rng(order_seed).permutation(len(tasks))]
     groups = []
     for task in order:
@@ -195,7 +197,6 @@ def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, pr
     runner = DemoRunner(T, render=render)
     bar = None
     if progress:
-        from tqdm import tqdm
         bar = tqdm(total=per_cell * len(tasks), unit='demo', desc=out.name)
     t_ns = START_NS
     next_seed = int(seed)

@@ -11,7 +11,10 @@ chunk whose channel records were lost are still read.  Every skipped part is des
 
 import mmap
 import struct
+import zlib
 from dataclasses import dataclass, field
+
+import zstandard
 
 MAGIC = b'\x89MCAP0\r\n'
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
@@ -155,16 +158,14 @@ def _chunk_fields(buf, start, end):
 
 
 def _decompress(compression, data, size, crc):
-    import zlib
     if compression == 'zstd':
-        import zstandard
         try:
             out = zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
         except zstandard.ZstdError as e:
             raise _Bad(f'zstd: {e}') from None
     elif compression == 'lz4':
         try:
-            import lz4.frame
+            import lz4.frame   # only for lz4-compressed bags (this project writes zstd)
         except ImportError:
             raise _Bad('lz4-compressed (install lz4 to read it)') from None
         try:

@@ -29,7 +29,6 @@ from fep_language_robot.core.node_main import Param, ParamError, declare_params,
 from fep_sim_bridge.bags import TOPIC_QOS, BagError, bag_summary, offered_qos, read_raw
 from fep_sim_bridge.recorder_node import message_class
 
-
 NAME = 'player_node'
 PARAMS = {
     'bag': Param('', 'bag directory (or .mcap file) to play'),

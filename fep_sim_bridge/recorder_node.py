@@ -10,9 +10,9 @@ Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written).
 """
 
 import importlib
-from pathlib import Path
 import sys
 import time
+from pathlib import Path
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -21,7 +21,6 @@ from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, Q
 
 from fep_language_robot.core.node_main import Param, declare_params, run_node, topic_problem
 from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagError, BagWriter, typestore
-
 
 NAME = 'recorder_node'
 PARAMS = {

@@ -15,7 +15,7 @@ The arm
     fixed (5 rotary joints + the gripper, as in the paper) and the visuals are the collision
     meshes (3.4k instead of 100k triangles, 10x faster TinyRenderer images).
 
-The gripper (``episode.GRIPPER_SEMANTICS``)
+The gripper (``core.episode.GRIPPER_SEMANTICS``)
     Coupled and symmetric like the real Panda hand: a gear constraint (ratio -1, PyBullet's
     own Panda example) ties ``panda_finger_joint2`` to ``panda_finger_joint1`` and both finger
     motors get the same target with ``GRIP_FORCE``, so a held cube stays centred (the fingers
@@ -518,7 +518,7 @@ class ArmSim:
         """Return what one publishing tick sends: (positions, velocities, image, scene, last).
 
         ``image`` is None unless ``render``; ``scene`` is the current scene dict if it changed
-        since ``last_scene`` (``episode.scene_changed``), else None; ``last`` is the scene to
+        since ``last_scene`` (``core.episode.scene_changed``), else None; ``last`` is the scene to
         compare the next tick with.  Shared by ``sim_node`` and ``fep dataset``.
         """
         q, v = self.joint_state()

@@ -36,7 +36,6 @@ from fep_language_robot.core.messages import image_msg, stamp
 from fep_language_robot.core.node_main import Param, declare_params, run_node
 from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, Trajectory, TrajectoryError
 
-
 NAME = 'sim_node'
 
 

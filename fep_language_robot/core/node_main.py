@@ -7,6 +7,14 @@ import sys
 import threading
 from dataclasses import dataclass
 
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              InvalidTopicNameException)
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.validate_topic_name import validate_topic_name
+
 # Parameters rclpy itself declares or reads from the overrides: never "unknown".
 ROS_OWN = ('use_sim_time', 'start_type_description_service')
 ROS_OWN_PREFIXES = ('qos_overrides.',)
@@ -61,7 +69,6 @@ class Param:
 
     def descriptor(self):
         """Return the ``ParameterDescriptor``: description, range, constraints, read-only."""
-        from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
         d = ParameterDescriptor(description=self.description, read_only=self.read_only)
         if self.low is not None and isinstance(self.default, int):
             d.integer_range = [IntegerRange(from_value=self.low, to_value=self.high, step=0)]
@@ -75,8 +82,6 @@ class Param:
 
 def topic_problem(name):
     """Return why ``name`` is not a valid ROS topic name, or None."""
-    from rclpy.exceptions import InvalidTopicNameException
-    from rclpy.validate_topic_name import validate_topic_name
     try:
         validate_topic_name(name)
     except InvalidTopicNameException as e:
@@ -112,8 +117,6 @@ def declare_params(node, params):
     parameter accepts; later ``set_parameters`` calls with such values are refused with the
     reason (a set-parameters callback), as are changes of read-only parameters (by rclpy).
     """
-    from rcl_interfaces.msg import SetParametersResult
-    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     overrides = getattr(node, '_parameter_overrides', {})
     text = unknown_overrides(overrides, params)
     if text:
@@ -167,8 +170,6 @@ def run_node(node_factory, name, doc, params, argv=None, executor=None, fatal=()
     if '-h' in own or '--help' in own:
         print(help_text(name, doc, params))
         return 0
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     rclpy.init(args=argv)
     node = None
     try:

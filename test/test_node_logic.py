@@ -331,9 +331,10 @@ def test_param_problems_name_the_reason():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize('module', ['planner_node', 'describer_node'])
 def test_help_exits_0_without_ros(module):
-    code = ('import sys; sys.argv[1:] = ["--help"]; from fep_language_robot import ' + module
-            + ' as m; r = m.main(); assert "rclpy" not in sys.modules, "imported ROS"; '
-            'sys.exit(r)')
+    # The node classes import rclpy with the module; --help must not initialise ROS.
+    code = ('import sys; sys.argv[1:] = ["--help"]; import rclpy; inits = []; '
+            'rclpy.init = lambda *a, **k: inits.append(a); from fep_language_robot import '
+            + module + ' as m; r = m.main(); assert not inits, "initialised ROS"; sys.exit(r)')
     out = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
                          text=True, timeout=50)
     assert out.returncode == 0, out.stderr

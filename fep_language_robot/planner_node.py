@@ -40,8 +40,8 @@ from trajectory_msgs.msg import JointTrajectory
 from fep_language_robot.checkpoint import CheckpointError
 from fep_language_robot.core.joints import JOINT_LIMITS
 from fep_language_robot.core.language import SentenceError, parse, shown
-from fep_language_robot.core.messages import (finite, image_msg, seconds_ns, status_json,
-                                              trajectory_msg)
+from fep_language_robot.core.messages import (finite, joint_trajectory, rgb8_image, seconds_ns,
+                                              status_json)
 from fep_language_robot.core.node_main import (Param, declare_params, device_problem, run_node,
                                                topic_problem)
 from fep_language_robot.inference import Planner
@@ -341,13 +341,13 @@ class PlannerNode(Node):
     def send_plan(self, plan, t0_ns):
         """Publish a plan's trajectory (and command) and its imagined frames, starting t0_ns."""
         points = plan_points(plan)
-        msg = trajectory_msg(self.planner.joint_names, [t for t, _ in points],
-                             [q for _, q in points], t0_ns)
+        msg = joint_trajectory(self.planner.joint_names, [t for t, _ in points],
+                               [q for _, q in points], t0_ns)
         if self.pub_cmd is not None:
             self.pub_cmd.publish(msg)
         self.pub_traj.publish(msg)
         for (t, _), rgb in zip(points, plan.frames):
-            self.pub_img.publish(image_msg(rgb, t0_ns + seconds_ns(t), 'imagined'))
+            self.pub_img.publish(rgb8_image(rgb, t0_ns + seconds_ns(t), 'imagined'))
 
     def close(self):
         self.worker.stop()

@@ -38,7 +38,7 @@ from trajectory_msgs.msg import JointTrajectory
 from fep_language_robot.core.episode import GRIDS, episode_duration, episode_marker, marker_json
 from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.language import SentenceError, parse, shown
-from fep_language_robot.core.messages import trajectory_msg
+from fep_language_robot.core.messages import joint_trajectory
 from fep_language_robot.core.node_main import Param, declare_params, run_node
 from fep_sim_bridge.demonstrator import PlanError, ScriptedPlanner
 from fep_sim_bridge.sim_client import SceneWatcher, lay_out
@@ -210,8 +210,8 @@ class DemonstratorNode(Node):
                                self.stopping)
         plan = planner.plan(sentence, scene, self.T)
         start_ns = self.get_clock().now().nanoseconds + int(float(self.p['lead_s']) * 1e9)
-        self.pub_traj.publish(trajectory_msg(JOINT_NAMES, plan.times, plan.positions,
-                                             start_ns))
+        self.pub_traj.publish(joint_trajectory(JOINT_NAMES, plan.times, plan.positions,
+                                               start_ns))
         margin = int(MARKER_MARGIN_S * 1e9)
         self.sleep_until(start_ns - margin)
         self.publish_marker(episode_marker('start', sentence, seed, grid, plan.cells, self.T,

@@ -32,7 +32,7 @@ from trajectory_msgs.msg import JointTrajectory
 from fep_language_robot.core.episode import GRIDS, scene_json
 from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.language import SentenceError, parse
-from fep_language_robot.core.messages import image_msg, stamp
+from fep_language_robot.core.messages import rgb8_image, stamp
 from fep_language_robot.core.node_main import Param, declare_params, run_node
 from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, Trajectory, TrajectoryError
 
@@ -254,7 +254,7 @@ class SimNode(Node):
         js.velocity = [float(x) for x in v]
         self.pub_joints.publish(js)
         if rgb is not None:
-            self.pub_image.publish(image_msg(rgb, now_ns, str(self.p['frame_id'])))
+            self.pub_image.publish(rgb8_image(rgb, now_ns, str(self.p['frame_id'])))
 
     def on_trajectory(self, msg):
         try:

@@ -180,13 +180,13 @@ def test_plan_points_and_message_fields():
     assert ns[:3] == [0, 100 * MS, 200 * MS] and ns[-1] == 4900 * MS
     assert messages.time_fields(1_700_000_000_123_456_789) == (1_700_000_000, 123_456_789)
     img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
-    m = messages.image_msg(img, 1_700_000_000_123_456_789, 'imagined')
+    m = messages.rgb8_image(img, 1_700_000_000_123_456_789, 'imagined')
     assert (m.height, m.width, m.step, m.encoding) == (4, 5, 15, 'rgb8')
     assert bytes(m.data) == img.tobytes() and m.header.frame_id == 'imagined'
     assert (m.header.stamp.sec, m.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
     with pytest.raises(ValueError):
-        messages.image_msg(np.zeros((4, 4), np.uint8), 0)
-    traj = messages.trajectory_msg(['a', 'b'], times[:2], [[1, 2], [3, 4]], 5 * 10**9 + 7)
+        messages.rgb8_image(np.zeros((4, 4), np.uint8), 0)
+    traj = messages.joint_trajectory(['a', 'b'], times[:2], [[1, 2], [3, 4]], 5 * 10**9 + 7)
     assert list(traj.joint_names) == ['a', 'b'] and traj.header.stamp.sec == 5
     assert traj.header.stamp.nanosec == 7 and list(traj.points[1].positions) == [3.0, 4.0]
     d = traj.points[1].time_from_start

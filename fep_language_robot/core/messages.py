@@ -1,7 +1,7 @@
 """The ROS messages the nodes build: status JSON, time fields, rgb8 images, joint trajectories.
 
-One builder per message kind, shared by every node that publishes it (``image_msg`` by the
-simulator and the planner, ``trajectory_msg`` by the planner and the demonstrator).
+One builder per message kind, shared by every node that publishes it (``rgb8_image`` by the
+simulator and the planner, ``joint_trajectory`` by the planner and the demonstrator).
 """
 
 import json
@@ -40,7 +40,7 @@ def stamp(ns):
     return Time(sec=sec, nanosec=nanosec)
 
 
-def image_msg(rgb, stamp_ns, frame_id=''):
+def rgb8_image(rgb, stamp_ns, frame_id=''):
     """Return an rgb8 ``sensor_msgs/Image`` of uint8 (H, W, 3) ``rgb`` stamped ``stamp_ns``."""
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -52,7 +52,7 @@ def image_msg(rgb, stamp_ns, frame_id=''):
     return msg
 
 
-def trajectory_msg(joint_names, times, positions, start_ns):
+def joint_trajectory(joint_names, times, positions, start_ns):
     """Return a ``trajectory_msgs/JointTrajectory`` starting at ``start_ns``.
 
     Point k has ``positions[k]`` at ``time_from_start`` = ``times[k]`` seconds.

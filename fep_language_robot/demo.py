@@ -36,6 +36,7 @@ import numpy as np
 import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
@@ -222,14 +223,16 @@ class Processes:
             log.close()
 
 
-class DemoClient:
-    """The demo's own ROS node: talks to the simulator, planner and describer."""
+class DemoNode(Node):
+    """The demo's own ROS node, in its own context on ``domain``, spinning on a thread.
+
+    It talks to the simulator, planner and describer; ``close()`` stops it.
+    """
 
     def __init__(self, domain):
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node('demo', context=self.ctx)
-        n = self.node
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=domain)
+        super().__init__('demo', context=context)
         self.lock = threading.Condition()
         self.camera = ObservationBuffer(2000)
         self.sim = SceneWatcher()
@@ -237,37 +240,40 @@ class DemoClient:
         self.trajectories, self.imagined = [], []
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        n.create_subscription(Image, '/camera/image_raw', self.on_image, qos_profile_sensor_data)
-        n.create_subscription(JointState, '/joint_states', self.on_joints,
-                              qos_profile_sensor_data)
-        n.create_subscription(String, '/sim/scene', lambda m: self.sim.on_scene(m.data),
-                              latched)
-        n.create_subscription(String, '/planner/status',
-                              lambda m: self.add(self.planner_status, json.loads(m.data)), 100)
-        n.create_subscription(String, '/describer/status',
-                              lambda m: self.add(self.describer_status, json.loads(m.data)), 100)
-        n.create_subscription(JointTrajectory, '/planner/joint_trajectory',
-                              lambda m: self.add(self.trajectories, m), 10)
-        n.create_subscription(Image, '/planner/imagined/image_raw',
-                              lambda m: self.add(self.imagined, m), 100)
-        self.pub_goal = n.create_publisher(String, '/goal', 10)
-        self.set_params = n.create_client(SetParameters, '/sim_node/set_parameters')
-        self.reset_srv = n.create_client(Trigger, '/sim/reset')
-        self.String = String
-        self.executor = MultiThreadedExecutor(num_threads=2, context=self.ctx)
-        self.executor.add_node(n)
-        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self.create_subscription(Image, '/camera/image_raw', self.on_image,
+                                 qos_profile_sensor_data)
+        self.create_subscription(JointState, '/joint_states', self.on_joints,
+                                 qos_profile_sensor_data)
+        self.create_subscription(String, '/sim/scene', lambda m: self.sim.on_scene(m.data),
+                                 latched)
+        self.create_subscription(String, '/planner/status',
+                                 lambda m: self.add(self.planner_status, json.loads(m.data)),
+                                 100)
+        self.create_subscription(String, '/describer/status',
+                                 lambda m: self.add(self.describer_status, json.loads(m.data)),
+                                 100)
+        self.create_subscription(JointTrajectory, '/planner/joint_trajectory',
+                                 lambda m: self.add(self.trajectories, m), 10)
+        self.create_subscription(Image, '/planner/imagined/image_raw',
+                                 lambda m: self.add(self.imagined, m), 100)
+        self.pub_goal = self.create_publisher(String, '/goal', 10)
+        self.set_params = self.create_client(SetParameters, '/sim_node/set_parameters')
+        self.reset_srv = self.create_client(Trigger, '/sim/reset')
+        self.spin_executor = MultiThreadedExecutor(num_threads=2, context=context)
+        self.spin_executor.add_node(self)
+        self.spinner = threading.Thread(target=self.spin_executor.spin, daemon=True)
         self.spinner.start()
 
     def close(self):
         """Stop spinning and shut the node's context down."""
-        self.executor.shutdown(timeout_sec=2.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
+        context = self.context
+        self.spin_executor.shutdown(timeout_sec=2.0)
+        self.destroy_node()
+        rclpy.try_shutdown(context=context)
 
     def now_ns(self):
         """Return the node's clock in nanoseconds."""
-        return self.node.get_clock().now().nanoseconds
+        return self.get_clock().now().nanoseconds
 
     def add(self, items, item):
         """Append ``item`` to a list of received messages and wake the waiters."""
@@ -329,7 +335,7 @@ def run_goal(client, procs, i, sentence, seed, grid, split, out):
     with client.lock:
         n_status, n_desc = len(client.planner_status), len(client.describer_status)
         n_traj, n_img = len(client.trajectories), len(client.imagined)
-    client.pub_goal.publish(client.String(data=sentence))
+    client.pub_goal.publish(String(data=sentence))
     print(f'[{i + 1}] "{sentence}" (seed {seed}): planning ...', flush=True)
 
     def final_status():
@@ -409,9 +415,9 @@ def run_demo(goals=None, checkpoint=None, seed=0, grid='test', iterations=20, sa
         procs.start('describer_node', NODES[2][1], dict(model, triggers='[trajectory]'))
         print(f'started {", ".join(n for n, _ in NODES)} (ROS domain {domain}, logs in '
               f'{out / "logs"}); checkpoint {checkpoint}', flush=True)
-        client = DemoClient(domain)
+        client = DemoNode(domain)
         client.wait(lambda: client.pub_goal.get_subscription_count() > 0
-                    and client.node.count_publishers('/describer/status') > 0
+                    and client.count_publishers('/describer/status') > 0
                     and client.sim.joints is not None, START_TIMEOUT_S, 'the nodes to start',
                     procs)
         print(f'nodes up after {time.monotonic() - t_start:.1f} s', flush=True)

@@ -50,9 +50,8 @@ from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bag
 from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer, Planner,
                                           default_checkpoint)
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
-from fep_sim_bridge.demonstrator import PlanError
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
-from fep_sim_bridge.success import judge
+from fep_sim_bridge.success import judge, task_goal
 
 # Scenes tried per cell beyond ``per_cell`` when demonstrator demos fail.
 MAX_EXTRA_SCENES = 10
@@ -95,7 +94,7 @@ def observe_start(sim, sentence, seed, grid):
     return sim.render(), sim.joint_state()[0]
 
 
-def execute(sim, plan, demo_plan):
+def execute(sim, plan, goal):
     """Execute a model ``Plan`` from the current state; return (success, reason)."""
     times = np.arange(len(plan.joints)) * plan.dt
     try:
@@ -104,10 +103,10 @@ def execute(sim, plan, demo_plan):
         return False, f'not executable: {e}'
     sim.follow(traj)
     sim.step(int(round(traj.duration * PHYSICS_HZ)))
-    return judge(demo_plan.goal, sim.scene())
+    return judge(goal, sim.scene())
 
 
-def replay(sim, demo_joints, demo_plan, dt):
+def replay(sim, demo_joints, goal, dt):
     """Execute recorded demo joints (T, J) as the plan from the current state.
 
     Return (success, reason, frames (T, H, W, 3), joints (T, J)): the camera and the joint state
@@ -124,7 +123,7 @@ def replay(sim, demo_joints, demo_plan, dt):
         sim.step(steps)
         frames.append(sim.render())
         joints.append(sim.joint_state()[0])
-    ok, reason = judge(demo_plan.goal, sim.scene())
+    ok, reason = judge(goal, sim.scene())
     return ok, reason, np.stack(frames), np.stack(joints)
 
 
@@ -180,9 +179,8 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
             raise ValueError('no scenes to replay: every demonstrator demo failed')
         for k, c in enumerate(scenes):
             observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
-            demo_plan = c.get('demo_plan') or runner.planner.plan(c['sentence'],
-                                                                  runner.sim.scene(), T)
-            ok, reason, frames, joints = replay(runner.sim, c['joints'], demo_plan,
+            goal = c.get('goal') or task_goal(c['sentence'], runner.sim.scene())
+            ok, reason, frames, joints = replay(runner.sim, c['joints'], goal,
                                                 1.0 / DATA_RATE_HZ)
             c.update(success=bool(ok), reason=reason, replay_frames=frames,
                      replay_joints=joints)
@@ -222,7 +220,7 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
 def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
     """Run the demonstrator's demos of ``tasks``: ``per_cell`` successful scenes each.
 
-    Return scenes (sentence, seed, grid, frames, joints resampled to T, demo_plan, frame0,
+    Return scenes (sentence, seed, grid, frames, joints resampled to T, goal, frame0,
     q0); a scene whose demo fails is replaced by the next seed.
     """
     scenes = []
@@ -237,14 +235,10 @@ def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
                     'next seed')
                 continue
             frames, joints = resample_demo(messages, T)
-            try:
-                demo_plan = runner.planner.plan(task.sentence, start_scene(messages), T)
-            except PlanError as e:  # pragma: no cover - the demo just succeeded
-                say(f'{task.sentence} seed {s}: {e}')
-                continue
+            goal = task_goal(task.sentence, start_scene(messages))
             frame0, q0 = observe_start(runner.sim, task.sentence, s, grid)
             scenes.append({'sentence': task.sentence, 'seed': s, 'grid': grid,
-                           'frames': frames, 'joints': joints, 'demo_plan': demo_plan,
+                           'frames': frames, 'joints': joints, 'goal': goal,
                            'frame0': frame0, 'q0': q0})
             kept += 1
     return scenes
@@ -286,7 +280,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                                  np.stack([c['q0'] for c in chunk]))
             for c, plan in zip(chunk, plans):
                 observe_start(runner.sim, c['sentence'], c['seed'], grid)
-                ok, reason = execute(runner.sim, plan, c['demo_plan'])
+                ok, reason = execute(runner.sim, plan, c['goal'])
                 c.update(plan=plan, success=bool(ok), reason=reason)
         # 3. Descriptions of the demonstrator's sequences.
         for i in range(0, len(scenes), int(batch)):

@@ -1,4 +1,8 @@
-"""PyBullet arm simulator, scripted demonstrator and rosbag2 datasets."""
+"""PyBullet arm simulator, scripted demonstrator, success test and rosbag2 datasets.
+
+Above ``fep_language_robot.core`` (the shared basics), below the loader, the model and the
+nodes; its ``*_node`` modules are nodes (the top layer).
+"""
 
 import os
 import sys

@@ -3,8 +3,9 @@
 ``train(data, cfg, out, ...)`` trains a ``Model`` on a ``SequenceData``; ``fep train`` reads bags
 and calls it (``run_from_cli``).  This module is the loop; its parts live in
 ``fep_language_robot.training`` by role: input checks (``checks``), the per-sequence table and
-its row-wise Adam (``table``), stateless randomness (``seeds``), DDP (``distributed``),
-metrics and plots (``metrics``) and ``fep bench train`` (``bench``).  Choices where the paper is
+its row-wise Adam (``table``), one optimisation step (``step``), stateless randomness
+(``seeds``), DDP (``distributed``), metrics and plots (``metrics``) and ``fep bench train``
+(``bench``).  Choices where the paper is
 silent:
 
 - The per-sequence adaptive variables A (a_mu, a_sigma) and PB live in a table outside the model
@@ -40,41 +41,16 @@ from fep_language_robot.core.atomic import write_text
 from fep_language_robot.data import DatasetError, load_bags
 from fep_language_robot.device import pick_device
 from fep_language_robot.model.config import ConfigError, from_dict, load_config
-from fep_language_robot.model.loss import TERMS, free_energy
-from fep_language_robot.model.network import Model, to_model_frames
+from fep_language_robot.model.loss import TERMS
+from fep_language_robot.model.network import Model
 from fep_language_robot.training.checks import (TrainError, check_data, check_epochs, check_out,
                                                 select_split)
-from fep_language_robot.training.distributed import (dist_env, init_distributed,
-                                                     mean_over_ranks, wrap_model)
+from fep_language_robot.training.distributed import dist_env, init_distributed, wrap_model
 from fep_language_robot.training.metrics import (CURVES, METRICS, free_error, plot_curves,
                                                  read_metrics)
-from fep_language_robot.training.seeds import epoch_batches, step_noise
-from fep_language_robot.training.table import (RowAdam, clip_, init_table, sentence_groups,
-                                               tie_pb_grads)
-
-
-@dataclass
-class TrainState:
-    """What every training step works on: model, optimisers, table and the data on the device.
-
-    ``ddp_model`` is ``model`` itself, or its DDP wrapper in a distributed run; ``groups`` the
-    sentence index of every sequence (tied PBs); ``rank`` and ``world`` the process's place.
-    """
-
-    cfg: object
-    model: object
-    ddp_model: object
-    optimizer: object
-    table_opt: RowAdam
-    table: dict
-    frames: torch.Tensor
-    joints: torch.Tensor
-    codes: torch.Tensor
-    words: torch.Tensor
-    seed: int = 0
-    groups: torch.Tensor = None
-    rank: int = 0
-    world: int = 1
+from fep_language_robot.training.seeds import epoch_batches
+from fep_language_robot.training.step import TrainState, train_step
+from fep_language_robot.training.table import RowAdam, init_table, sentence_groups
 
 
 @dataclass
@@ -102,44 +78,6 @@ def read_resume(out):
         raise TrainError(str(e)) from None
     return Resume(ckpt, from_dict(ckpt['config'], where=path), ckpt['seed'], ckpt['split'],
                   ckpt['epoch'])
-
-
-def train_step(s, batch, epoch, step, focal):
-    """Run one optimisation step of ``TrainState`` ``s`` on a global batch; return its terms."""
-    cfg, rank, world = s.cfg, s.rank, s.world
-    device = s.frames.device
-    local = batch[rank::world]
-    eps = step_noise(cfg, len(batch), s.seed, epoch, step)[rank::world].to(device)
-    rows = {k: s.table[k][local].clone().requires_grad_(True) for k in s.table}
-    x = to_model_frames(s.frames[local])
-    j = s.joints[local]
-    out = s.ddp_model(rows['a_mu'], rows['a_sigma'], rows['pb'], x, j, eps=eps)
-    terms = free_energy(cfg, out, x[:, 1:], s.codes[local][:, 1:], s.words[local], rows['pb'],
-                        focal=focal, batch_total=len(batch) / world)
-    s.optimizer.zero_grad(set_to_none=True)
-    terms['total'].backward()
-    # Table gradients of the whole global batch, identical on every rank.
-    grads = {}
-    for k, r in rows.items():
-        g = torch.zeros((len(batch),) + r.shape[1:], device=device)
-        g[rank::world] = r.grad
-        grads[k] = g
-    if world > 1:
-        flat = mean_over_ranks(torch.cat([g.flatten() for g in grads.values()]), world)
-        off = 0
-        for k, g in grads.items():
-            grads[k] = flat[off:off + g.numel()].view_as(g)
-            off += g.numel()
-    clip_(list(grads.values()), cfg.grad_clip)
-    rows = batch.to(device)
-    if cfg.pb_per_sentence and s.groups is not None:
-        pb_rows, grads['pb'] = tie_pb_grads(s.groups, rows, grads['pb'])
-        rows = {'a_mu': rows, 'a_sigma': rows, 'pb': pb_rows}
-    s.table_opt.step(rows, grads)
-    torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
-    s.optimizer.step()
-    vals = mean_over_ranks(torch.stack([terms[k].detach() for k in TERMS + ('total',)]), world)
-    return dict(zip(TERMS + ('total',), vals.tolist()))
 
 
 def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progress=True,

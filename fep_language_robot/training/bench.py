@@ -8,7 +8,7 @@ import torch
 from fep_language_robot.core.language import T_WORDS
 from fep_language_robot.device import pick_device
 from fep_language_robot.model.network import Model
-from fep_language_robot.train import TrainState, train_step
+from fep_language_robot.training.step import TrainState, train_step
 from fep_language_robot.training.table import RowAdam, init_table
 
 

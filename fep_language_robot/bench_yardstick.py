@@ -6,8 +6,14 @@ the observations mixed in after frame 0).  A recipe passes (issue 8) when, withi
 the joint loss falls below ``JOINT_GOAL`` and plans of two grasp sentences from one scene differ
 by at least ``CONTRAST_GOAL`` (mean absolute difference of normalised joints, ``fep probe``).
 
+Then the test that matters to a user: scenes the model never saw.  ``fep evaluate`` plans the
+four sentences in ``heldout`` new scenes of the training grid (scene seeds from
+``HELDOUT_SEED``), executes the plans in the simulator and judges them; its success, joint error
+and plan contrast are reported beside the training figures (``new_scenes``).
+
 The data are generated once into ``OUT/data``; the run lives in ``OUT/run`` and resumes there,
-so the benchmark can be stopped and continued, or extended with more epochs.
+so the benchmark can be stopped and continued, or extended with more epochs.  ``scenes`` sets
+how many scenes are demonstrated (20 by default; more scenes, same updates: see ``--scenes``).
 """
 
 import json
@@ -21,14 +27,18 @@ SCENES = 20
 EPOCHS = 150
 JOINT_GOAL = 2.0
 CONTRAST_GOAL = 0.05
+HELDOUT = 5
+# Scene seeds of the new scenes: far above any training scene's (seed, seed + 1, ...).
+HELDOUT_SEED = 100_000
 # The planning regime, whatever the preset says.
 OVERRIDES = {'obs_ratio': 0.0}
 
 
 def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_scenes=2,
-              progress=True, log=print):
+              scenes=SCENES, heldout=HELDOUT, progress=True, log=print):
     """Generate the data if needed, train (or resume) to ``epochs``, probe; return the report."""
     from fep_language_robot.data import load_bags
+    from fep_language_robot.evaluate import evaluate
     from fep_language_robot.model.config import load_config
     from fep_language_robot.probe import probe
     from fep_language_robot.train import read_metrics, train
@@ -36,8 +46,8 @@ def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_sce
     bag = os.path.join(out, 'data')
     run = os.path.join(out, 'run')
     if not os.path.exists(bag):
-        log(f'generating {len(SENTENCES)} x {SCENES} demos in shared scenes into {bag}')
-        generate(bag, per_cell=SCENES, cells=list(SENTENCES), grid='train', seed=seed,
+        log(f'generating {len(SENTENCES)} x {scenes} demos in shared scenes into {bag}')
+        generate(bag, per_cell=int(scenes), cells=list(SENTENCES), grid='train', seed=seed,
                  progress=progress, share=len(SENTENCES))
     data = load_bags(bag)
     last = os.path.join(run, LAST)
@@ -49,8 +59,16 @@ def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_sce
     report = probe(run, data, plan_scenes=plan_scenes, seed=seed)
     first_below = next((r['epoch'] for r in rows if r['joints'] < JOINT_GOAL), None)
     contrast = report.get('plans', {}).get('contrast')
+    if heldout > 0:
+        log(f'planning the {len(SENTENCES)} sentences in {heldout} new scenes')
+        ev = evaluate(run, cells=list(SENTENCES), grid='train', per_cell=heldout,
+                      seed=HELDOUT_SEED + seed, device='cpu', describe=False)
+        report['new_scenes'] = {'plans': len(ev['scenes']), 'success': ev['tags'][0]['success'],
+                                'joint_mae': ev['tags'][0]['proprio_error'],
+                                'contrast': ev['contrast']['plans'],
+                                'demo_contrast': ev['contrast']['demos']}
     report['yardstick'] = {
-        'epochs': rows[-1]['epoch'], 'joint_loss': rows[-1]['joints'],
+        'epochs': rows[-1]['epoch'], 'scenes': int(scenes), 'joint_loss': rows[-1]['joints'],
         'first_epoch_below_goal': first_below,
         'seconds_per_epoch': round(sum(r['seconds'] for r in rows) / len(rows), 2),
         'passed': bool(first_below is not None and contrast is not None
@@ -70,4 +88,9 @@ def format_result(r):
             f'({y["seconds_per_epoch"]} s each): joint loss {y["joint_loss"]:.3g} (goal < '
             f'{JOINT_GOAL}, first below at epoch {y["first_epoch_below_goal"]}), plan contrast '
             f'{contrast} (goal >= {CONTRAST_GOAL})')
+    n = r.get('new_scenes')
+    if n:
+        head += (f'\nnew scenes: {n["plans"]} plans executed, success {n["success"]:.2f}, joint '
+                 f'MAE {n["joint_mae"]:.4f}, contrast {n["contrast"]} (demos '
+                 f'{n["demo_contrast"]})')
     return head + '\n' + format_report(r)

@@ -173,9 +173,13 @@ def cmd_bench_yardstick(args):
     from fep_language_robot.train import TrainError
     if args.epochs < 1:
         raise CliError(f'--epochs must be at least 1, got {args.epochs}')
+    if args.scenes < 1 or args.heldout < 0:
+        raise CliError(f'--scenes must be at least 1 and --heldout at least 0, got '
+                       f'{args.scenes} and {args.heldout}')
     try:
         r = yardstick(args.out, preset=args.preset, overrides=parse_overrides(args.set),
-                      epochs=args.epochs, seed=args.seed, progress=not args.json)
+                      epochs=args.epochs, seed=args.seed, scenes=args.scenes,
+                      heldout=args.heldout, progress=not args.json)
     except (ConfigError, DatasetError, TrainError) as e:
         raise CliError(str(e))
     print(json.dumps(r) if args.json else format_result(r))
@@ -358,6 +362,12 @@ def build_parser():
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
     p.add_argument('--epochs', type=int, default=150, help='epochs (default 150)')
     p.add_argument('--seed', type=int, default=0, help='data and run seed (default 0)')
+    p.add_argument('--scenes', type=int, default=20,
+                   help='training scenes, each demonstrated with all four sentences (default 20; '
+                        'read when OUT/data is generated)')
+    p.add_argument('--heldout', type=int, default=5,
+                   help='new scenes in which the four sentences are planned, executed and '
+                        'judged after training (default 5; 0: none)')
     p.add_argument('--json', action='store_true', help='print one JSON object, no bars')
     p.set_defaults(func=cmd_bench_yardstick)
 

@@ -16,8 +16,12 @@ For every cell (a sentence) and each of ``per_cell`` scenes (scene seeds ``seed`
    [0, 1]; proprioceptive error = mean absolute error of the joints 1..T-1 normalised with the
    checkpoint's ranges; ``vp_error`` their sum.  Frame 0 is the observation in both, so it is
    left out.
-4. Description: the ``Describer`` infers the sentence of the demonstrator's sequence; accuracy is
-   the share of exact matches.
+4. Description (unless ``describe`` is off): the ``Describer`` infers the sentence of the
+   demonstrator's sequence; accuracy is the share of exact matches.
+5. Contrast: for every two different sentences planned from the same first observation (scene
+   seeds are shared by the sentences that fit the seed's first layout), the mean absolute
+   difference of their normalised planned joints 1..T-1, beside the same figure of their demos:
+   a plan that ignores the sentence has contrast 0.
 
 Cells are tagged ``U-P`` (a sentence the checkpoint was trained on, at test positions), ``U-C``
 (a sentence it never saw) or ``T`` (a trained sentence at training positions, ``--grid
@@ -34,6 +38,7 @@ instants of the execution) with the demo; there is no description.  Tags are the
 when one is given, else ``demo``.
 """
 
+import itertools
 import json
 import os
 import sys
@@ -267,7 +272,7 @@ def tag_of(sentence, trained, grid):
 
 
 def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, iterations=None,
-             samples=None, device='auto', batch=DEFAULT_BATCH, log=None):
+             samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, log=None):
     """Run the evaluation (see the module docstring); return the report as a dict."""
     from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer,
                                               Planner, default_checkpoint)
@@ -302,7 +307,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                 ok, reason = execute(runner.sim, plan, c['demo_plan'])
                 c.update(plan=plan, success=bool(ok), reason=reason)
         # 3. Descriptions of the demonstrator's sequences.
-        for i in range(0, len(scenes), int(batch)):
+        for i in range(0, len(scenes) if describe else 0, int(batch)):
             chunk = scenes[i:i + int(batch)]
             say(f'describing {i + len(chunk)}/{len(scenes)}')
             descs = describer.describe(np.stack([c['frames'] for c in chunk]),
@@ -314,7 +319,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     ranges = planner.joint_ranges
     rows = []
     for c in scenes:
-        plan, d = c['plan'], c['description']
+        plan, d = c['plan'], c.get('description')
         vis = float(np.mean((plan.frames[1:] / 255.0 - c['frames'][1:] / 255.0) ** 2))
         prop = float(np.mean(np.abs(normalise(plan.joints[1:], ranges)
                                     - normalise(c['joints'][1:], ranges))))
@@ -322,9 +327,10 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                      'tag': tag_of(c['sentence'], trained, grid), 'success': c['success'],
                      'reason': c['reason'], 'visual_error': vis, 'proprio_error': prop,
                      'vp_error': vis + prop, 'plan_loss': plan.loss,
-                     'plan_seconds': plan.seconds, 'described': d.sentence,
-                     'described_ok': d.sentence == c['sentence'],
-                     'confidence': d.confidence,
+                     'plan_seconds': plan.seconds,
+                     'described': d and d.sentence,
+                     'described_ok': d and d.sentence == c['sentence'],
+                     'confidence': d and d.confidence,
                      # The planner's observation is the demonstrator's first frame and state.
                      'same_start': bool(np.array_equal(c['frame0'], c['frames'][0])
                                         and np.allclose(c['q0'], c['joints'][0]))})
@@ -332,7 +338,21 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
             'iterations': planner.iterations, 'samples': planner.samples,
             'device': str(planner.device), 'split': planner.split,
             'cells': summarise(rows, key='sentence'), 'tags': summarise(rows, key='tag'),
-            'scenes': rows, 'seconds': round(time.perf_counter() - started, 2)}
+            'contrast': contrast(scenes, ranges), 'scenes': rows,
+            'seconds': round(time.perf_counter() - started, 2)}
+
+
+def contrast(scenes, ranges):
+    """Return {pairs, plans, demos}: the mean |difference| of normalised joints 1..T-1 between
+    the plans (and between the demos) of two different sentences from the same first frame."""
+    def diff(ja, jb):
+        return float(np.mean(np.abs(normalise(ja[1:], ranges) - normalise(jb[1:], ranges))))
+    pairs = [(a, b) for a, b in itertools.combinations(scenes, 2)
+             if a['sentence'] != b['sentence'] and np.array_equal(a['frame0'], b['frame0'])]
+    plans = [diff(a['plan'].joints, b['plan'].joints) for a, b in pairs]
+    demos = [diff(a['joints'], b['joints']) for a, b in pairs]
+    return {'pairs': len(pairs), 'plans': float(np.mean(plans)) if pairs else None,
+            'demos': float(np.mean(demos)) if pairs else None}
 
 
 def summarise(rows, key):
@@ -378,6 +398,10 @@ def markdown(report):
                      f'| {_cell(r["proprio_error"], ".4f")} | {_cell(r["vp_error"], ".4f")} '
                      f'| {_cell(r["description_accuracy"], ".2f")} '
                      f'| {r["plan_seconds"]:.1f} |')
+    c = report.get('contrast')
+    if c and c['pairs']:
+        lines += ['', f'Plan contrast (two sentences, one first frame; {c["pairs"]} pairs): '
+                      f'{c["plans"]:.4f} (demos {c["demos"]:.4f}).']
     return '\n'.join(lines) + '\n'
 
 

@@ -361,3 +361,24 @@ def test_quality_check_plans_fixed_scenes_old_and_new(trained):
     assert 'L^g' in format_quality(q) and 'accuracy' in format_quality(q)
     with pytest.raises(ValueError, match='no bags'):
         quality(path, bags='/nonexistent', device='cpu')
+
+
+def test_evaluate_contrast_compares_sentences_of_one_first_frame():
+    from types import SimpleNamespace
+    from fep_language_robot.evaluate import contrast
+    ranges = np.array([[0.0, 1.0]] * 2)
+    f0, f1 = np.zeros((4, 4, 3), np.uint8), np.ones((4, 4, 3), np.uint8)
+
+    def scene(sentence, frame0, plan, demo):
+        return {'sentence': sentence, 'frame0': frame0, 'joints': np.array(demo, float),
+                'plan': SimpleNamespace(joints=np.array(plan, float))}
+    scenes = [scene('grasp red .', f0, [[0, 0], [0.5, 0.5]], [[0, 0], [1.0, 1.0]]),
+              scene('grasp blue .', f0, [[0, 0], [0.5, 0.7]], [[0, 0], [0.0, 0.0]]),
+              scene('grasp blue .', f1, [[0, 0], [0.9, 0.9]], [[0, 0], [0.5, 0.5]]),
+              scene('grasp red .', f0, [[0, 0], [0.5, 0.5]], [[0, 0], [1.0, 1.0]])]
+    c = contrast(scenes, ranges)
+    # Pairs (0, 1) and (1, 3): different sentences, same first frame; scene 2 is another frame.
+    assert c['pairs'] == 2
+    assert c['plans'] == pytest.approx(0.1)  # |d| 0 and 0.2 on the two joints of step 1
+    assert c['demos'] == pytest.approx(1.0)
+    assert contrast(scenes[2:3], ranges) == {'pairs': 0, 'plans': None, 'demos': None}

@@ -15,7 +15,8 @@ TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_di
 ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2': False},
              'no_attention': {'use_attention': False},
              'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False},
-             'paper_convs': {'conv_mode': 'paper'}}
+             'paper_convs': {'conv_mode': 'paper'}, 'keypoints': {'keypoints': True},
+             'keypoints_only': {'keypoints': True, 'keypoints_only': True}}
 
 
 def inputs(cfg, b=2, k=None, seed=0):
@@ -222,3 +223,12 @@ def test_config_presets_overrides_and_errors():
         parse_overrides(['novalue'])
     with pytest.raises(ConfigError, match='same number of layers'):
         load_config('cpu', ['vision_channels=[4, 8]'])
+
+
+def test_keypoints_only_proprio_reads_two_numbers_per_visual_channel():
+    both = Model(load_config('cpu', dict(TINY, keypoints=True)))
+    only = Model(load_config('cpu', dict(TINY, keypoints=True, keypoints_only=True)))
+    for c, a, b in zip(TINY['vision_channels'], both.proprio.layers, only.proprio.layers):
+        assert b.split[1] == 2 * c < a.split[1]   # lateral input: the (x, y) of each channel
+    with pytest.raises(ConfigError, match='keypoints_only needs keypoints'):
+        load_config('cpu', dict(TINY, keypoints=False, keypoints_only=True))

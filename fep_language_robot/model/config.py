@@ -76,6 +76,9 @@ class Config:
     # keypoints: each proprioceptive layer also reads the soft-argmax (x, y) of every channel of
     # its visual layer (model/keypoints.py), a smooth code of where things are.
     keypoints: bool = False
+    # keypoints_only: the proprioceptive layers read vision through the keypoints alone (not the
+    # flattened maps), so that the arm can depend on the scene only through where things are.
+    keypoints_only: bool = False
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -125,6 +128,8 @@ class Config:
         if self.conv_mode not in CONV_MODES:
             raise ConfigError(f'conv_mode must be one of {", ".join(CONV_MODES)}, '
                               f'got {self.conv_mode!r}')
+        if self.keypoints_only and not self.keypoints:
+            raise ConfigError('keypoints_only needs keypoints: true')
         if self.T < 2:
             raise ConfigError(f'T must be at least 2, got {self.T}')
         if not 0.0 <= self.obs_ratio <= 1.0:

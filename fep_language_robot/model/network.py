@@ -84,8 +84,10 @@ class Model(nn.Module):
         self.vision = VisionPathway(cfg, n_masks(cfg))
         vision_flat = [c * h * w for c, h, w in self.vision.state_shapes()]
         self.keypoints = Keypoints(cfg, self.vision.state_shapes()) if cfg.keypoints else None
-        lateral = ([f + k for f, k in zip(vision_flat, self.keypoints.dims())]
-                   if cfg.keypoints else vision_flat)
+        lateral = vision_flat
+        if cfg.keypoints:
+            lateral = [k + (0 if cfg.keypoints_only else f)
+                       for f, k in zip(vision_flat, self.keypoints.dims())]
         self.att = Attention(cfg) if cfg.use_attention else FixedWindow(cfg)
         self.proprio = ProprioPathway(cfg, lateral,
                                       self.att.init_bias if cfg.use_attention else None)
@@ -124,7 +126,8 @@ class Model(nn.Module):
         new_mh, new_mc, inp = [], [], code_in
         for i, layer in enumerate(self.proprio.layers):
             td = mh[i + 1] if i + 1 < n_layers else a
-            lat = [flat(vh[i])] + ([self.keypoints(i, vh[i])] if cfg.keypoints else [])
+            lat = (([] if cfg.keypoints_only else [flat(vh[i])])
+                   + ([self.keypoints(i, vh[i])] if cfg.keypoints else []))
             h, c = layer(torch.cat([inp] + lat + [td, mh[i]], 1), mc[i], m_bias[i])
             new_mh.append(h)
             new_mc.append(c)

@@ -387,6 +387,8 @@ def build_parser():
     p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
     p.add_argument('--batch', type=int, default=8, help='goals planned together (default 8)')
     p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
+    p.add_argument('--no-describe', action='store_true',
+                   help='plan and execute only (no descriptions of the demos)')
     p.add_argument('--replay', action='store_true',
                    help='execute each scene\'s own recorded demo as the plan instead of a '
                         'model\'s: the ceiling of any model trained on the data (no '

@@ -424,7 +424,8 @@ def run_from_cli(args, error):
             report = evaluate(args.checkpoint, cells=args.cells, grid=args.grid,
                               per_cell=args.per_cell, seed=args.seed,
                               iterations=args.iterations, samples=args.samples,
-                              device=args.device, batch=args.batch, log=log)
+                              device=args.device, batch=args.batch,
+                              describe=not args.no_describe, log=log)
     except (CheckpointError, SentenceError, ValueError) as e:
         raise error(str(e))
     table = markdown(report)

@@ -321,6 +321,12 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
     assert all(s['same_start'] for s in report['scenes'])
     table = md.read_text()
     assert '| cell | tag | n | success |' in table and '| grasp red . | U-P | 1 |' in table
+    from fep_language_robot.evaluate import evaluate
+    plan_only = evaluate(path, cells=['grasp red'], iterations=1, samples=1, device='cpu',
+                         describe=False)
+    assert plan_only['cells'][0]['description_accuracy'] is None
+    assert plan_only['scenes'][0]['described'] is None
+    assert 0 <= plan_only['cells'][0]['success'] <= 1
     bad = subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', 'evaluate',
                           '--checkpoint', path, '--cells', 'grasp pink'],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)

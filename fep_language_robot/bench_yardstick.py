@@ -91,6 +91,10 @@ def format_result(r):
     n = r.get('new_scenes')
     if n:
         head += (f'\nnew scenes: {n["plans"]} plans executed, success {n["success"]:.2f}, joint '
-                 f'MAE {n["joint_mae"]:.4f}, contrast {n["contrast"]} (demos '
-                 f'{n["demo_contrast"]})')
+                 f'MAE {n["joint_mae"]:.4f}, contrast {_f(n["contrast"])} (demos '
+                 f'{_f(n["demo_contrast"])})')
     return head + '\n' + format_report(r)
+
+
+def _f(value):
+    return '-' if value is None else f'{value:.4f}'

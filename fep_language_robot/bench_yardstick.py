@@ -6,10 +6,12 @@ the observations mixed in after frame 0).  A recipe passes (issue 8) when, withi
 the joint loss falls below ``JOINT_GOAL`` and plans of two grasp sentences from one scene differ
 by at least ``CONTRAST_GOAL`` (mean absolute difference of normalised joints, ``fep probe``).
 
-Then the test that matters to a user: scenes the model never saw.  ``fep evaluate`` plans the
-four sentences in ``heldout`` new scenes of the training grid (scene seeds from
-``HELDOUT_SEED``), executes the plans in the simulator and judges them; its success, joint error
-and plan contrast are reported beside the training figures (``new_scenes``).
+Then the test that matters to a user: scenes the model never saw.  The four sentences are
+demonstrated in ``heldout`` new scenes of the training grid (``OUT/heldout``, scene seeds from
+``HELDOUT_SEED``); ``fep evaluate`` plans them from each first frame, executes the plans in the
+simulator and judges them.  Its success, joint error and plan contrast are reported
+(``new_scenes``) beside two plans that need no model (``probe.baselines``): the sentence's mean
+training trajectory and the demo of the nearest training scene.
 
 The data are generated once into ``OUT/data``; the run lives in ``OUT/run`` and resumes there,
 so the benchmark can be stopped and continued, or extended with more epochs.  ``scenes`` sets
@@ -40,7 +42,7 @@ def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_sce
     from fep_language_robot.data import load_bags
     from fep_language_robot.evaluate import evaluate
     from fep_language_robot.model.config import load_config
-    from fep_language_robot.probe import probe
+    from fep_language_robot.probe import baselines, probe
     from fep_language_robot.train import read_metrics, train
     from fep_sim_bridge.dataset import generate
     bag = os.path.join(out, 'data')
@@ -60,13 +62,18 @@ def yardstick(out, preset='cpu', overrides=None, epochs=EPOCHS, seed=0, plan_sce
     first_below = next((r['epoch'] for r in rows if r['joints'] < JOINT_GOAL), None)
     contrast = report.get('plans', {}).get('contrast')
     if heldout > 0:
-        log(f'planning the {len(SENTENCES)} sentences in {heldout} new scenes')
-        ev = evaluate(run, cells=list(SENTENCES), grid='train', per_cell=heldout,
-                      seed=HELDOUT_SEED + seed, device='cpu', describe=False)
-        report['new_scenes'] = {'plans': len(ev['scenes']), 'success': ev['tags'][0]['success'],
-                                'joint_mae': ev['tags'][0]['proprio_error'],
-                                'contrast': ev['contrast']['plans'],
-                                'demo_contrast': ev['contrast']['demos']}
+        new = os.path.join(out, 'heldout')
+        if not os.path.exists(new):
+            log(f'generating {len(SENTENCES)} x {heldout} demos in new scenes into {new}')
+            generate(new, per_cell=int(heldout), cells=list(SENTENCES), grid='train',
+                     seed=HELDOUT_SEED + seed, progress=progress, share=len(SENTENCES))
+        log(f'planning, executing and judging the demos of {new}')
+        ev = evaluate(run, bags=[new], device='cpu', describe=False)
+        report['new_scenes'] = {
+            'plans': len(ev['scenes']), 'success': ev['tags'][0]['success'],
+            'joint_mae': ev['tags'][0]['proprio_error'], 'contrast': ev['contrast']['plans'],
+            'demo_contrast': ev['contrast']['demos'],
+            'baselines': baselines(data, load_bags(new, joint_ranges=data.joint_ranges.numpy()))}
     report['yardstick'] = {
         'epochs': rows[-1]['epoch'], 'scenes': int(scenes), 'joint_loss': rows[-1]['joints'],
         'first_epoch_below_goal': first_below,
@@ -92,7 +99,9 @@ def format_result(r):
     if n:
         head += (f'\nnew scenes: {n["plans"]} plans executed, success {n["success"]:.2f}, joint '
                  f'MAE {n["joint_mae"]:.4f}, contrast {_f(n["contrast"])} (demos '
-                 f'{_f(n["demo_contrast"])})')
+                 f'{_f(n["demo_contrast"])}); no model: mean trajectory '
+                 f'{_f(n["baselines"]["mean_trajectory"])}, nearest training scene '
+                 f'{_f(n["baselines"]["nearest_scene"])}')
     return head + '\n' + format_report(r)
 
 

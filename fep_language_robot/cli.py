@@ -394,7 +394,8 @@ def build_parser():
                         'model\'s: the ceiling of any model trained on the data (no '
                         'checkpoint needed; one gives T, joint ranges and tags)')
     p.add_argument('--bags', nargs='+', metavar='BAG',
-                   help='with --replay: replay the demos of these bags instead of fresh ones')
+                   help='evaluate on the scenes of these recorded demos instead of new ones '
+                        '(with --replay: replay these demos)')
     p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
     p.add_argument('--json', action='store_true', help='print the report as one JSON object')
     p.set_defaults(func=cmd_evaluate)

@@ -2,7 +2,8 @@
 
 For every cell (a sentence) and each of ``per_cell`` scenes (scene seeds ``seed``,
 ``seed + 1``, ...; a scene whose demonstrator demo fails is replaced by the next seed, as
-``fep dataset`` does):
+``fep dataset`` does), or for every demo of ``bags`` (its scene laid out again from its
+markers, its recording the reference):
 
 1. The demonstrator's reference: ``fep_sim_bridge.dataset.DemoRunner`` runs the scripted demo
    of the scene exactly as ``fep dataset`` records it, and its frames and joints are resampled to
@@ -159,6 +160,16 @@ def bag_demos(bags, T):
     return scenes
 
 
+def bag_scenes(runner, bags, T):
+    """Return ``bag_demos`` with each scene's first observation and scripted goal, laid out in
+    ``runner``'s simulator: frame0, q0 and demo_plan (what ``judge`` needs)."""
+    scenes = bag_demos(bags, T)
+    for c in scenes:
+        c['frame0'], c['q0'] = observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
+        c['demo_plan'] = runner.planner.plan(c['sentence'], runner.sim.scene(), T)
+    return scenes
+
+
 def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, bags=None,
                     log=None):
     """Replay every scene's own demo as its plan (see the module docstring); return the report.
@@ -185,16 +196,14 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
     runner = DemoRunner(T)
     try:
         if bags:
-            scenes = bag_demos(bags, T)
+            scenes = bag_scenes(runner, bags, T)
         else:
             scenes = demo_scenes(runner, cell_tasks(cells), grid, per_cell, seed, T, say)
         if not scenes:
             raise ValueError('no scenes to replay: every demonstrator demo failed')
         for k, c in enumerate(scenes):
             observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
-            demo_plan = c.get('demo_plan') or runner.planner.plan(c['sentence'],
-                                                                  runner.sim.scene(), T)
-            ok, reason, frames, joints = replay(runner.sim, c['joints'], demo_plan,
+            ok, reason, frames, joints = replay(runner.sim, c['joints'], c['demo_plan'],
                                                 1.0 / DATA_RATE_HZ)
             c.update(success=bool(ok), reason=reason, replay_frames=frames,
                      replay_joints=joints)
@@ -272,8 +281,12 @@ def tag_of(sentence, trained, grid):
 
 
 def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, iterations=None,
-             samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, log=None):
-    """Run the evaluation (see the module docstring); return the report as a dict."""
+             samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
+             log=None):
+    """Run the evaluation (see the module docstring); return the report as a dict.
+
+    ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
+    """
     from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer,
                                               Planner, default_checkpoint)
     from fep_sim_bridge.dataset import DemoRunner, cell_tasks
@@ -294,7 +307,12 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     runner = DemoRunner(planner.T)
     try:
         # 1. Reference demos and first observations.
-        scenes = demo_scenes(runner, tasks, grid, per_cell, seed, planner.T, say)
+        if bags:
+            scenes = bag_scenes(runner, bags, planner.T)
+        else:
+            scenes = demo_scenes(runner, tasks, grid, per_cell, seed, planner.T, say)
+        if not scenes:
+            raise ValueError('no scenes to evaluate')
         # 2. Plans in batches, each executed and judged in its own scene.
         for i in range(0, len(scenes), int(batch)):
             chunk = scenes[i:i + int(batch)]
@@ -303,7 +321,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                                  np.stack([c['frame0'] for c in chunk]),
                                  np.stack([c['q0'] for c in chunk]))
             for c, plan in zip(chunk, plans):
-                observe_start(runner.sim, c['sentence'], c['seed'], grid)
+                observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
                 ok, reason = execute(runner.sim, plan, c['demo_plan'])
                 c.update(plan=plan, success=bool(ok), reason=reason)
         # 3. Descriptions of the demonstrator's sequences.
@@ -324,7 +342,8 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
         prop = float(np.mean(np.abs(normalise(plan.joints[1:], ranges)
                                     - normalise(c['joints'][1:], ranges))))
         rows.append({'sentence': c['sentence'], 'seed': c['seed'],
-                     'tag': tag_of(c['sentence'], trained, grid), 'success': c['success'],
+                     'tag': tag_of(c['sentence'], trained, c['grid']),
+                     'success': c['success'],
                      'reason': c['reason'], 'visual_error': vis, 'proprio_error': prop,
                      'vp_error': vis + prop, 'plan_loss': plan.loss,
                      'plan_seconds': plan.seconds,
@@ -334,7 +353,8 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                      # The planner's observation is the demonstrator's first frame and state.
                      'same_start': bool(np.array_equal(c['frame0'], c['frames'][0])
                                         and np.allclose(c['q0'], c['joints'][0]))})
-    return {'checkpoint': path, 'grid': grid, 'seed': int(seed), 'per_cell': int(per_cell),
+    grids = ', '.join(sorted({c['grid'] for c in scenes}))
+    return {'checkpoint': path, 'grid': grids, 'seed': int(seed), 'per_cell': int(per_cell),
             'iterations': planner.iterations, 'samples': planner.samples,
             'device': str(planner.device), 'split': planner.split,
             'cells': summarise(rows, key='sentence'), 'tags': summarise(rows, key='tag'),
@@ -413,8 +433,6 @@ def run_from_cli(args, error):
     def log(text):
         if not args.json:
             print(text, file=sys.stderr, flush=True)
-    if args.bags and not args.replay:
-        raise error('--bags needs --replay (the model is evaluated on fresh scenes)')
     try:
         if args.replay:
             report = evaluate_replay(args.checkpoint, cells=args.cells, grid=args.grid,
@@ -425,7 +443,7 @@ def run_from_cli(args, error):
                               per_cell=args.per_cell, seed=args.seed,
                               iterations=args.iterations, samples=args.samples,
                               device=args.device, batch=args.batch,
-                              describe=not args.no_describe, log=log)
+                              describe=not args.no_describe, bags=args.bags, log=log)
     except (CheckpointError, SentenceError, ValueError) as e:
         raise error(str(e))
     table = markdown(report)

@@ -199,6 +199,28 @@ def plan_contrast(checkpoint, data, scenes, iterations, samples, seed, planner=N
             'seconds': _sig(plans[0].seconds)}
 
 
+def baselines(train, test):
+    """Return the joint MAE on ``test`` demos of two plans that need no model.
+
+    ``mean_trajectory``: the mean training demo of the same sentence (ignores the scene);
+    ``nearest_scene``: the training demo of the same sentence whose frame 0 is nearest (pixel
+    MSE): a lookup of the training scenes.  A model that generalises beats both.  ``test``'s
+    joints must be normalised with ``train``'s ranges; sentences missing from ``train`` are left
+    out.
+    """
+    means, near = [], []
+    for i, s in enumerate(test.sentences):
+        idx = [k for k, x in enumerate(train.sentences) if x == s]
+        if not idx:
+            continue
+        target = test.joints[i, 1:]
+        means.append(float((train.joints[idx, 1:].mean(0) - target).abs().mean()))
+        d = (train.frames[idx, 0].float() - test.frames[i, 0].float()).pow(2).mean((1, 2, 3))
+        near.append(float((train.joints[idx[int(d.argmin())], 1:] - target).abs().mean()))
+    return {'mean_trajectory': _sig(np.mean(means)) if means else None,
+            'nearest_scene': _sig(np.mean(near)) if near else None}
+
+
 def format_report(r):
     """Return the probe's report as text lines."""
     def f(v):

@@ -1,5 +1,6 @@
 """fep probe: a model whose latents are cut off and one that uses them are told apart."""
 
+import pytest
 import torch
 
 from model_synth import make_data
@@ -81,3 +82,17 @@ def test_probe_of_demos_not_in_the_table_measures_plans_only(tmp_path):
     assert r['trained_sequences'] == 0
     assert 'free' not in r and 'sensitivity' not in r
     assert r['plans']['plans'] == 2
+
+
+def test_baselines_mean_trajectory_and_nearest_scene():
+    from fep_language_robot.probe import baselines
+    train = make_data(4, TINY['T'], sentences=('grasp red .', 'grasp blue .'))
+    red = [i for i, s in enumerate(train.sentences) if s == 'grasp red .']
+    test = train.subset([red[0]])
+    # The demo itself is its nearest scene (error 0); the mean of the red demos is not (> 0).
+    b = baselines(train, test)
+    assert b['nearest_scene'] == 0.0
+    expected = (train.joints[red, 1:].mean(0) - test.joints[0, 1:]).abs().mean()
+    assert b['mean_trajectory'] == pytest.approx(float(expected), rel=1e-3) and expected > 0
+    blue_only = train.subset([i for i in range(4) if i not in red])
+    assert baselines(blue_only, test) == {'mean_trajectory': None, 'nearest_scene': None}

@@ -86,8 +86,13 @@ def test_old_gripper_semantics_bags_are_refused(bag, tmp_path):
     assert 'regenerate them with fep dataset' in r.stderr
 
 
-@pytest.mark.timeout(60)
-def test_bags_without_replay_is_an_error(bag):
-    r = subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', 'evaluate', '--bags',
-                        str(bag)], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and '--bags needs --replay' in r.stderr
+@pytest.mark.timeout(240)
+def test_model_evaluated_on_the_scenes_of_bags(bag):
+    from fep_language_robot.evaluate import evaluate
+    r = evaluate(bags=[bag], iterations=1, samples=1, device='cpu', describe=False)
+    data = load_bags(bag)
+    assert [(s['sentence'], s['seed']) for s in r['scenes']] == [
+        (s, m['seed']) for s, m in zip(data.sentences, data.meta)]
+    # The planner saw the recorded first frame: the scene was laid out again bit-identically.
+    assert all(s['same_start'] for s in r['scenes'])
+    assert r['grid'] == 'train' and all(0 <= s['proprio_error'] < 1 for s in r['scenes'])

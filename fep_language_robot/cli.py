@@ -173,9 +173,13 @@ def cmd_bench_yardstick(args):
     from fep_language_robot.training.checks import TrainError
     if args.epochs < 1:
         raise CliError(f'--epochs must be at least 1, got {args.epochs}')
+    if args.scenes < 1 or args.heldout < 0:
+        raise CliError(f'--scenes must be at least 1 and --heldout at least 0, got '
+                       f'{args.scenes} and {args.heldout}')
     try:
         r = yardstick(args.out, preset=args.preset, overrides=parse_overrides(args.set),
-                      epochs=args.epochs, seed=args.seed, progress=not args.json)
+                      epochs=args.epochs, seed=args.seed, scenes=args.scenes,
+                      heldout=args.heldout, progress=not args.json)
     except (ConfigError, DatasetError, TrainError) as e:
         raise CliError(str(e))
     print(json.dumps(r) if args.json else format_result(r))
@@ -358,6 +362,12 @@ def build_parser():
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
     p.add_argument('--epochs', type=int, default=150, help='epochs (default 150)')
     p.add_argument('--seed', type=int, default=0, help='data and run seed (default 0)')
+    p.add_argument('--scenes', type=int, default=20,
+                   help='training scenes, each demonstrated with all four sentences (default 20; '
+                        'read when OUT/data is generated)')
+    p.add_argument('--heldout', type=int, default=5,
+                   help='new scenes in which the four sentences are planned, executed and '
+                        'judged after training (default 5; 0: none)')
     p.add_argument('--json', action='store_true', help='print one JSON object, no bars')
     p.set_defaults(func=cmd_bench_yardstick)
 
@@ -377,12 +387,15 @@ def build_parser():
     p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
     p.add_argument('--batch', type=int, default=8, help='goals planned together (default 8)')
     p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
+    p.add_argument('--no-describe', action='store_true',
+                   help='plan and execute only (no descriptions of the demos)')
     p.add_argument('--replay', action='store_true',
                    help='execute each scene\'s own recorded demo as the plan instead of a '
                         'model\'s: the ceiling of any model trained on the data (no '
                         'checkpoint needed; one gives T, joint ranges and tags)')
     p.add_argument('--bags', nargs='+', metavar='BAG',
-                   help='with --replay: replay the demos of these bags instead of fresh ones')
+                   help='evaluate on the scenes of these recorded demos instead of new ones '
+                        '(with --replay: replay these demos)')
     p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
     p.add_argument('--json', action='store_true', help='print the report as one JSON object')
     p.set_defaults(func=cmd_evaluate)

@@ -2,7 +2,8 @@
 
 For every cell (a sentence) and each of ``per_cell`` scenes (scene seeds ``seed``,
 ``seed + 1``, ...; a scene whose demonstrator demo fails is replaced by the next seed, as
-``fep dataset`` does):
+``fep dataset`` does), or for every demo of ``bags`` (its scene laid out again from its
+markers, its recording the reference):
 
 1. The demonstrator's reference: ``fep_sim_bridge.dataset.DemoRunner`` runs the scripted demo
    of the scene exactly as ``fep dataset`` records it, and its frames and joints are resampled to
@@ -16,8 +17,12 @@ For every cell (a sentence) and each of ``per_cell`` scenes (scene seeds ``seed`
    [0, 1]; proprioceptive error = mean absolute error of the joints 1..T-1 normalised with the
    checkpoint's ranges; ``vp_error`` their sum.  Frame 0 is the observation in both, so it is
    left out.
-4. Description: the ``Describer`` infers the sentence of the demonstrator's sequence; accuracy is
-   the share of exact matches.
+4. Description (unless ``describe`` is off): the ``Describer`` infers the sentence of the
+   demonstrator's sequence; accuracy is the share of exact matches.
+5. Contrast: for every two different sentences planned from the same first observation (scene
+   seeds are shared by the sentences that fit the seed's first layout), the mean absolute
+   difference of their normalised planned joints 1..T-1, beside the same figure of their demos:
+   a plan that ignores the sentence has contrast 0.
 
 Cells are tagged ``U-P`` (a sentence the checkpoint was trained on, at test positions), ``U-C``
 (a sentence it never saw) or ``T`` (a trained sentence at training positions, ``--grid
@@ -34,6 +39,7 @@ instants of the execution) with the demo; there is no description.  Tags are the
 when one is given, else ``demo``.
 """
 
+import itertools
 import json
 import os
 import sys
@@ -151,6 +157,16 @@ def bag_demos(bags, T):
     return scenes
 
 
+def bag_scenes(runner, bags, T):
+    """Return ``bag_demos`` with each scene's first observation and goal, laid out in
+    ``runner``'s simulator: frame0, q0 and goal (what ``judge`` needs)."""
+    scenes = bag_demos(bags, T)
+    for c in scenes:
+        c['frame0'], c['q0'] = observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
+        c['goal'] = task_goal(c['sentence'], runner.sim.scene())
+    return scenes
+
+
 def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, bags=None,
                     log=None):
     """Replay every scene's own demo as its plan (see the module docstring); return the report.
@@ -172,15 +188,14 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
     runner = DemoRunner(T)
     try:
         if bags:
-            scenes = bag_demos(bags, T)
+            scenes = bag_scenes(runner, bags, T)
         else:
             scenes = demo_scenes(runner, cell_tasks(cells), grid, per_cell, seed, T, say)
         if not scenes:
             raise ValueError('no scenes to replay: every demonstrator demo failed')
         for k, c in enumerate(scenes):
             observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
-            goal = c.get('goal') or task_goal(c['sentence'], runner.sim.scene())
-            ok, reason, frames, joints = replay(runner.sim, c['joints'], goal,
+            ok, reason, frames, joints = replay(runner.sim, c['joints'], c['goal'],
                                                 1.0 / DATA_RATE_HZ)
             c.update(success=bool(ok), reason=reason, replay_frames=frames,
                      replay_joints=joints)
@@ -252,8 +267,12 @@ def tag_of(sentence, trained, grid):
 
 
 def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, iterations=None,
-             samples=None, device='auto', batch=DEFAULT_BATCH, log=None):
-    """Run the evaluation (see the module docstring); return the report as a dict."""
+             samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
+             log=None):
+    """Run the evaluation (see the module docstring); return the report as a dict.
+
+    ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
+    """
     if grid not in GRIDS:
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
     if int(per_cell) < 1:
@@ -270,7 +289,12 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     runner = DemoRunner(planner.T)
     try:
         # 1. Reference demos and first observations.
-        scenes = demo_scenes(runner, tasks, grid, per_cell, seed, planner.T, say)
+        if bags:
+            scenes = bag_scenes(runner, bags, planner.T)
+        else:
+            scenes = demo_scenes(runner, tasks, grid, per_cell, seed, planner.T, say)
+        if not scenes:
+            raise ValueError('no scenes to evaluate')
         # 2. Plans in batches, each executed and judged in its own scene.
         for i in range(0, len(scenes), int(batch)):
             chunk = scenes[i:i + int(batch)]
@@ -279,11 +303,11 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                                  np.stack([c['frame0'] for c in chunk]),
                                  np.stack([c['q0'] for c in chunk]))
             for c, plan in zip(chunk, plans):
-                observe_start(runner.sim, c['sentence'], c['seed'], grid)
+                observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
                 ok, reason = execute(runner.sim, plan, c['goal'])
                 c.update(plan=plan, success=bool(ok), reason=reason)
         # 3. Descriptions of the demonstrator's sequences.
-        for i in range(0, len(scenes), int(batch)):
+        for i in range(0, len(scenes) if describe else 0, int(batch)):
             chunk = scenes[i:i + int(batch)]
             say(f'describing {i + len(chunk)}/{len(scenes)}')
             descs = describer.describe(np.stack([c['frames'] for c in chunk]),
@@ -295,25 +319,42 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     ranges = planner.joint_ranges
     rows = []
     for c in scenes:
-        plan, d = c['plan'], c['description']
+        plan, d = c['plan'], c.get('description')
         vis = float(np.mean((plan.frames[1:] / 255.0 - c['frames'][1:] / 255.0) ** 2))
         prop = float(np.mean(np.abs(normalise(plan.joints[1:], ranges)
                                     - normalise(c['joints'][1:], ranges))))
         rows.append({'sentence': c['sentence'], 'seed': c['seed'],
-                     'tag': tag_of(c['sentence'], trained, grid), 'success': c['success'],
+                     'tag': tag_of(c['sentence'], trained, c['grid']),
+                     'success': c['success'],
                      'reason': c['reason'], 'visual_error': vis, 'proprio_error': prop,
                      'vp_error': vis + prop, 'plan_loss': plan.loss,
-                     'plan_seconds': plan.seconds, 'described': d.sentence,
-                     'described_ok': d.sentence == c['sentence'],
-                     'confidence': d.confidence,
+                     'plan_seconds': plan.seconds,
+                     'described': d and d.sentence,
+                     'described_ok': d and d.sentence == c['sentence'],
+                     'confidence': d and d.confidence,
                      # The planner's observation is the demonstrator's first frame and state.
                      'same_start': bool(np.array_equal(c['frame0'], c['frames'][0])
                                         and np.allclose(c['q0'], c['joints'][0]))})
-    return {'checkpoint': path, 'grid': grid, 'seed': int(seed), 'per_cell': int(per_cell),
+    grids = ', '.join(sorted({c['grid'] for c in scenes}))
+    return {'checkpoint': path, 'grid': grids, 'seed': int(seed), 'per_cell': int(per_cell),
             'iterations': planner.iterations, 'samples': planner.samples,
             'device': str(planner.device), 'split': planner.split,
             'cells': summarise(rows, key='sentence'), 'tags': summarise(rows, key='tag'),
-            'scenes': rows, 'seconds': round(time.perf_counter() - started, 2)}
+            'contrast': contrast(scenes, ranges), 'scenes': rows,
+            'seconds': round(time.perf_counter() - started, 2)}
+
+
+def contrast(scenes, ranges):
+    """Return {pairs, plans, demos}: the mean |difference| of normalised joints 1..T-1 between
+    the plans (and between the demos) of two different sentences from the same first frame."""
+    def diff(ja, jb):
+        return float(np.mean(np.abs(normalise(ja[1:], ranges) - normalise(jb[1:], ranges))))
+    pairs = [(a, b) for a, b in itertools.combinations(scenes, 2)
+             if a['sentence'] != b['sentence'] and np.array_equal(a['frame0'], b['frame0'])]
+    plans = [diff(a['plan'].joints, b['plan'].joints) for a, b in pairs]
+    demos = [diff(a['joints'], b['joints']) for a, b in pairs]
+    return {'pairs': len(pairs), 'plans': float(np.mean(plans)) if pairs else None,
+            'demos': float(np.mean(demos)) if pairs else None}
 
 
 def summarise(rows, key):
@@ -359,6 +400,10 @@ def markdown(report):
                      f'| {_cell(r["proprio_error"], ".4f")} | {_cell(r["vp_error"], ".4f")} '
                      f'| {_cell(r["description_accuracy"], ".2f")} '
                      f'| {r["plan_seconds"]:.1f} |')
+    c = report.get('contrast')
+    if c and c['pairs']:
+        lines += ['', f'Plan contrast (two sentences, one first frame; {c["pairs"]} pairs): '
+                      f'{c["plans"]:.4f} (demos {c["demos"]:.4f}).']
     return '\n'.join(lines) + '\n'
 
 
@@ -368,8 +413,6 @@ def run_from_cli(args, error):
     def log(text):
         if not args.json:
             print(text, file=sys.stderr, flush=True)
-    if args.bags and not args.replay:
-        raise error('--bags needs --replay (the model is evaluated on fresh scenes)')
     try:
         if args.replay:
             report = evaluate_replay(args.checkpoint, cells=args.cells, grid=args.grid,
@@ -379,7 +422,8 @@ def run_from_cli(args, error):
             report = evaluate(args.checkpoint, cells=args.cells, grid=args.grid,
                               per_cell=args.per_cell, seed=args.seed,
                               iterations=args.iterations, samples=args.samples,
-                              device=args.device, batch=args.batch, log=log)
+                              device=args.device, batch=args.batch,
+                              describe=not args.no_describe, bags=args.bags, log=log)
     except (CheckpointError, SentenceError, ValueError) as e:
         raise error(str(e))
     table = markdown(report)

@@ -158,8 +158,10 @@ def bag_demos(bags, T):
 
 
 def bag_scenes(runner, bags, T):
-    """Return ``bag_demos`` with each scene's first observation and goal, laid out in
-    ``runner``'s simulator: frame0, q0 and goal (what ``judge`` needs)."""
+    """Return ``bag_demos`` with each scene's first observation and goal.
+
+    Each scene is laid out in ``runner``'s simulator: frame0, q0 and goal (what ``judge`` needs).
+    """
     scenes = bag_demos(bags, T)
     for c in scenes:
         c['frame0'], c['q0'] = observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
@@ -345,8 +347,11 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
 
 
 def contrast(scenes, ranges):
-    """Return {pairs, plans, demos}: the mean |difference| of normalised joints 1..T-1 between
-    the plans (and between the demos) of two different sentences from the same first frame."""
+    """Return {pairs, plans, demos}: how much plans of different sentences differ.
+
+    The mean |difference| of normalised joints 1..T-1 between the plans (and between the demos)
+    of two different sentences from the same first frame.
+    """
     def diff(ja, jb):
         return float(np.mean(np.abs(normalise(ja[1:], ranges) - normalise(jb[1:], ranges))))
     pairs = [(a, b) for a, b in itertools.combinations(scenes, 2)

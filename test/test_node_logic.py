@@ -404,7 +404,7 @@ def test_demonstrator_commands_parse_and_count_seeds():
                               'unknown grid "moon"'),
                              ('{not json', CommandError, 'not valid JSON'),
                              ('fly red', SentenceError, '')):
-        with pytest.raises(error, match=why):
+        with pytest.raises(error, match=why or None):
             parse_command(text, 0, 'train', counts)
 
 

@@ -353,17 +353,18 @@ def build_parser():
 
     p = bench.add_parser('yardstick', help='does a recipe learn plans that carry the sentence?',
                          description='The small problem of issue 8: the four grasp sentences '
-                                     'x 20 scenes shared by all four, trained in the planning '
-                                     'regime; passes when the joint loss falls below 2 and '
-                                     'plans of two sentences from one scene differ by >= 0.05 '
-                                     'within 150 epochs. Resumes OUT/run if it exists.')
+                                     'x 80 scenes shared by all four, trained in the planning '
+                                     'regime for 40 epochs, then planned, executed and judged in '
+                                     '5 new scenes; passes when 80% of those plans succeed and '
+                                     'the plans of two sentences from one scene differ by >= '
+                                     '0.05. Resumes OUT/run if it exists.')
     p.add_argument('--out', default='runs/yardstick', help='folder of data, run and report')
     p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
-    p.add_argument('--epochs', type=int, default=150, help='epochs (default 150)')
+    p.add_argument('--epochs', type=int, default=40, help='epochs (default 40)')
     p.add_argument('--seed', type=int, default=0, help='data and run seed (default 0)')
-    p.add_argument('--scenes', type=int, default=20,
-                   help='training scenes, each demonstrated with all four sentences (default 20; '
+    p.add_argument('--scenes', type=int, default=80,
+                   help='training scenes, each demonstrated with all four sentences (default 80; '
                         'read when OUT/data is generated)')
     p.add_argument('--heldout', type=int, default=5,
                    help='new scenes in which the four sentences are planned, executed and '

@@ -27,6 +27,10 @@
 #   use_attention false: the learned window zoomed onto the arm (scale 0.5, y -0.41 by epoch
 #   20, pulled by the focal term) and lost the cubes, so the joints could not depend on them;
 #   keypoints: soft-argmax positions of the visual maps into the proprioceptive layers;
+#   keypoints_only: and nothing else of vision (not the flattened maps): with 80 scenes the
+#   plans in 5 new scenes succeed 19/20 (joint MAE 0.016) after 40 epochs, against 2/20 (0.152,
+#   still at the mean trajectory) with the flattened maps too; with 20 scenes either way the
+#   model memorises its scenes (README, "New scenes: memorised or generalised");
 #   batch 10, lr 3e-3: more updates per epoch (the joint loss stays at the mean trajectory for
 #   about 500 updates before the scene and the sentence start to shape it).
 obs_ratio: 0.0
@@ -35,6 +39,7 @@ pb_per_sentence: true
 pb_init_std: 1.0
 use_attention: false
 keypoints: true
+keypoints_only: true
 T: 50
 image_size: 64
 glimpse_size: 40

@@ -15,7 +15,8 @@ TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_di
 ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2': False},
              'no_attention': {'use_attention': False},
              'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False},
-             'paper_convs': {'conv_mode': 'paper'}, 'keypoints': {'keypoints': True},
+             'paper_convs': {'conv_mode': 'paper'},
+             'keypoints': {'keypoints': True, 'keypoints_only': False},
              'keypoints_only': {'keypoints': True, 'keypoints_only': True}}
 
 
@@ -226,7 +227,7 @@ def test_config_presets_overrides_and_errors():
 
 
 def test_keypoints_only_proprio_reads_two_numbers_per_visual_channel():
-    both = Model(load_config('cpu', dict(TINY, keypoints=True)))
+    both = Model(load_config('cpu', dict(TINY, keypoints=True, keypoints_only=False)))
     only = Model(load_config('cpu', dict(TINY, keypoints=True, keypoints_only=True)))
     for c, a, b in zip(TINY['vision_channels'], both.proprio.layers, only.proprio.layers):
         assert b.split[1] == 2 * c < a.split[1]   # lateral input: the (x, y) of each channel

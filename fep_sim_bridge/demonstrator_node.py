@@ -27,7 +27,7 @@ import threading
 import time
 
 from rcl_interfaces.srv import SetParameters
-from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -119,8 +119,10 @@ class DemonstratorNode(Node):
         self.create_subscription(JointState, '/joint_states',
                                  lambda m: self.watcher.on_joints(m.name, m.position), 10,
                                  callback_group=group)
+        # Its own mutually exclusive group: commands are parsed, counted and queued one at a
+        # time, in the order they arrive (in the reentrant group two could swap).
         self.create_subscription(String, '/demo/command', self.on_command, 10,
-                                 callback_group=group)
+                                 callback_group=MutuallyExclusiveCallbackGroup())
         self.pub_traj = self.create_publisher(JointTrajectory,
                                               '/arm_controller/joint_trajectory', 10)
         self.pub_episode = self.create_publisher(String, '/task/episode', 10)

@@ -32,8 +32,11 @@ every cell.  Only whole, successful demos are ever written, and the bag is close
 Ctrl-C.
 """
 
+import contextlib
 import shutil
+import signal
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -119,6 +122,22 @@ class DemoRunner:
                              reason=reason)
         out.append(('/task/episode', t, 'text', marker_json(end)))
         return out, t, end
+
+
+@contextlib.contextmanager
+def sigint_deferred():
+    """Hold Ctrl-C (SIGINT) until the block has run; it is raised when the block ends.
+
+    In the main thread only (elsewhere Python delivers no KeyboardInterrupt anyway).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def write_messages(writer, messages):
@@ -217,10 +236,11 @@ def generate(out, per_cell=10, cells=None, grid='train', seed=0, T=DEFAULT_T, pr
                         tried[s] += 1
                         messages, t_end, end = runner.run(s, scene_seed, grid, t_ns)
                         if end['success']:
-                            write_messages(writer, messages)
-                            t_ns = t_end + TICK_NS
-                            kept[s] += 1
-                            scenes.setdefault(scene_seed, []).append(s)
+                            with sigint_deferred():   # a demo whole in the bag, and counted
+                                write_messages(writer, messages)
+                                t_ns = t_end + TICK_NS
+                                kept[s] += 1
+                                scenes.setdefault(scene_seed, []).append(s)
                             if bar:
                                 bar.update(1)
                             continue

@@ -151,3 +151,15 @@ def test_share_1_gives_every_scene_one_sentence(tmp_path):
     assert (shared['scenes'], shared['seeds'], shared['sentences_per_scene']) == (2, [0, 1], 2.0)
     with pytest.raises(ValueError, match='--share must be at least 1'):
         generate(tmp_path / 'bad', cells=cells, share=0, progress=False)
+
+
+def test_sigint_is_held_until_a_demo_is_written():
+    import os
+    from fep_sim_bridge.dataset import sigint_deferred
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with sigint_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            done.append('written')       # still runs: Ctrl-C waits for the block
+    assert done == ['written']

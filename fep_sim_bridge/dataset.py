@@ -126,18 +126,23 @@ class DemoRunner:
 
 @contextlib.contextmanager
 def sigint_deferred():
-    """Hold Ctrl-C (SIGINT) until the block has run; it is raised when the block ends.
+    """Hold Ctrl-C (SIGINT) until the block has run; then act on it as the process would have.
 
-    In the main thread only (elsewhere Python delivers no KeyboardInterrupt anyway).
+    Main thread only (Python runs signal handlers there; elsewhere the block just runs).
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    got = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        signal.signal(signal.SIGINT, old)
+    if got and callable(old):
+        old(signal.SIGINT, None)        # the default handler raises KeyboardInterrupt
+    elif got and old == signal.SIG_DFL:
+        raise KeyboardInterrupt
 
 
 def write_messages(writer, messages):

@@ -8,8 +8,11 @@ Conventions (``load_bags``):
   with ``sentence``, ``seed``, ``success``, ...) to the next ``phase: end`` marker.  It becomes
   ``T`` evenly spaced instants from the start marker's bag time to the end marker's; at each the
   camera frame and every joint take the message nearest in bag time (ties: the earlier one)
-  among those recorded between the two markers.  Bag time is the time a message was recorded
-  (the MCAP log time), the one clock every topic shares.
+  among those recorded between the two markers.  Bag time is the episode clock of
+  ``bags.stamped``: in live recordings (markers with ``stamp_ns``) the header stamps of
+  the frames and joint states and the markers' ``stamp_ns``, so that frames the simulator sent
+  late on a loaded machine still fall in their episode; in other bags the time a message was
+  recorded (the MCAP log time), the one clock every topic shares.
 - Frames: ``rgb8``, ``bgr8``, ``rgba8``, ``bgra8`` and ``mono8`` images of any size become RGB
   at ``image_size`` x ``image_size`` (the whole image resized, cv2 ``INTER_AREA``).
 - Joints are picked by name in ``JOINT_NAMES`` order from any JointState messages on the joint
@@ -41,7 +44,8 @@ from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES, normalise
 from fep_language_robot.core.language import SentenceError, encode, parse
 from fep_sim_bridge.bag_inspect import overlaps
 from fep_sim_bridge.bags import (EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC, BagError, deserialize,
-                                 pair_episodes, read_raw, storage_files)
+                                 frame_times, header_stamp_ns, pair_episodes, read_raw, stamped,
+                                 storage_files)
 
 DEFAULT_JOINT_TOPIC, DEFAULT_IMAGE_TOPIC, DEFAULT_EPISODE_TOPIC = (JOINT_TOPIC, IMAGE_TOPIC,
                                                                    EPISODE_TOPIC)
@@ -164,16 +168,20 @@ def sample_times(t_start, t_end, T):
 
 @dataclass
 class _BagIndex:
-    """What the first pass over a bag finds: markers, joint samples and image times."""
+    """What the first pass over a bag finds: markers, joint samples and image times.
+
+    Joint samples are (receive ns, stamp ns, value) lists per joint, image times (receive ns,
+    stamp ns) lists; ``_episode_clock`` turns them into the times episodes are cut by.
+    """
 
     topics: dict = field(default_factory=dict)
     markers: list = field(default_factory=list)
     joints: dict = field(default_factory=dict)
-    image_times: list = field(default_factory=list)
+    image_times: tuple = field(default_factory=lambda: ([], []))
 
 
 def _index_bag(path, joint_topic, image_topic, episode_topic, report):
-    idx = _BagIndex(joints={name: ([], []) for name in JOINT_NAMES})
+    idx = _BagIndex(joints={name: ([], [], []) for name in JOINT_NAMES})
     wanted = set(JOINT_NAMES)
     for m in read_raw(path, report=report):
         idx.topics.setdefault(m.topic, m.msgtype)
@@ -182,17 +190,36 @@ def _index_bag(path, joint_topic, image_topic, episode_topic, report):
             if len(msg.position) != len(msg.name):
                 raise DatasetError(f'{path}: a JointState on {joint_topic} has '
                                    f'{len(msg.name)} names but {len(msg.position)} positions')
+            t_stamp = header_stamp_ns(m.data)
             for name, q in zip(msg.name, msg.position):
                 if name in wanted:
                     idx.joints[name][0].append(m.t_ns)
-                    idx.joints[name][1].append(float(q))
+                    idx.joints[name][1].append(t_stamp)
+                    idx.joints[name][2].append(float(q))
         elif m.topic == image_topic:
-            idx.image_times.append(m.t_ns)
+            idx.image_times[0].append(m.t_ns)
+            idx.image_times[1].append(header_stamp_ns(m.data))
         elif m.topic == episode_topic:
             marker = parse_marker(deserialize(m.data, m.msgtype).data)
             if marker is not None:
                 idx.markers.append((m.t_ns, marker))
     return idx
+
+
+def _episode_clock(idx):
+    """Put the index on the episode clock (``bags.stamped``), each series sorted by time.
+
+    Joints become {name: (times, values)}, image times (times, ordinals in the bag).
+    """
+    use_stamps = stamped(idx.markers)
+    for name in JOINT_NAMES:
+        log_t, stamp_t, v = idx.joints[name]
+        t = frame_times(log_t, stamp_t, use_stamps)
+        order = np.argsort(t, kind='stable')
+        idx.joints[name] = (t[order], np.asarray(v)[order])
+    img_t = frame_times(*idx.image_times, use_stamps)
+    order = np.argsort(img_t, kind='stable')
+    idx.image_times = (img_t[order], order)
 
 
 def _check_bag(path, idx, joint_topic, image_topic, episode_topic):
@@ -294,13 +321,7 @@ def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=Tru
         if report['damaged']:
             warn(f'{path} is damaged, read what is intact: {report["error"]}')
         _check_bag(path, idx, joint_topic, image_topic, episode_topic)
-        for name in JOINT_NAMES:
-            t, v = (np.asarray(a) for a in idx.joints[name])
-            order = np.argsort(t, kind='stable')
-            idx.joints[name] = (t[order], v[order])
-        img_t = np.asarray(idx.image_times, dtype=np.int64)
-        order = np.argsort(img_t, kind='stable')
-        idx.image_times = (img_t[order], order)
+        _episode_clock(idx)
         picks = []
         for k, ep in enumerate(pair_episodes(idx.markers)):
             if not ep.complete:

@@ -4,7 +4,8 @@ import numpy as np
 
 from fep_language_robot.core.episode import parse_marker
 from fep_sim_bridge.bags import (EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC, TOPIC_TYPES, bag_summary,
-                                 deserialize, pair_episodes, read_raw)
+                                 deserialize, frame_times, header_stamp_ns, pair_episodes,
+                                 read_raw, stamped)
 
 
 def inspect_bag(path, image_topic=IMAGE_TOPIC, episode_topic=EPISODE_TOPIC,
@@ -12,28 +13,33 @@ def inspect_bag(path, image_topic=IMAGE_TOPIC, episode_topic=EPISODE_TOPIC,
     """Return a JSON-ready dict: the bag's topics, completeness, damage and episodes.
 
     Each episode: index, sentence, frames (camera messages between its markers), joint_states
-    (messages on the joint topic between them), duration (s, start marker to end marker),
-    success, seed, complete (False if the bag ends before its end marker: then frames and
-    duration run to the bag's last message), damaged (it overlaps a part of the bag that could
-    not be read).  ``problems`` lists every skipped part; ``messages`` counts the messages read.
+    (messages on the joint topic between them), duration (s, start marker to end marker; all
+    three on the episode clock of ``bags.stamped``), success, seed, complete (False if the bag
+    ends before its end marker: then frames and duration run to the bag's last message),
+    damaged (it overlaps a part of the bag that could not be read).  ``problems`` lists every
+    skipped part; ``messages`` counts the messages read.
     """
     summary = bag_summary(path)
     report = summary['report']
-    markers, image_t, joint_t = [], [], []
+    markers, image_t, joint_t = [], ([], []), ([], [])
     for m in read_raw(path, [image_topic, episode_topic, joint_topic]):
-        if m.topic == image_topic:
-            image_t.append(m.t_ns)
-        elif m.topic == joint_topic:
-            joint_t.append(m.t_ns)
+        if m.topic in (image_topic, joint_topic):
+            times = image_t if m.topic == image_topic else joint_t
+            times[0].append(m.t_ns)
+            times[1].append(header_stamp_ns(m.data))
         elif m.msgtype == TOPIC_TYPES[EPISODE_TOPIC]:
             marker = parse_marker(deserialize(m.data, m.msgtype).data)
             if marker is not None:
                 markers.append((m.t_ns, marker))
-    image_t = np.sort(np.asarray(image_t, dtype=np.int64))
-    joint_t = np.sort(np.asarray(joint_t, dtype=np.int64))
+    use_stamps = stamped(markers)
+    image_t = np.sort(frame_times(*image_t, use_stamps))
+    joint_t = np.sort(frame_times(*joint_t, use_stamps))
+    last_ns = summary['end_ns']     # where a cut-off episode ends
+    if use_stamps and (len(image_t) or len(joint_t)):
+        last_ns = int(max(t[-1] for t in (image_t, joint_t) if len(t)))
     episodes = []
     for k, ep in enumerate(pair_episodes(markers)):
-        t_end = ep.t_end if ep.complete else (summary['end_ns'] or ep.t_start)
+        t_end = ep.t_end if ep.complete else (last_ns or ep.t_start)
         episodes.append({'index': k, 'sentence': ep.sentence,
                          'frames': _count(image_t, ep.t_start, t_end),
                          'joint_states': _count(joint_t, ep.t_start, t_end),

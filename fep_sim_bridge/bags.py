@@ -15,6 +15,7 @@ complete bag.
 
 import os
 import shutil
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -437,7 +438,7 @@ def _channel_qos(channel):
 
 @dataclass
 class Episode:
-    """One episode of a bag: the start and end markers and their bag times (ns)."""
+    """One episode of a bag: the start and end markers and their times (ns, ``pair_episodes``)."""
 
     start: dict
     end: dict
@@ -460,12 +461,50 @@ class Episode:
         return self.end is not None
 
 
+def header_stamp_ns(data):
+    """The ``header.stamp`` (ns) of a CDR message that starts with a ``std_msgs/Header``.
+
+    Read from the bytes (4-byte encapsulation, then int32 sec and uint32 nanosec), so that image
+    stamps cost nothing to index.  0 for a message too short to hold one.
+    """
+    if len(data) < 12:
+        return 0
+    sec, nanosec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def stamped(markers):
+    """Whether a bag's episodes are timed by stamps: every ``(t_ns, marker)`` has ``stamp_ns``.
+
+    Markers of the live nodes carry ``stamp_ns`` (``core.episode``), the time of the start or
+    end on the clock of the publishers' header stamps.  Then the loader and ``fep inspect`` take a
+    frame's time from its header stamp, not from when the recorder heard it, so that a
+    simulator running late on a loaded machine, or a replay, still puts every frame in its
+    episode.  Other bags (offline ones, whose bag times are the stamps, and those of other
+    tools) use the bag's receive times.
+    """
+    return bool(markers) and all('stamp_ns' in m for _, m in markers)
+
+
+def frame_times(log_ns, stamp_ns, use_stamps):
+    """The episode clock of messages: header stamps (where non-zero) if ``use_stamps``, else
+    the bag's receive times.  Both arguments are sequences of int ns; returns int64 ns."""
+    log_ns = np.asarray(log_ns, dtype=np.int64)
+    if not use_stamps:
+        return log_ns
+    stamp_ns = np.asarray(stamp_ns, dtype=np.int64)
+    return np.where(stamp_ns > 0, stamp_ns, log_ns)
+
+
 def pair_episodes(markers):
     """Pair ``(t_ns, marker)`` items into ``Episode``s: each start with the next end.
 
     A start followed by another start, or by nothing (the bag was cut off), is an incomplete
     episode (``end`` None, ``t_end`` the last time seen); an end without a start is ignored.
+    In a ``stamped`` bag the markers' ``stamp_ns`` are the times, else the given ``t_ns``.
     """
+    if stamped(markers):
+        markers = [(int(m['stamp_ns']), m) for _, m in markers]
     episodes, open_ep = [], None
     for t, m in sorted(markers, key=lambda x: x[0]):
         if m['phase'] == 'start':

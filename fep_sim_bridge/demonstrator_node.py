@@ -12,9 +12,10 @@ Takes a sentence on ``/demo/command`` (``std_msgs/String``: ``grasp red``, or JS
    ``/sim/scene`` and sends the trajectory on ``/arm_controller/joint_trajectory``, stamped to
    start ``lead_s`` seconds later;
 3. publishes ``/task/episode`` markers (JSON, ``core.episode.episode_marker``): ``start`` at the
-   trajectory's start and ``end`` (T - 1) / 10 Hz later, with ``success`` judged
-   (``success.judge``) from the scene observed then.  The markers lie ``MARKER_MARGIN_S``
-   outside the motion so that the first and last frames fall between them.
+   trajectory's start and ``end`` (T - 1) / 10 Hz later, once a joint state stamped then has
+   arrived (a simulator behind real time sends its last frames late), with ``success`` judged
+   (``success.judge``) from the scene observed then.  The markers' ``stamp_ns`` lie
+   ``MARKER_MARGIN_S`` outside the motion so that the first and last frames fall between them.
 
 Unknown sentences, impossible scenes and a simulator that does not answer get a clear log line
 and an ``error`` marker; the node keeps running.
@@ -38,7 +39,7 @@ from trajectory_msgs.msg import JointTrajectory
 from fep_language_robot.core.episode import GRIDS, episode_duration, episode_marker, marker_json
 from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.language import SentenceError, parse, shown
-from fep_language_robot.core.messages import joint_trajectory
+from fep_language_robot.core.messages import joint_trajectory, time_ns
 from fep_language_robot.core.node_main import Param, declare_params, run_node
 from fep_sim_bridge.demonstrator import PlanError, ScriptedPlanner
 from fep_sim_bridge.sim_client import SceneWatcher, lay_out
@@ -63,6 +64,8 @@ PARAMS = {
 # Start marker this much before the motion, end marker this much after, so that the frames at
 # both ends lie between the markers despite delivery jitter.
 MARKER_MARGIN_S = 0.01
+# A frame stamped this close before the episode's end counts as its last (rounding of stamps).
+STAMP_SLACK_NS = 1_000_000
 MAX_QUEUE = 1000
 # Seconds to wait for joint states at the home pose before a demo.
 HOME_WAIT_S = 1.0
@@ -117,7 +120,7 @@ class DemonstratorNode(Node):
         self.create_subscription(String, '/sim/scene', self.on_scene, latched,
                                  callback_group=group)
         self.create_subscription(JointState, '/joint_states',
-                                 lambda m: self.watcher.on_joints(m.name, m.position), 10,
+                                 self.on_joints, 10,
                                  callback_group=group)
         # Its own mutually exclusive group: commands are parsed, counted and queued one at a
         # time, in the order they arrive (in the reentrant group two could swap).
@@ -145,6 +148,10 @@ class DemonstratorNode(Node):
             self.watcher.on_scene(msg.data)
         except ValueError as e:
             self.get_logger().error(f'ignored {e}')
+
+    def on_joints(self, msg):
+        """Keep the latest joint state and its stamp."""
+        self.watcher.on_joints(msg.name, msg.position, time_ns(msg.header.stamp))
 
     def on_command(self, msg):
         """Queue a command, or publish an error marker for one that cannot be performed."""
@@ -215,14 +222,17 @@ class DemonstratorNode(Node):
         self.pub_traj.publish(joint_trajectory(JOINT_NAMES, plan.times, plan.positions,
                                                start_ns))
         margin = int(MARKER_MARGIN_S * 1e9)
+        end_ns = start_ns + int(round(plan.duration * 1e9))
         self.sleep_until(start_ns - margin)
         self.publish_marker(episode_marker('start', sentence, seed, grid, plan.cells, self.T,
-                                           source='live'))
+                                           source='live', stamp_ns=start_ns - margin))
         self.get_logger().info(f'performing "{sentence}" (seed {seed}, grid {grid})')
-        self.sleep_until(start_ns + int(plan.duration * 1e9) + margin)
+        self.sleep_until(end_ns + margin)
+        self.watcher.wait_stamp(end_ns - STAMP_SLACK_NS, timeout, CommandError, self.stopping)
         ok, reason = judge(plan.goal, self.watcher.scene)
         self.publish_marker(episode_marker('end', sentence, seed, grid, plan.cells, self.T,
-                                           success=ok, reason=reason, source='live'))
+                                           success=ok, reason=reason, source='live',
+                                           stamp_ns=end_ns + margin))
         log = self.get_logger().info if ok else self.get_logger().warn
         log(f'"{sentence}" (seed {seed}): {"success" if ok else "failure"}: {reason}')
 

@@ -66,10 +66,13 @@ def scene_matches(scene, seed, grid, sentence):
 
 
 class SceneWatcher:
-    """The latest ``/sim/scene`` dict and joint vector (``JOINT_NAMES`` order), thread-safe."""
+    """The latest ``/sim/scene`` dict and joint vector (``JOINT_NAMES`` order), thread-safe.
+
+    ``stamp_ns`` is the header stamp of the latest joint state (None before the first).
+    """
 
     def __init__(self):
-        self.scene, self.joints = None, None
+        self.scene, self.joints, self.stamp_ns = None, None, None
         self._cond = threading.Condition()
 
     def on_scene(self, text):
@@ -82,12 +85,13 @@ class SceneWatcher:
             self.scene = scene
             self._cond.notify_all()
 
-    def on_joints(self, names, positions):
+    def on_joints(self, names, positions, stamp_ns=None):
         """Take a joint state; kept only when it holds every joint of ``JOINT_NAMES``."""
         pos = dict(zip(names, positions))
         if all(n in pos for n in JOINT_NAMES):
             with self._cond:
                 self.joints = np.array([pos[n] for n in JOINT_NAMES])
+                self.stamp_ns = stamp_ns
                 self._cond.notify_all()
 
     def clear(self):
@@ -102,6 +106,23 @@ class SceneWatcher:
                                        float(timeout_s)):
                 raise error(f'no matching /sim/scene within {float(timeout_s)} s')
             return self.scene
+
+    def wait_stamp(self, t_ns, timeout_s, error=RuntimeError, stopping=None):
+        """Wait for a joint state stamped at ``t_ns`` or later: the simulator got that far.
+
+        Raises ``error`` after ``timeout_s`` (or when ``stopping``, an Event, is set).
+        """
+        deadline = time.monotonic() + float(timeout_s)
+        with self._cond:
+            while self.stamp_ns is None or self.stamp_ns < t_ns:
+                left = deadline - time.monotonic()
+                if left <= 0 or (stopping is not None and stopping.is_set()):
+                    behind = ('no /joint_states' if self.stamp_ns is None else
+                              f'the last /joint_states is {(t_ns - self.stamp_ns) / 1e9:.2f} s '
+                              'short of it')
+                    raise error(f'the simulator did not reach the end of the episode within '
+                                f'{float(timeout_s):g} s ({behind})')
+                self._cond.wait(min(left, 0.05))
 
     def wait_home(self, tolerance, timeout_s, error=RuntimeError, stopping=None):
         """Wait for a joint state within ``tolerance`` of ``HOME``; ``error`` after ``timeout_s``.

@@ -12,7 +12,10 @@ new scene from the ``seed``, ``grid`` and ``task`` parameters (settable at run t
 
 One thread owns PyBullet (``SimLoop``); callbacks hand it work through a queue.  Ticks are
 1 / rate apart; a trajectory starts on a tick, which is moved to its start time, so that frames
-fall at start + k / rate exactly as in ``fep dataset``.  Bad trajectories (unknown joints,
+fall at start + k / rate exactly as in ``fep dataset``.  Joint states and images are stamped
+with their tick's time, as a driver stamps a measurement.  A loop that falls behind real time
+(a loaded machine) catches up tick by tick while a trajectory runs, so that every frame of it
+is published with its stamp, late; when idle it skips ahead.  Bad trajectories (unknown joints,
 positions outside the limits, NaN, no points) are logged and ignored.
 """
 
@@ -32,7 +35,7 @@ from trajectory_msgs.msg import JointTrajectory
 from fep_language_robot.core.episode import GRIDS, scene_json
 from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.language import SentenceError, parse
-from fep_language_robot.core.messages import rgb8_image, stamp
+from fep_language_robot.core.messages import rgb8_image, stamp, time_ns
 from fep_language_robot.core.node_main import Param, declare_params, run_node
 from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, Trajectory, TrajectoryError
 
@@ -62,7 +65,8 @@ PARAMS = {
     'render': Param(True, 'publish camera images (false: joint states and scenes only)'),
     'frame_id': Param('camera', 'frame_id of the camera images'),
 }
-# Behind real time by more than this (seconds), the loop skips ahead instead of catching up.
+# Behind real time by more than this (seconds) and idle, the loop skips ahead instead of
+# catching up (while a trajectory runs it always catches up).
 MAX_LAG_S = 0.5
 RESET_TIMEOUT_S = 10.0
 
@@ -70,8 +74,9 @@ RESET_TIMEOUT_S = 10.0
 class SimLoop:
     """Step an ``ArmSim`` in real time in its own thread; other threads submit work.
 
-    ``publish(q, v, rgb, scene)`` is called from the loop's thread at every tick (``scene`` is
-    None unless it changed), and ``publish(None, None, None, scene)`` right after a reset.
+    ``publish(q, v, rgb, scene, t)`` is called from the loop's thread at every tick (``scene``
+    is None unless it changed; ``t`` the tick's time on ``clock``), and
+    ``publish(None, None, None, scene, t)`` right after a reset.
     ``log(level, text)`` reports problems.
     """
 
@@ -120,7 +125,7 @@ class SimLoop:
             self.sim.reset(*layout)
             scene = self.sim.scene()
             done['scene'] = scene
-            self.publish(None, None, None, scene)
+            self.publish(None, None, None, scene, self.clock())
         except Exception as e:   # handed to the caller of reset()
             done['error'] = e
         done['event'].set()
@@ -139,9 +144,10 @@ class SimLoop:
         period = 1.0 / self.rate
         step_s = 1.0 / self.physics_hz
         last_scene = sim.scene()
-        self.publish(None, None, None, last_scene)
+        self.publish(None, None, None, last_scene, self.clock())
         pending = None              # (trajectory, start time on the loop clock)
         tick = self.clock()
+        late = False                # warned about catching up during this trajectory
         try:
             while not self.stopped.is_set():
                 # Hand work over: a reset happens now, a trajectory at its start.
@@ -167,11 +173,17 @@ class SimLoop:
                     sim.follow(pending[0])
                     pending = None
                 q, v, rgb, scene, last_scene = sim.observe(last_scene, self.render)
-                self.publish(q, v, rgb, scene)
+                self.publish(q, v, rgb, scene, tick)
                 lag = self.clock() - tick
-                if lag > MAX_LAG_S:
+                following = pending is not None or not sim.trajectory_done
+                if lag > MAX_LAG_S and not following:
                     self.log('warn', f'{lag:.2f} s behind real time: skipping ahead')
                     tick = self.clock()
+                elif lag > MAX_LAG_S and not late:
+                    self.log('warn', f'{lag:.2f} s behind real time during a trajectory: '
+                                     'catching up (its frames come late, stamped on time)')
+                    late = True
+                late = late and following
         except Exception as e:
             self.log('error', f'simulation loop stopped: {type(e).__name__}: {e}')
             raise
@@ -193,8 +205,8 @@ def trajectory_from_msg(msg):
                                   f'{len(names)} joints')
     times = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points]
     positions = [list(p.positions) for p in msg.points]
-    stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-    return Trajectory(names, times, positions), (stamp or None)
+    start_ns = time_ns(msg.header.stamp)
+    return Trajectory(names, times, positions), (start_ns or None)
 
 
 class SimNode(Node):
@@ -210,8 +222,11 @@ class SimNode(Node):
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.pub_scene = self.create_publisher(String, '/sim/scene', latched)
         seed, grid, task = self.layout_params()
+        # Loop clock (monotonic s) + offset = ROS time (ns): stamps and trajectory starts.
+        self.offset_ns = self.get_clock().now().nanoseconds - int(time.monotonic() * 1e9)
         self.loop = SimLoop(self.on_tick, rate=float(self.p['rate']), seed=seed, grid=grid,
-                            task=task, render=bool(self.p['render']), log=self.log)
+                            task=task, render=bool(self.p['render']), log=self.log,
+                            clock=time.monotonic)
         self.create_subscription(JointTrajectory, '/arm_controller/joint_trajectory',
                                  self.on_trajectory, 10)
         self.create_service(Trigger, '/sim/reset', self.on_reset,
@@ -232,29 +247,28 @@ class SimNode(Node):
             raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
         return seed, grid, task
 
-    def on_tick(self, q, v, rgb, scene):
+    def on_tick(self, q, v, rgb, scene, t):
         if not self.context.ok():
             return        # shutting down: the loop stops next
         try:
-            self.publish_tick(q, v, rgb, scene)
+            self.publish_tick(q, v, rgb, scene, self.offset_ns + int(round(t * 1e9)))
         except Exception:
             if self.context.ok():
                 raise
 
-    def publish_tick(self, q, v, rgb, scene):
+    def publish_tick(self, q, v, rgb, scene, t_ns):
         if scene is not None:
             self.pub_scene.publish(String(data=scene_json(scene)))
         if q is None:
             return
-        now_ns = self.get_clock().now().nanoseconds
         js = JointState()
-        js.header.stamp = stamp(now_ns)
+        js.header.stamp = stamp(t_ns)
         js.name = list(JOINT_NAMES)
         js.position = [float(x) for x in q]
         js.velocity = [float(x) for x in v]
         self.pub_joints.publish(js)
         if rgb is not None:
-            self.pub_image.publish(rgb8_image(rgb, now_ns, str(self.p['frame_id'])))
+            self.pub_image.publish(rgb8_image(rgb, t_ns, str(self.p['frame_id'])))
 
     def on_trajectory(self, msg):
         try:
@@ -266,7 +280,7 @@ class SimNode(Node):
         if stamp_ns is not None:
             ahead = (stamp_ns - self.get_clock().now().nanoseconds) * 1e-9
             if ahead > 0:
-                start = self.loop.clock() + ahead
+                start = (stamp_ns - self.offset_ns) * 1e-9
         self.loop.follow(traj, start)
         self.get_logger().info(f'following {len(traj.times)} points over '
                                f'{traj.duration:.2f} s'

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from fep_language_robot.data import (DatasetError, MIN_SPAN, RANGE_MARGIN, compute_joint_ranges,
                                      load_bags, sample_times)
@@ -50,22 +51,27 @@ def episode_plan(n_episodes=2, frames=100, gap=10, successes=None):
     return markers, i
 
 
-def write_sim_bag(path, n_episodes=2, frames=100, successes=None):
+def write_sim_bag(path, n_episodes=2, frames=100, successes=None, stamped=False, late=None):
+    """A bag as the live nodes record it.  ``stamped``: markers carry ``stamp_ns``; ``late(i)``:
+    how many ns after its stamp frame i was heard (a simulator behind real time)."""
     markers, n = episode_plan(n_episodes, frames, successes=successes)
     names = list(JOINT_NAMES)
+    out = [(T0, -2, '/sim/scene', bags.string_msg('{"cubes": []}'))]
+    for i in range(n):
+        t = T0 + i * RATE_NS
+        heard = t + (late(i) if late else 0)
+        for mi, m in markers:
+            if mi == i:
+                m = dict(m, stamp_ns=t) if stamped else m
+                # a start marker is heard just before its first frame, an end just after
+                out.append((t, -1 if m['phase'] == 'start' else 1, '/task/episode',
+                            bags.string_msg(json.dumps(m))))
+        js = bags.joint_state_msg(t, names, joint_values(t), np.zeros(6))
+        out.append((heard, 0, '/joint_states', js))
+        out.append((heard, 0, '/camera/image_raw', bags.image_msg(t, frame(i))))
     with bags.BagWriter(path) as w:
-        w.write('/sim/scene', T0, bags.string_msg('{"cubes": []}'))
-        for i in range(n):
-            t = T0 + i * RATE_NS
-            for mi, m in markers:
-                if mi == i and m['phase'] == 'start':
-                    w.write('/task/episode', t, bags.string_msg(json.dumps(m)))
-            js = bags.joint_state_msg(t, names, joint_values(t), np.zeros(6))
-            w.write('/joint_states', t, js)
-            w.write('/camera/image_raw', t, bags.image_msg(t, frame(i)))
-            for mi, m in markers:
-                if mi == i and m['phase'] == 'end':
-                    w.write('/task/episode', t, bags.string_msg(json.dumps(m)))
+        for t, _, topic, msg in sorted(out, key=lambda x: x[:2]):
+            w.write(topic, t, msg)
     return markers
 
 
@@ -296,6 +302,28 @@ def test_fep_inspect(tmp_path):
                           str(tmp_path / 'nothing')], cwd=ROOT, capture_output=True, text=True,
                          timeout=30)
     assert bad.returncode == 2 and 'no bag at' in bad.stderr
+
+
+@pytest.mark.timeout(60)
+def test_stamped_bag_keeps_frames_heard_late_in_their_episode(tmp_path):
+    """The last 20 frames of episode 0 heard 0.7 s late, after its end marker: in a bag whose
+    markers carry ``stamp_ns`` the loader and ``fep inspect`` cut episodes by header stamps."""
+    from fep_sim_bridge.bag_inspect import inspect_bag
+
+    def late(i):
+        return 700_000_000 if 80 <= i < 100 else 0
+    write_sim_bag(tmp_path / 'on_time', stamped=True)
+    write_sim_bag(tmp_path / 'late', stamped=True, late=late)
+    write_sim_bag(tmp_path / 'late_unstamped', late=late)
+    a, b = load_bags(tmp_path / 'on_time'), load_bags(tmp_path / 'late')
+    assert torch.equal(a.frames, b.frames) and torch.equal(a.joints, b.joints)
+    assert [e['frames'] for e in inspect_bag(tmp_path / 'late')['episodes']] == [100, 100]
+    # Without stamp_ns receive times rule: 14 late frames fall after episode 0's end marker,
+    # 4 of them into episode 1 (it starts 0.5 s later).
+    assert [e['frames'] for e in inspect_bag(tmp_path / 'late_unstamped')['episodes']] == \
+        [86, 104]
+    assert bags.header_stamp_ns(next(bags.read_raw(tmp_path / 'late', ['/camera/image_raw'])
+                                     ).data) == T0
 
 
 @pytest.mark.timeout(60)

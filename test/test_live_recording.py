@@ -4,8 +4,9 @@ One live session performs two demos; the recorded bag must list them in ``fep in
 give the same joint trajectory as the offline generator for the same seed: frame for frame,
 the recorded 20 Hz joint states of the episode agree within ``LIVE_TOL`` (radians; metres for
 the finger).  Both runs step the same physics from the same scene with the same plan, so the
-states agree; frames are compared in order, not by time, because live messages are stamped when
-they are published and on this loaded 2-core machine that can be a frame (50 ms) late.
+states agree.  Episodes are cut by header stamps (the markers carry ``stamp_ns``): on this
+loaded 2-core machine sim_node can fall behind real time, and then it catches up and sends the
+frames late, stamped on time, and the demonstrator ends the episode once the last has come.
 """
 
 import json
@@ -88,18 +89,28 @@ def test_demonstrator_and_recorder_make_a_bag_fep_inspect_lists(live_bag):
 
 
 def episode_joints(bag, k):
-    """The /joint_states positions (JOINT_NAMES order) recorded within episode k, in order."""
-    markers, joints = [], []
-    for topic, t, msg in bags.read_messages(bag, ['/task/episode', '/joint_states']):
-        if topic == '/task/episode':
+    """The /joint_states positions (JOINT_NAMES order) within episode k, in order.
+
+    Cut as the loader cuts episodes: by header stamps, since the markers carry ``stamp_ns``.
+    """
+    markers, log_t, stamp_t, joints = [], [], [], []
+    for m in bags.read_raw(bag, ['/task/episode', '/joint_states']):
+        msg = bags.deserialize(m.data, m.msgtype)
+        if m.topic == '/task/episode':
             marker = parse_marker(msg.data)
             if marker is not None:
-                markers.append((t, marker))
+                markers.append((m.t_ns, marker))
         else:
             q = dict(zip(msg.name, msg.position))
-            joints.append((t, [q[n] for n in JOINT_NAMES]))
+            log_t.append(m.t_ns)
+            stamp_t.append(bags.header_stamp_ns(m.data))
+            joints.append([q[n] for n in JOINT_NAMES])
+    assert bags.stamped(markers)
+    t = bags.frame_times(log_t, stamp_t, True)
+    order = np.argsort(t, kind='stable')
+    t, joints = t[order], np.array(joints)[order]
     ep = bags.pair_episodes(markers)[k]
-    return np.array([q for t, q in joints if ep.t_start <= t <= ep.t_end])
+    return joints[(t >= ep.t_start) & (t <= ep.t_end)]
 
 
 @pytest.mark.timeout(120)

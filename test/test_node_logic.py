@@ -435,3 +435,42 @@ def test_scene_watcher_waits_for_the_scene_and_the_arm_at_home():
     assert w.scene is None and w.joints is None
     with pytest.raises(TimeoutError, match='no matching /sim/scene within 0.05 s'):
         w.wait_scene(lambda s: True, 0.05, TimeoutError)
+
+
+def test_sim_loop_catches_up_a_trajectory_and_skips_ahead_only_when_idle():
+    """A stalled sim_node (the clock jumps 1 s) publishes every frame of a running trajectory,
+    stamped start + k / rate, late; idle, it skips ahead instead."""
+    from fep_sim_bridge.sim import HOME, PHYSICS_HZ, Trajectory
+    from fep_sim_bridge.sim_node import SimLoop
+    jump, ticks, logs = [0.0], [], []
+
+    def clock():
+        return time.monotonic() + jump[0]
+
+    def publish(q, v, rgb, scene, t):
+        if q is not None:
+            ticks.append(t)
+
+    loop = SimLoop(publish, rate=20.0, render=False, clock=clock,
+                   log=lambda level, text: logs.append(text))
+    try:
+        start = clock() + 0.2
+        target = np.array(HOME) + [0.1, 0.0, 0.0, 0.0, 0.0, 0.0]
+        loop.follow(Trajectory(JOINT_NAMES, [0.5, 1.0], [target, HOME]), start)
+        while clock() < start + 0.4:
+            time.sleep(0.01)
+        jump[0] = 1.0              # a 1 s stall, 0.4 s into the trajectory
+        while clock() < start + 1.6:
+            time.sleep(0.01)
+        assert any('catching up' in x for x in logs) and not any('skipping' in x for x in logs)
+        jump[0] = 2.0              # a stall with no trajectory running
+        time.sleep(0.3)
+    finally:
+        loop.stop()
+    # The trajectory starts on the first tick at or after its start (at most a physics step
+    # later), and its 21 frames follow 1 / rate apart, none skipped.
+    first = next(i for i, t in enumerate(ticks) if t >= start - 1e-6)
+    during = ticks[first:first + 21]
+    assert 0 <= during[0] - start <= 1 / PHYSICS_HZ + 1e-6
+    assert np.allclose(np.diff(during), 0.05), during
+    assert any('skipping ahead' in x for x in logs), logs

@@ -16,11 +16,16 @@ Episode markers (``/task/episode``, ``std_msgs/String``), from ``episode_marker`
     {"phase": "start" | "end" | "error", "sentence": "grasp red .", "seed": 3,
      "grid": "train", "cells": {"red": [i, j], ...}, "T": 50, "rate_hz": 10.0,
      "duration": 4.9, "success": null (start) | true | false (end), "reason": "...",
-     "source": "live" | "offline", "gripper": "coupled-command"}
+     "source": "live" | "offline", "gripper": "coupled-command",
+     "stamp_ns": 1765780000123456789}   # live only: the start or end on the stamps' clock
 
 An episode runs from its start marker to its end marker, ``duration`` = (T - 1) / rate_hz
 seconds apart; its sentence, seed and grid regenerate it (``ArmSim.reset(seed, grid,
 sentence)`` and ``plan``).  ``error`` markers (unknown sentence, busy, ...) carry ``error``.
+``stamp_ns`` (live markers) times the episode by the clock of the frames' header stamps,
+whenever the recorder heard the messages (``fep_sim_bridge.bags.stamped``): the frames of an
+episode are those stamped from its start marker's ``stamp_ns`` to its end marker's.  Offline
+markers need none: ``fep dataset`` writes every message at its stamp.
 
 ``gripper`` names what the recorded ``panda_finger_joint1`` means (``GRIPPER_SEMANTICS``, see
 ``fep_sim_bridge.sim``).  Bags of this simulator recorded before the fingers were coupled have
@@ -100,8 +105,8 @@ def scene_changed(prev, cur):
 
 
 def episode_marker(phase, sentence, seed, grid, cells, T=DEFAULT_T, success=None, reason='',
-                   source='offline', **extra):
-    """Build an episode marker dict (see the module docstring)."""
+                   source='offline', stamp_ns=None, **extra):
+    """Build an episode marker dict (see the module docstring); no ``stamp_ns`` if None."""
     if phase not in ('start', 'end', 'error'):
         raise ValueError(f'unknown episode phase "{phase}"')
     marker = {'phase': phase, 'sentence': sentence, 'seed': None if seed is None else int(seed),
@@ -109,6 +114,8 @@ def episode_marker(phase, sentence, seed, grid, cells, T=DEFAULT_T, success=None
               'T': int(T), 'rate_hz': DATA_RATE_HZ, 'duration': episode_duration(T),
               'success': success, 'reason': reason, 'source': source,
               'gripper': GRIPPER_SEMANTICS}
+    if stamp_ns is not None:
+        marker['stamp_ns'] = int(stamp_ns)
     marker.update(extra)
     return marker
 

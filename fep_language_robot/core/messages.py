@@ -34,6 +34,11 @@ def seconds_ns(seconds):
     return int(round(float(seconds) * 1e9))
 
 
+def time_ns(t):
+    """Return the nanoseconds of a ``builtin_interfaces`` Time or Duration."""
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
 def stamp(ns):
     """Return a ``builtin_interfaces/Time`` of ``ns`` nanoseconds."""
     sec, nanosec = time_fields(ns)

@@ -170,6 +170,7 @@ def run_node(node_factory, name, doc, params, argv=None, executor=None, fatal=()
     if '-h' in own or '--help' in own:
         print(help_text(name, doc, params))
         return 0
+    catch_first_signal()
     rclpy.init(args=argv)
     node = None
     try:
@@ -195,6 +196,25 @@ def run_node(node_factory, name, doc, params, argv=None, executor=None, fatal=()
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def catch_first_signal():
+    """Make the first SIGINT or SIGTERM the only one: it ignores both from then on.
+
+    Installed before ``rclpy.init``, whose handlers wake the executor and then chain to this
+    one: a SIGINT raises KeyboardInterrupt once (a SIGTERM only shuts the context down), and a
+    burst of signals (``timeout -s INT`` sends them to the whole process group) cannot raise a
+    second KeyboardInterrupt while the node closes (main thread only; elsewhere nothing).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def first(signum, frame):
+        ignore_signals()
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, first)
 
 
 def ignore_signals():

@@ -99,6 +99,8 @@ class RecorderNode(Node):
     def discover(self):
         """Subscribe to each pending topic that now has publishers."""
         for topic in list(self.pending):
+            if not self.context.ok():
+                return    # shutting down: the graph can no longer be asked
             pubs = self.get_publishers_info_by_topic(topic)
             if not pubs:
                 continue

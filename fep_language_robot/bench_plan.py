@@ -44,6 +44,8 @@ BENCH_SEED = 0
 # The planner's settings before issue 9: zeros to start, every iteration run.
 OLD = {'start': 'zero', 'patience': 0}
 SETTINGS = {'new': {}, 'old': OLD}
+# What a Describer adds to SETTINGS: the old one read the sentence off the fitted PB.
+DESCRIBE_SETTINGS = {'new': {}, 'old': {'method': 'pb'}}
 QUALITY_BAGS = os.path.join('bags', 'sample')
 QUALITY_STRIDE = 5
 
@@ -179,7 +181,8 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
         joints = denormalise(data.joints[idx].double().numpy(), first.joint_ranges)
         for name in settings:
             describer = Describer(model=first.model, joint_ranges=first.joint_ranges,
-                                  iterations=iterations, **opts, **SETTINGS[name])
+                                  iterations=iterations, **opts, **SETTINGS[name],
+                                  **DESCRIBE_SETTINGS[name])
             t = time.perf_counter()
             descs = describer.describe(frames, joints)
             seconds = time.perf_counter() - t

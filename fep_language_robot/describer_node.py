@@ -16,9 +16,11 @@ inference (``fep_language_robot.inference.Describer``) whenever
 The window becomes T frames with the loader's rule (``fep_language_robot.observations``).  The
 sentence goes out on ``/describer/sentence`` (``std_msgs/String``), the details on
 ``/describer/status`` (JSON: state ``done`` with sentence, words, confidence, word_probs,
-trigger, window, seconds, loss; or state ``error`` with the reason, e.g. not enough data in the
-window).  Descriptions run one at a time on a worker thread; at most ``queue_size`` wait, more
-are rejected with an ``error`` status.  A bad checkpoint stops the node at start-up (exit 1).
+trigger, window, seconds, loss and, for ``method`` compare, the ranking of the best candidate
+sentences [sentence, free energy, probability]; or state ``error`` with the reason, e.g. not
+enough data in the window).  Descriptions run one at a time on a worker thread; at most
+``queue_size`` wait, more are rejected with an ``error`` status.  A bad checkpoint stops the
+node at start-up (exit 1).
 """
 
 import sys
@@ -44,8 +46,11 @@ NAME = 'describer_node'
 TRIGGERS = ('episode', 'trajectory', 'request')
 PARAMS = {
     'checkpoint': Param('', 'model checkpoint (.pt); empty: the one shipped with the package'),
-    'iterations': Param(50, 'inference iterations per description', 1, 100000),
-    'samples': Param(5, 'stochastic samples per iteration (one batch)', 1, 10000),
+    'method': Param('compare', 'compare: the sentence whose plan from the first frame '
+                               'explains the window best; pb: the paper\'s PB fit (eq. 30)',
+                    choices=('compare', 'pb')),
+    'iterations': Param(50, 'inference iterations per description (method pb)', 1, 100000),
+    'samples': Param(5, 'stochastic samples per iteration (one batch; method pb)', 1, 10000),
     'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N', check=device_problem),
     'seed': Param(0, 'random seed of the describer (the same seed gives the same result)', 0,
                   2**31 - 1),
@@ -193,7 +198,8 @@ def description_status(job, d):
            'trigger': job.trigger, 'window': job.window(), 'sentence': d.sentence,
            'words': list(d.words), 'confidence': finite(d.confidence),
            'word_probs': [finite(p) for p in np.asarray(d.word_probs).ravel()],
-           'loss': finite(d.loss), 'seconds': round(float(d.seconds), 4)}
+           'loss': finite(d.loss), 'seconds': round(float(d.seconds), 4),
+           'ranking': [[r[0], finite(r[1]), finite(r[2])] for r in d.ranking]}
     out.update(job.info)
     if d.sentence is None:
         out['reason'] = f'the decoded words {" ".join(d.words)} are not a sentence'
@@ -267,7 +273,7 @@ class DescribeWorker(WorkerThread):
 
 def load_describer(p):
     """Build the ``inference.Describer`` from the node's parameters (raises CheckpointError)."""
-    return Describer(p['checkpoint'] or None, device=p['device'],
+    return Describer(p['checkpoint'] or None, device=p['device'], method=str(p['method']),
                      iterations=int(p['iterations']), samples=int(p['samples']),
                      seed=int(p['seed']))
 

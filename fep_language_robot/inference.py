@@ -21,13 +21,23 @@ goals x samples rollouts; each goal's loss is summed (not averaged) into the obj
 goal uses the same noise stream (drawn from ``seed``), so a goal planned in a batch gets the
 same plan as planned alone with the same seed, up to float rounding of batched kernels.
 
-Description (``Describer.describe``) explains an observed sequence: it minimises the free energy
-of vision and joints, ``vision_weight * L_v + joint_weight * L_m + k * binding + KL`` (paper
-eq. 30, ``model.loss.observation_free_energy``), with the rollout fed
-the observed frames and joints as in training (``obs_ratio``, default the checkpoint's); the
-best iteration is the one with the smallest of that loss (the sentence is never looked at).  The
-sentence is decoded from the language LSTM with the best PB: the most probable word at each of
-the 5 steps; ``confidence`` is the product of the 5 word probabilities.
+Description (``Describer.describe``) explains an observed sequence by the free energy of vision
+and joints, ``vision_weight * L_v + joint_weight * L_m + k * binding + KL`` (paper eq. 30,
+``model.loss.observation_free_energy``), in one of two ways (``method``):
+
+- ``'compare'`` (the default): Bayesian model comparison over the sentences of the language
+  (``candidates``).  Each candidate gets the planner's informed start from the observed first
+  frame and joints and its posterior-mean rollout (the plan it would make); the observation's
+  free energy under that rollout scores it, and the least names the sentence.  ``softmax(-F)``
+  over the candidates is the posterior: ``confidence`` is the named sentence's probability,
+  ``word_probs`` the mass of the candidates that share each word, ``ranking`` the best five.
+  No optimisation: one batch of 4 rollouts per sequence.  Measured (README, issue 8) it names
+  far more behaviours right than the PB fit on this project's models.
+- ``'pb'``: the paper's Algorithm 3.  Minimise eq. 30 over A and PB with the rollout fed the
+  observed frames and joints as in training (``obs_ratio``, default the checkpoint's); the best
+  iteration is the one with the smallest loss (the sentence is never looked at).  The sentence
+  is decoded from the language LSTM with the best PB: the most probable word at each of the 5
+  steps; ``confidence`` is the product of the 5 word probabilities.
 
 Where the variables start (``start``):
 
@@ -60,7 +70,8 @@ import torch
 from fep_language_robot.checkpoint import CheckpointError, load_checkpoint
 from fep_language_robot.core.episode import DATA_RATE_HZ
 from fep_language_robot.core.joints import JOINT_LIMITS, JOINT_NAMES, denormalise, normalise
-from fep_language_robot.core.language import VOCAB, SentenceError, decode, encode, parse
+from fep_language_robot.core.language import (ALL_TASKS, VOCAB, SentenceError, decode, encode,
+                                              parse)
 from fep_language_robot.device import pick_device
 from fep_language_robot.model import loss as L
 from fep_language_robot.model.network import to_model_frames, to_uint8_frames
@@ -79,6 +90,10 @@ DEFAULT_START = 'model'
 STARTS = ('model', 'zero')
 DEFAULT_PATIENCE = 3
 DEFAULT_TOL = 1e-3
+# How a Describer infers the sentence (see the module doc); candidates listed in a ranking.
+DESCRIBE_METHODS = ('compare', 'pb')
+DEFAULT_DESCRIBE = 'compare'
+RANKING = 5
 PB_STEPS = 300       # Adam steps of the PB-only fit (the language LSTM alone, no rollout)
 PB_LR = 0.1
 # torch CPU threads for inference (``threads`` option; 0 leaves torch's setting).  Measured on
@@ -125,6 +140,8 @@ class Description:
     terms: dict = field(default_factory=dict)
     best_iteration: int = 0
     history: list = field(default_factory=list)
+    # 'compare': the best candidates, (sentence, free energy, posterior probability) each
+    ranking: list = field(default_factory=list)
 
 
 def resize_frames(frames, size):
@@ -291,6 +308,32 @@ class _Inference:
                                                 best_terms.items()},
                 best_iter.cpu().numpy(), [hist[:r, i].tolist() for i, r in enumerate(runs)])
 
+    def _goal_start(self, tasks, x0, j0, words):
+        """Return the initial (a_mu, a_sigma, pb) of goals from x0, j0 (``start``, module doc)."""
+        a_mu, a_sigma, pb = self._variables(len(tasks))
+        if self.start == 'zero':
+            return a_mu, a_sigma, pb
+        cfg = self.cfg
+        pb = torch.stack([self.trained_pb.get(t.sentence, pb[i].detach())
+                          for i, t in enumerate(tasks)])
+        a_mu, a_sigma, pb_tilde = self._prior_start(
+            lambda m, s: self.model.rollout(m, s, pb, x0[:, None], j0[:, None], sample=False),
+            a_mu.detach(), a_sigma.detach())
+        best_pb, best = pb.clone(), torch.full((len(tasks),), float('inf'), device=self.device)
+        pb = pb.clone().requires_grad_(True)
+        opt = torch.optim.Adam([pb], lr=PB_LR)
+        for _ in range(PB_STEPS + 1):  # the goal terms that need no rollout; keep each best
+            loss = (cfg.language_weight * L.language_error(self.model.language(pb), words)
+                    + cfg.k * L.binding_error(pb_tilde, pb))
+            with torch.no_grad():
+                better = loss < best
+                best = torch.where(better, loss, best)
+                best_pb = torch.where(better[:, None], pb, best_pb)
+            opt.zero_grad(set_to_none=True)
+            loss.sum().backward()
+            opt.step()
+        return a_mu, a_sigma, best_pb.detach()
+
     def _mean_over_samples(self, per_row):
         """Average per-row values (n * samples,) over each sequence's samples: (n,)."""
         return per_row.view(-1, self.samples).mean(1)
@@ -379,7 +422,7 @@ class Planner(_Inference):
             return terms.pop('total'), terms
 
         (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
-            self._plan_start(tasks, x0, j0, words), goal_loss, progress)
+            self._goal_start(tasks, x0, j0, words), goal_loss, progress)
         with torch.no_grad():
             out = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None], sample=False)
         # Decoded joints lie inside the checkpoint's ranges; the clip to the hardware limits
@@ -397,50 +440,38 @@ class Planner(_Inference):
                      best_iteration=int(best_iter[i]), history=hist[i])
                 for i, t in enumerate(tasks)]
 
-    def _plan_start(self, tasks, x0, j0, words):
-        """Return the initial (a_mu, a_sigma, pb) of the goals (``start``, see the module doc)."""
-        a_mu, a_sigma, pb = self._variables(len(tasks))
-        if self.start == 'zero':
-            return a_mu, a_sigma, pb
-        cfg = self.cfg
-        pb = torch.stack([self.trained_pb.get(t.sentence, pb[i].detach())
-                          for i, t in enumerate(tasks)])
-        a_mu, a_sigma, pb_tilde = self._prior_start(
-            lambda m, s: self.model.rollout(m, s, pb, x0[:, None], j0[:, None], sample=False),
-            a_mu.detach(), a_sigma.detach())
-        best_pb, best = pb.clone(), torch.full((len(tasks),), float('inf'), device=self.device)
-        pb = pb.clone().requires_grad_(True)
-        opt = torch.optim.Adam([pb], lr=PB_LR)
-        for _ in range(PB_STEPS + 1):  # the goal terms that need no rollout; keep each best
-            loss = (cfg.language_weight * L.language_error(self.model.language(pb), words)
-                    + cfg.k * L.binding_error(pb_tilde, pb))
-            with torch.no_grad():
-                better = loss < best
-                best = torch.where(better, loss, best)
-                best_pb = torch.where(better[:, None], pb, best_pb)
-            opt.zero_grad(set_to_none=True)
-            loss.sum().backward()
-            opt.step()
-        return a_mu, a_sigma, best_pb.detach()
-
 
 class Describer(_Inference):
     """Infer the sentence that describes observed sequences (see the module doc).
 
-    Options as ``Planner``'s, plus ``obs_ratio`` (how much of each observation the rollout's
-    inputs take from the data; default the checkpoint's ``obs_ratio``, as in training).
+    Options as ``Planner``'s, plus ``method`` (``'compare'``, the default: the candidate
+    sentence whose plan from the first observation explains the observation best; ``'pb'``: the
+    PB that minimises eq. 30, read by the language LSTM), ``candidates`` (the sentences
+    ``'compare'`` weighs; default every sentence of the language) and ``obs_ratio`` (how much of
+    each observation the ``'pb'`` rollout's inputs take from the data; default the checkpoint's
+    ``obs_ratio``, as in training).
     """
 
     def __init__(self, checkpoint=None, device='auto', iterations=DEFAULT_ITERATIONS,
-                 samples=DEFAULT_SAMPLES, seed=0, obs_ratio=None, **options):
+                 samples=DEFAULT_SAMPLES, seed=0, obs_ratio=None, method=DEFAULT_DESCRIBE,
+                 candidates=None, **options):
         super().__init__(checkpoint, device, iterations, samples, seed, **options)
+        if method not in DESCRIBE_METHODS:
+            raise ValueError(f'method must be one of {", ".join(DESCRIBE_METHODS)}, got '
+                             f'{method!r}')
+        self.method = method
+        self.candidates = tuple(parse(c) for c in candidates) if candidates is not None \
+            else ALL_TASKS
+        if not self.candidates:
+            raise ValueError('candidates: give at least one sentence')
         self.obs_ratio = self.cfg.obs_ratio if obs_ratio is None else float(obs_ratio)
 
     def describe(self, frames, joints, progress=None):
-        """Return one ``Description`` per observed sequence, inferred together in one batch.
+        """Return one ``Description`` per observed sequence.
 
         ``frames``: uint8 (B, T, H, W, 3) RGB; ``joints``: (B, T, J) radians/metres, both at
-        the data rate (T = the model's T).
+        the data rate (T = the model's T).  ``progress(done, total, best_losses)`` is called
+        after every iteration (``'pb'``) or every sequence (``'compare'``).
         """
         rgb, x = self._frames(frames)
         q, j = self._joints(joints)
@@ -448,9 +479,60 @@ class Describer(_Inference):
                 or rgb.shape[1] != self.T:
             raise ValueError(f'frames (B, T, H, W, 3) and joints (B, T, J) with T = {self.T} '
                              f'(the data rate), got {np.shape(frames)} and {np.shape(joints)}')
-        n = len(rgb)
-        if n == 0:
+        if len(rgb) == 0:
             return []
+        if self.method == 'compare':
+            return self._compare(rgb, x, j, progress)
+        return self._describe_pb(x, j, progress)
+
+    def _compare(self, rgb, x, j, progress):
+        """Weigh every candidate sentence by the free energy of the observation under its plan.
+
+        For each candidate, the planner's informed start (``_goal_start``: the prior's A and
+        the sentence's PB fitted to its language and binding terms) from the observed first
+        frame and joints; its posterior-mean rollout from there (pure generation, as a plan);
+        the observation's free energy under it (eq. 30: vision, joints, binding, KL).  The
+        least free energy names the sentence; ``softmax(-F)`` over the candidates gives
+        ``confidence`` (its posterior probability) and each word's probability (the mass of
+        the candidates that agree on it).  All candidates of a sequence run in one batch.
+        """
+        cfg, tasks = self.cfg, self.candidates
+        c = len(tasks)
+        words = torch.as_tensor(np.stack([encode(t) for t in tasks]), device=self.device)
+        cand_words = np.stack([encode(t) for t in tasks])              # (C, 5)
+        out = []
+        for i in range(len(x)):
+            started = time.perf_counter()
+            x0, j0 = x[i, :1].expand(c, *x.shape[2:]), j[i, :1].expand(c, j.shape[-1])
+            a_mu, a_sigma, pb = self._goal_start(tasks, x0, j0, words)
+            with torch.no_grad():
+                gen = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None],
+                                         sample=False)
+                target = x[i:i + 1, 1:].expand(c, -1, -1, -1, -1)       # (C, S, 3, N, N)
+                codes = self.model.proprio.code.encode(j[i:i + 1, 1:]).expand(c, -1, -1, -1)
+                terms = L.observation_free_energy(cfg, gen, target, codes, pb)
+                free = terms.pop('total')
+                post = torch.softmax(-free.double(), 0).cpu().numpy()
+            best = int(np.argmax(post))
+            idx = cand_words[best]
+            word_probs = np.minimum(1.0, [post[cand_words[:, w] == idx[w]].sum()
+                                          for w in range(len(idx))])
+            free = free.cpu().numpy()
+            out.append(Description(
+                sentence=tasks[best].sentence, words=[VOCAB[int(w)] for w in idx],
+                word_probs=word_probs, confidence=float(post[best]), loss=float(free[best]),
+                seconds=time.perf_counter() - started,
+                terms={key: float(v[best]) for key, v in terms.items()}, best_iteration=0,
+                history=[float(free[best])],
+                ranking=[(tasks[r].sentence, float(free[r]), float(post[r]))
+                         for r in np.argsort(free)[:RANKING]]))
+            if progress is not None:
+                progress(i + 1, len(x), [d.loss for d in out])
+        return out
+
+    def _describe_pb(self, x, j, progress):
+        """The paper's description: minimise eq. 30 over A and PB, read the sentence off PB."""
+        n = len(x)
         started = time.perf_counter()
         cfg, k = self.cfg, self.samples
         frames_k = x.repeat_interleave(k, 0)

@@ -2,8 +2,9 @@
 /**:  # any node name, so that __node:= renames keep these values
   ros__parameters:
     checkpoint: ''          # empty: the checkpoint shipped in the package (inference.default_checkpoint)
-    iterations: 50          # inference iterations per description
-    samples: 5              # stochastic samples per iteration, one batch
+    method: compare         # compare: the sentence whose plan explains the window best; pb: eq. 30 PB fit
+    iterations: 50          # inference iterations per description (method pb)
+    samples: 5              # stochastic samples per iteration, one batch (method pb)
     device: auto            # auto, cpu, cuda, cuda:N
     seed: 0
     triggers: [episode, trajectory, request]

@@ -224,10 +224,10 @@ def test_model_start_is_the_prior_and_the_fitted_trained_pb(trained):
             return (L.kl_term(out, cfg.w, cfg.w_first).item(),
                     (cfg.language_weight * L.language_error(out.word_logits, words)
                      + cfg.k * L.binding_error(out.pb_tilde, pb)).item())
-    kl_new, goal_new = goal_terms(new._plan_start(tasks, x0, j0, words))
-    kl_old, goal_old = goal_terms(old._plan_start(tasks, x0, j0, words))
+    kl_new, goal_new = goal_terms(new._goal_start(tasks, x0, j0, words))
+    kl_old, goal_old = goal_terms(old._goal_start(tasks, x0, j0, words))
     table_pb = new.trained_pb[SENTENCES[0]][None]
-    a_mu, a_sigma, _ = new._plan_start(tasks, x0, j0, words)
+    a_mu, a_sigma, _ = new._goal_start(tasks, x0, j0, words)
     _, goal_table = goal_terms((a_mu, a_sigma, table_pb))
     assert kl_new < 0.1 * kl_old, (kl_new, kl_old)
     assert goal_new < goal_table and goal_new < goal_old, (goal_new, goal_table, goal_old)
@@ -266,9 +266,10 @@ def test_bad_sentences_raise_before_any_work(trained):
 
 
 @pytest.mark.timeout(120)
-def test_describer_returns_sentences_and_probabilities(trained):
+@pytest.mark.parametrize('method', ['compare', 'pb'])
+def test_describer_returns_sentences_and_probabilities(trained, method):
     path, data = trained
-    describer = Describer(path, **FAST)
+    describer = Describer(path, **FAST, method=method)
     frames = data.frames.permute(0, 1, 3, 4, 2).numpy()
     q = denormalise(data.joints.double().numpy(), data.joint_ranges.double().numpy())
     descs = describer.describe(frames, q, progress=lambda *a: None)
@@ -276,9 +277,18 @@ def test_describer_returns_sentences_and_probabilities(trained):
     for d in descs:
         assert len(d.words) == 5 and all(w in VOCAB for w in d.words)
         assert d.word_probs.shape == (5,) and np.all((d.word_probs > 0) & (d.word_probs <= 1))
-        assert d.confidence == pytest.approx(float(np.prod(d.word_probs)))
-        assert d.sentence is None or isinstance(d.sentence, str)
         assert np.isfinite(d.loss) and d.loss == pytest.approx(min(d.history))
+        if method == 'pb':
+            assert d.confidence == pytest.approx(float(np.prod(d.word_probs)))
+            assert d.sentence is None or isinstance(d.sentence, str)
+        else:   # a candidate: the best of the ranking, and every word at least that likely
+            assert d.sentence == d.ranking[0][0] and d.loss == d.ranking[0][1]
+            assert d.confidence == d.ranking[0][2] and np.all(d.word_probs >= d.confidence)
+            assert [r[1] for r in d.ranking] == sorted(r[1] for r in d.ranking)
+    with pytest.raises(ValueError, match='method'):
+        Describer(path, device='cpu', method='guess')
+    with pytest.raises(SentenceError, match='pink'):
+        Describer(path, device='cpu', candidates=['grasp red .', 'grasp pink .'])
     with pytest.raises(ValueError, match='T = 10'):
         describer.describe(frames[:, :5], q[:, :5])
 

@@ -273,9 +273,11 @@ def test_description_status():
     job = describer_node.Job(3, 'episode', 0, 4900 * MS, 0, {'reference': 'grasp red .'})
     d = SimpleNamespace(sentence='grasp red .', words=['grasp', 'red', '.', '.', '.'],
                         word_probs=np.array([0.9, 0.8, 1.0, 1.0, 1.0]), confidence=0.72,
-                        loss=1.5, seconds=0.25)
+                        loss=1.5, seconds=0.25,
+                        ranking=[('grasp red .', 1.5, 0.72), ('grasp blue .', 2.0, 0.28)])
     s = describer_node.description_status(job, d)
     assert s['state'] == 'done' and s['sentence'] == 'grasp red .'
+    assert s['ranking'] == [['grasp red .', 1.5, 0.72], ['grasp blue .', 2.0, 0.28]]
     assert s['word_probs'] == [0.9, 0.8, 1.0, 1.0, 1.0] and s['reference'] == 'grasp red .'
     assert s['window'] == {'start_ns': 0, 'end_ns': 4900 * MS, 'seconds': 4.9}
     json.dumps(s, allow_nan=False)

@@ -68,10 +68,23 @@ def test_plans_of_two_sentences_differ_and_follow_their_trajectories(trained):
 @pytest.mark.timeout(300)
 def test_describer_names_the_training_sequences_from_its_best_pb(trained):
     path, data = trained
-    describer = Describer(path, iterations=20, samples=2, device='cpu')
+    describer = Describer(path, iterations=20, samples=2, device='cpu', method='pb')
     frames = data.frames.permute(0, 1, 3, 4, 2).numpy()
     descs = describer.describe(frames, radians(data, data.joints))
     assert [d.sentence for d in descs] == list(data.sentences)
     for d in descs:   # the sentence is read from the PB of the best iteration
         assert d.loss == pytest.approx(min(d.history))
         assert d.history[d.best_iteration] == pytest.approx(d.loss, rel=1e-4)
+
+
+@pytest.mark.timeout(300)
+def test_describer_compare_names_the_training_sequences_by_their_plans(trained):
+    """Every sequence starts from the same frame and joints: only what follows can tell."""
+    path, data = trained
+    describer = Describer(path, device='cpu', candidates=SENTENCES)
+    frames = data.frames.permute(0, 1, 3, 4, 2).numpy()
+    descs = describer.describe(frames, radians(data, data.joints))
+    assert [d.sentence for d in descs] == list(data.sentences)
+    for d in descs:
+        assert [r[0] for r in d.ranking][0] == d.sentence and len(d.ranking) == 2
+        assert d.ranking[0][1] < d.ranking[1][1] and d.confidence == d.ranking[0][2] > 0.5

@@ -390,6 +390,9 @@ def build_parser():
     p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
     p.add_argument('--no-describe', action='store_true',
                    help='plan and execute only (no descriptions of the demos)')
+    p.add_argument('--describe-method', default='compare', choices=('compare', 'pb'),
+                   help='compare (default): the sentence whose plan explains the demo best; '
+                        'pb: the paper\'s PB fit (eq. 30)')
     p.add_argument('--replay', action='store_true',
                    help='execute each scene\'s own recorded demo as the plan instead of a '
                         'model\'s: the ceiling of any model trained on the data (no '

@@ -17,8 +17,9 @@ markers, its recording the reference):
    [0, 1]; proprioceptive error = mean absolute error of the joints 1..T-1 normalised with the
    checkpoint's ranges; ``vp_error`` their sum.  Frame 0 is the observation in both, so it is
    left out.
-4. Description (unless ``describe`` is off): the ``Describer`` infers the sentence of the
-   demonstrator's sequence; accuracy is the share of exact matches.
+4. Description (unless ``describe`` is off): the ``Describer`` (``describe_method``, default
+   ``'compare'``) infers the sentence of the demonstrator's sequence; accuracy is the share of
+   exact matches.
 5. Contrast: for every two different sentences planned from the same first observation (scene
    seeds are shared by the sentences that fit the seed's first layout), the mean absolute
    difference of their normalised planned joints 1..T-1, beside the same figure of their demos:
@@ -53,8 +54,8 @@ from fep_language_robot.core.episode import DATA_RATE_HZ, DEFAULT_T, GRIDS
 from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
 from fep_language_robot.core.language import SentenceError
 from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bags, resample
-from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer, Planner,
-                                          default_checkpoint)
+from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_SAMPLES,
+                                          Describer, Planner, default_checkpoint)
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
 from fep_sim_bridge.success import judge, task_goal
@@ -270,6 +271,7 @@ def tag_of(sentence, trained, grid):
 
 def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, iterations=None,
              samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
+             describe_method=DEFAULT_DESCRIBE,
              log=None):
     """Run the evaluation (see the module docstring); return the report as a dict.
 
@@ -284,7 +286,8 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     opts = dict(device=device, iterations=iterations or DEFAULT_ITERATIONS,
                 samples=samples or DEFAULT_SAMPLES, seed=seed)
     planner = Planner(path, **opts)
-    describer = Describer(model=planner.model, joint_ranges=planner.joint_ranges, **opts)
+    describer = Describer(model=planner.model, joint_ranges=planner.joint_ranges,
+                          method=describe_method, **opts)
     trained = set(planner.sentences)
     say = log or (lambda text: None)
     started = time.perf_counter()
@@ -428,7 +431,8 @@ def run_from_cli(args, error):
                               per_cell=args.per_cell, seed=args.seed,
                               iterations=args.iterations, samples=args.samples,
                               device=args.device, batch=args.batch,
-                              describe=not args.no_describe, bags=args.bags, log=log)
+                              describe=not args.no_describe, bags=args.bags, log=log,
+                              describe_method=args.describe_method)
     except (CheckpointError, SentenceError, ValueError) as e:
         raise error(str(e))
     table = markdown(report)

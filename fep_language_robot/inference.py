@@ -531,7 +531,7 @@ class Describer(_Inference):
         return out
 
     def _describe_pb(self, x, j, progress):
-        """The paper's description: minimise eq. 30 over A and PB, read the sentence off PB."""
+        """Describe as the paper does: minimise eq. 30 over A and PB, read the sentence off PB."""
         n = len(x)
         started = time.perf_counter()
         cfg, k = self.cfg, self.samples

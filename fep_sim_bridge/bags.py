@@ -462,7 +462,7 @@ class Episode:
 
 
 def header_stamp_ns(data):
-    """The ``header.stamp`` (ns) of a CDR message that starts with a ``std_msgs/Header``.
+    """Return the ``header.stamp`` (ns) of a CDR message that starts with a ``std_msgs/Header``.
 
     Read from the bytes (4-byte encapsulation, then int32 sec and uint32 nanosec), so that image
     stamps cost nothing to index.  0 for a message too short to hold one.
@@ -487,8 +487,11 @@ def stamped(markers):
 
 
 def frame_times(log_ns, stamp_ns, use_stamps):
-    """The episode clock of messages: header stamps (where non-zero) if ``use_stamps``, else
-    the bag's receive times.  Both arguments are sequences of int ns; returns int64 ns."""
+    """Return the episode clock of messages (int64 ns).
+
+    Header stamps (where non-zero) if ``use_stamps``, else the bag's receive times; both
+    arguments are sequences of int ns.
+    """
     log_ns = np.asarray(log_ns, dtype=np.int64)
     if not use_stamps:
         return log_ns

@@ -88,10 +88,17 @@ def test_demonstrator_and_recorder_make_a_bag_fep_inspect_lists(live_bag):
         assert 95 <= e['frames'] <= 101  # 20 Hz over 4.9 s
 
 
+def live_markers(bag):
+    """The (bag time, marker) pairs of a bag."""
+    return [(m.t_ns, parse_marker(bags.deserialize(m.data, m.msgtype).data))
+            for m in bags.read_raw(bag, ['/task/episode'])]
+
+
 def episode_joints(bag, k):
     """The /joint_states positions (JOINT_NAMES order) within episode k, in order.
 
-    Cut as the loader cuts episodes: by header stamps, since the markers carry ``stamp_ns``.
+    Cut as the loader cuts episodes: by header stamps where the markers carry ``stamp_ns``
+    (live), else by the bag's times (offline, where they are the stamps).
     """
     markers, log_t, stamp_t, joints = [], [], [], []
     for m in bags.read_raw(bag, ['/task/episode', '/joint_states']):
@@ -105,8 +112,7 @@ def episode_joints(bag, k):
             log_t.append(m.t_ns)
             stamp_t.append(bags.header_stamp_ns(m.data))
             joints.append([q[n] for n in JOINT_NAMES])
-    assert bags.stamped(markers)
-    t = bags.frame_times(log_t, stamp_t, True)
+    t = bags.frame_times(log_t, stamp_t, bags.stamped(markers))
     order = np.argsort(t, kind='stable')
     t, joints = t[order], np.array(joints)[order]
     ep = bags.pair_episodes(markers)[k]
@@ -121,6 +127,7 @@ def test_live_and_offline_give_the_same_joint_trajectory(live_bag, tmp_path):
         summary = generate(off_bag, per_cell=1, cells=[sentence], seed=seed, progress=False)
         assert summary['demos'] == 1 and summary['rejected'] == 0
         live, off = episode_joints(live_bag, k), episode_joints(off_bag, 0)
+        assert bags.stamped(live_markers(live_bag)) and not bags.stamped(live_markers(off_bag))
         assert len(off) == FRAMES and abs(len(live) - FRAMES) <= 1, (len(live), len(off))
         # Line the two up (a frame at either end may fall outside the live markers) and compare.
         best = None

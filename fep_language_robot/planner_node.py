@@ -44,7 +44,7 @@ from fep_language_robot.core.messages import (finite, joint_trajectory, rgb8_ima
                                               status_json)
 from fep_language_robot.core.node_main import (Param, declare_params, device_problem, run_node,
                                                topic_problem)
-from fep_language_robot.inference import Planner
+from fep_language_robot.inference import DEFAULT_LR, DEFAULT_PATIENCE, Planner
 from fep_language_robot.observations import (ObservationBuffer, SilentTopicError,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
@@ -55,6 +55,10 @@ PARAMS = {
     'execute': Param(True, 'also send each plan to the arm on command_topic'),
     'iterations': Param(50, 'planning iterations per goal', 1, 100000),
     'samples': Param(5, 'stochastic samples per iteration (one batch)', 1, 10000),
+    'lr': Param(DEFAULT_LR, 'Adam step size of A and PB (0.03: better plans, 5x the time; '
+                            'README, issue 9)', 1e-6, 10.0),
+    'patience': Param(DEFAULT_PATIENCE, 'a goal stops after this many iterations without '
+                                        'improvement; 0: run all iterations', 0, 100000),
     'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N', check=device_problem),
     'seed': Param(0, 'random seed of the planner (the same seed gives the same plan)', 0,
                   2**31 - 1),
@@ -293,7 +297,8 @@ class PlanWorker(WorkerThread):
 def load_planner(p):
     """Build the ``inference.Planner`` from the node's parameters (raises CheckpointError)."""
     return Planner(p['checkpoint'] or None, device=p['device'], iterations=int(p['iterations']),
-                   samples=int(p['samples']), seed=int(p['seed']))
+                   samples=int(p['samples']), seed=int(p['seed']), lr=float(p['lr']),
+                   patience=int(p['patience']))
 
 
 class PlannerNode(Node):

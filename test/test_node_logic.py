@@ -1,6 +1,7 @@
 """The nodes' logic, without ROS: buffers, queues, statuses, messages, commands, the scene."""
 
 import json
+import signal
 import subprocess
 import sys
 import threading
@@ -385,10 +386,13 @@ def test_run_node_reports_fatal_errors_with_exit_status_1(capsys):
 
     def bad_node():
         raise FileNotFoundError('no checkpoint at x.pt')
+    handlers = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
     assert run_node(bad_node, 'x_node', 'doc', {}, ['x_node'], fatal=(FileNotFoundError,)) == 1
     assert capsys.readouterr().err == 'x_node: error: no checkpoint at x.pt\n'
     with pytest.raises(FileNotFoundError):
         run_node(bad_node, 'x_node', 'doc', {}, ['x_node'])
+    # No node ran: the caller's Ctrl-C handling is as it was (a CLI or a test goes on).
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
 
 
 def test_demonstrator_commands_parse_and_count_seeds():

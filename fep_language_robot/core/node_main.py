@@ -170,7 +170,7 @@ def run_node(node_factory, name, doc, params, argv=None, executor=None, fatal=()
     if '-h' in own or '--help' in own:
         print(help_text(name, doc, params))
         return 0
-    catch_first_signal()
+    before = catch_first_signal()
     rclpy.init(args=argv)
     node = None
     try:
@@ -195,6 +195,8 @@ def run_node(node_factory, name, doc, params, argv=None, executor=None, fatal=()
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
+        if node is None:
+            restore_signals(before)   # no node ran: the caller's handlers again
     return 0
 
 
@@ -205,16 +207,27 @@ def catch_first_signal():
     one: a SIGINT raises KeyboardInterrupt once (a SIGTERM only shuts the context down), and a
     burst of signals (``timeout -s INT`` sends them to the whole process group) cannot raise a
     second KeyboardInterrupt while the node closes (main thread only; elsewhere nothing).
+    Returns the handlers it replaced, for ``restore_signals``.
     """
     if threading.current_thread() is not threading.main_thread():
-        return
+        return {}
 
     def first(signum, frame):
         ignore_signals()
         if signum == signal.SIGINT:
             raise KeyboardInterrupt
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in before:
         signal.signal(sig, first)
+    return before
+
+
+def restore_signals(handlers):
+    """Put back the handlers ``catch_first_signal`` returned (main thread only)."""
+    if threading.current_thread() is threading.main_thread():
+        for sig, handler in handlers.items():
+            if handler is not None:
+                signal.signal(sig, handler)
 
 
 def ignore_signals():

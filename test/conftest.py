@@ -1,6 +1,14 @@
 """Fixtures shared by the tests: a simulator, a demonstrator planner, a ROS probe node."""
 
+import signal
+
 import pytest
+
+# A suite started in the background by a non-interactive shell (``make test &``) inherits
+# SIGINT ignored, and so would every process it starts; the Ctrl-C tests need it as a user at
+# a terminal has it.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope='module')

@@ -181,6 +181,7 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
         joints = denormalise(data.joints[idx].double().numpy(), first.joint_ranges)
         for name in settings:
             describer = Describer(model=first.model, joint_ranges=first.joint_ranges,
+                                  sentences=first.sentences, table=first.table,
                                   iterations=iterations, **opts, **SETTINGS[name],
                                   **DESCRIBE_SETTINGS[name])
             t = time.perf_counter()

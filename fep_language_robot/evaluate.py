@@ -287,6 +287,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                 samples=samples or DEFAULT_SAMPLES, seed=seed)
     planner = Planner(path, **opts)
     describer = Describer(model=planner.model, joint_ranges=planner.joint_ranges,
+                          sentences=planner.sentences, table=planner.table,
                           method=describe_method, **opts)
     trained = set(planner.sentences)
     say = log or (lambda text: None)

@@ -199,6 +199,7 @@ class _Inference:
         self.joint_ranges = np.asarray(torch.as_tensor(joint_ranges).cpu(), dtype=np.float64)
         self.split = split                      # the checkpoint's data split, if recorded
         self.sentences = tuple(sentences)       # the sentences it was trained on
+        self.table = table                      # the training table (A, PB rows), if any
         self.trained_pb = _sentence_means(table, sentences, self.device)
         self.joint_names = tuple(JOINT_NAMES)
         self.T = int(self.cfg.T)

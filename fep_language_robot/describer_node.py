@@ -302,9 +302,10 @@ class DescriberNode(Node):
         self.create_subscription(Empty, p['request_topic'], self.on_request, 10)
         self.worker.start()
         ckpt = p['checkpoint'] or 'the shipped checkpoint'
+        how = ('comparing the plans of every sentence' if p['method'] == 'compare' else
+               f'PB fit, {p["iterations"]} iterations x {p["samples"]} samples')
         self.get_logger().info(
-            f'describing on {", ".join(p["triggers"])} with {ckpt} ({p["iterations"]} '
-            f'iterations x {p["samples"]} samples, T={T})')
+            f'describing on {", ".join(p["triggers"])} with {ckpt} ({how}, T={T})')
 
     def now_ns(self):
         return self.get_clock().now().nanoseconds

@@ -483,10 +483,10 @@ class Describer(_Inference):
         if len(rgb) == 0:
             return []
         if self.method == 'compare':
-            return self._compare(rgb, x, j, progress)
+            return self._compare(x, j, progress)
         return self._describe_pb(x, j, progress)
 
-    def _compare(self, rgb, x, j, progress):
+    def _compare(self, x, j, progress):
         """Weigh every candidate sentence by the free energy of the observation under its plan.
 
         For each candidate, the planner's informed start (``_goal_start``: the prior's A and
@@ -499,8 +499,8 @@ class Describer(_Inference):
         """
         cfg, tasks = self.cfg, self.candidates
         c = len(tasks)
-        words = torch.as_tensor(np.stack([encode(t) for t in tasks]), device=self.device)
         cand_words = np.stack([encode(t) for t in tasks])              # (C, 5)
+        words = torch.as_tensor(cand_words, device=self.device)
         out = []
         for i in range(len(x)):
             started = time.perf_counter()

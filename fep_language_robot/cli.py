@@ -237,6 +237,17 @@ def add_topic_args(p):
                    help=f'std_msgs/String episode marker topic (default {EPISODE_TOPIC})')
 
 
+def _planner_options(p):
+    """Add the planner's settings (``inference.Planner``; unset: the planner's defaults)."""
+    p.add_argument('--start', choices=('model', 'zero'),
+                   help='where A and PB start: model (default; the prior and the trained PBs) '
+                        'or zero (A = 0, PB = 0, the planner before issue 9)')
+    p.add_argument('--patience', type=int, metavar='N',
+                   help='stop a plan after N iterations without improvement (default 3; 0: '
+                        'run every iteration)')
+    p.add_argument('--lr', type=float, help='Adam step size of A and PB (default 0.1)')
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -387,6 +398,7 @@ def build_parser():
     p.add_argument('--iterations', type=int, help='inference iterations (default 50)')
     p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
     p.add_argument('--batch', type=int, default=8, help='goals planned together (default 8)')
+    _planner_options(p)
     p.add_argument('--device', default='auto', help='auto (CUDA when present), cpu, cuda')
     p.add_argument('--no-describe', action='store_true',
                    help='plan and execute only (no descriptions of the demos)')

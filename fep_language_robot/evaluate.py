@@ -54,7 +54,8 @@ from fep_language_robot.core.episode import DATA_RATE_HZ, DEFAULT_T, GRIDS
 from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
 from fep_language_robot.core.language import SentenceError
 from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bags, resample
-from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_SAMPLES,
+from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_LR,
+                                          DEFAULT_PATIENCE, DEFAULT_SAMPLES, DEFAULT_START,
                                           Describer, Planner, default_checkpoint)
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
@@ -271,11 +272,12 @@ def tag_of(sentence, trained, grid):
 
 def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, iterations=None,
              samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
-             describe_method=DEFAULT_DESCRIBE,
-             log=None):
+             describe_method=DEFAULT_DESCRIBE, start=DEFAULT_START, patience=DEFAULT_PATIENCE,
+             lr=DEFAULT_LR, log=None):
     """Run the evaluation (see the module docstring); return the report as a dict.
 
     ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
+    ``start``, ``patience``, ``lr``: the planner's settings (``inference.Planner``).
     """
     if grid not in GRIDS:
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
@@ -285,7 +287,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
     opts = dict(device=device, iterations=iterations or DEFAULT_ITERATIONS,
                 samples=samples or DEFAULT_SAMPLES, seed=seed)
-    planner = Planner(path, **opts)
+    planner = Planner(path, start=start, patience=patience, lr=lr, **opts)
     describer = Describer(model=planner.model, joint_ranges=planner.joint_ranges,
                           sentences=planner.sentences, table=planner.table,
                           method=describe_method, **opts)
@@ -344,6 +346,8 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     grids = ', '.join(sorted({c['grid'] for c in scenes}))
     return {'checkpoint': path, 'grid': grids, 'seed': int(seed), 'per_cell': int(per_cell),
             'iterations': planner.iterations, 'samples': planner.samples,
+            'planner': {'start': planner.start, 'patience': planner.patience,
+                        'lr': planner.lr},
             'device': str(planner.device), 'split': planner.split,
             'cells': summarise(rows, key='sentence'), 'tags': summarise(rows, key='tag'),
             'contrast': contrast(scenes, ranges), 'scenes': rows,
@@ -400,7 +404,7 @@ def markdown(report):
     else:
         title = (f'`fep evaluate` of {report["checkpoint"]} on the {report["grid"]} grid, '
                  f'seed {report["seed"]}, {report["iterations"]} iterations x '
-                 f'{report["samples"]} samples, {report["device"]}')
+                 f'{report["samples"]} samples, {_settings(report)}{report["device"]}')
     lines = [title, '', head, '|---' * (head.count('|') - 1) + '|']
     for r in report['cells'] + [dict(t, sentence=f'**all {t["tag"]}**')
                                 for t in report['tags']]:
@@ -414,6 +418,15 @@ def markdown(report):
         lines += ['', f'Plan contrast (two sentences, one first frame; {c["pairs"]} pairs): '
                       f'{c["plans"]:.4f} (demos {c["demos"]:.4f}).']
     return '\n'.join(lines) + '\n'
+
+
+def _settings(report):
+    """Return the planner's settings for the title when they are not the defaults."""
+    p = report.get('planner')
+    if not p or (p['start'], p['patience'], p['lr']) == (DEFAULT_START, DEFAULT_PATIENCE,
+                                                       DEFAULT_LR):
+        return ''
+    return f'start {p["start"]}, patience {p["patience"]}, lr {p["lr"]:g}, '
 
 
 def run_from_cli(args, error):
@@ -433,7 +446,9 @@ def run_from_cli(args, error):
                               iterations=args.iterations, samples=args.samples,
                               device=args.device, batch=args.batch,
                               describe=not args.no_describe, bags=args.bags, log=log,
-                              describe_method=args.describe_method)
+                              describe_method=args.describe_method,
+                              **{k: getattr(args, k) for k in ('start', 'patience', 'lr')
+                                 if getattr(args, k) is not None})
     except (CheckpointError, SentenceError, ValueError) as e:
         raise error(str(e))
     table = markdown(report)

@@ -331,9 +331,15 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
     assert all(s['same_start'] for s in report['scenes'])
     table = md.read_text()
     assert '| cell | tag | n | success |' in table and '| grasp red . | U-P | 1 |' in table
-    from fep_language_robot.evaluate import evaluate
+    assert report['planner'] == {'start': 'model', 'patience': 3, 'lr': 0.1}
+    assert 'patience' not in table.splitlines()[0]
+    from fep_language_robot.evaluate import evaluate, markdown
     plan_only = evaluate(path, cells=['grasp red'], iterations=1, samples=1, device='cpu',
-                         describe=False)
+                         describe=False, start='zero', patience=0, lr=0.05)
+    assert plan_only['planner'] == {'start': 'zero', 'patience': 0, 'lr': 0.05}
+    assert 'start zero, patience 0, lr 0.05' in markdown(plan_only).splitlines()[0]
+    with pytest.raises(ValueError, match='patience'):
+        evaluate(path, cells=['grasp red'], patience=-1)
     assert plan_only['cells'][0]['description_accuracy'] is None
     assert plan_only['scenes'][0]['described'] is None
     assert 0 <= plan_only['cells'][0]['success'] <= 1

@@ -199,6 +199,26 @@ def test_separable_warp_is_grid_sample():
         assert torch.allclose(warp(src, p, size), ref, atol=1e-5)
 
 
+def test_fixed_window_is_the_identity_warp():
+    # The no-attention window resizes with matrices made once: the same values and gradients
+    # as the warp of the identity map (with zeros outside the window on the way back).
+    from fep_language_robot.model.attention import FixedWindow, warp
+    from fep_language_robot.model.config import load_config
+    win = FixedWindow(load_config('cpu'))
+    g = torch.Generator().manual_seed(0)
+    identity = torch.tensor([[1.0, 0.0, 0.0]]).expand(3, 3)
+    for fn, size, n in ((win.glimpse, 40, 64), (win.inverse, 64, 40)):
+        img = torch.rand(3, 5, n, n, generator=g, requires_grad=True)
+        ref = warp(img, identity, size)
+        out = fn(img, identity)
+        assert out.shape == (3, 5, size, size)
+        assert torch.allclose(out, ref, atol=1e-6)
+        upstream = torch.rand(ref.shape, generator=g)
+        assert torch.allclose(torch.autograd.grad(out, img, upstream)[0],
+                              torch.autograd.grad(ref, img, upstream)[0], atol=1e-5)
+    assert win.inverse(torch.ones(1, 1, 40, 40), identity)[0, 0, 0, 0] < 1  # zero padding
+
+
 def test_gaussian_kl_and_frame_conversion():
     mu_q, s_q = torch.tensor([0.3]), torch.tensor([0.5])
     mu_p, s_p = torch.tensor([-0.2]), torch.tensor([2.0])

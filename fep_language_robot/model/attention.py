@@ -31,6 +31,25 @@ def inverse_params(params):
     return torch.cat([inv_s, -params[:, 1:] * inv_s], 1)
 
 
+def warp_weights(params, n, size):
+    """Return the 1-D bilinear weights (B, 2, size, n) of the map ``params`` (see ``warp``).
+
+    Row 0 interpolates the output columns, row 1 the output rows: output pixel centre u in
+    [-1, 1] samples the input at s u + x (columns) and s u + y (rows).
+    """
+    u = (torch.arange(size, device=params.device, dtype=params.dtype) * 2 + 1) / size - 1
+    scale, shift = params.split([1, 2], 1)
+    # Source pixel coordinates (B, 2, size) of the output columns (row 0) and rows (row 1).
+    pix = torch.addcmul(shift.unsqueeze(-1) * (n / 2) + (n - 1) / 2, scale.unsqueeze(-1),
+                        u * (n / 2))
+    # Bilinear weights: (1 - f) on tap floor(p), f on floor(p) + 1 (grid_sample's gradient
+    # convention: one-sided at integer positions, so an identity map still has a gradient).
+    left = pix.detach().floor().unsqueeze(-1)
+    frac = pix.unsqueeze(-1) - left
+    taps = torch.arange(n, device=params.device, dtype=params.dtype)
+    return torch.where(taps == left, 1 - frac, torch.where(taps == left + 1, frac, 0.0))
+
+
 def warp(img, params, size):
     """Sample ``img`` (B, C, N, N) through the map of ``params`` into (B, C, size, size).
 
@@ -41,21 +60,22 @@ def warp(img, params, size):
     with 1-D hat-function interpolation matrices, which is several times faster on a CPU.
     """
     n = img.shape[-1]
-    u = (torch.arange(size, device=img.device, dtype=img.dtype) * 2 + 1) / size - 1
-    scale, shift = params.split([1, 2], 1)
-    # Source pixel coordinates (B, 2, size) of the output columns (row 0) and rows (row 1).
-    pix = torch.addcmul(shift.unsqueeze(-1) * (n / 2) + (n - 1) / 2, scale.unsqueeze(-1),
-                        u * (n / 2))
-    # Bilinear weights: (1 - f) on tap floor(p), f on floor(p) + 1 (grid_sample's gradient
-    # convention: one-sided at integer positions, so an identity map still has a gradient).
-    left = pix.detach().floor().unsqueeze(-1)
-    frac = pix.unsqueeze(-1) - left
-    taps = torch.arange(n, device=img.device, dtype=img.dtype)
-    weights = torch.where(taps == left, 1 - frac, torch.where(taps == left + 1, frac, 0.0))
-    cols, rows = weights.unbind(1)                       # (B, size, n) each
+    cols, rows = warp_weights(params, n, size).unbind(1)      # (B, size, n) each
     b, c = img.shape[:2]
     out = (img.reshape(b, c * n, n) @ cols.transpose(1, 2)).view(b, c, n, size)
     return rows.unsqueeze(1) @ out
+
+
+def resize(img, weights):
+    """Apply one fixed separable map (``weights`` (size, n), the same for rows and columns).
+
+    ``warp`` for a map shared by the whole batch: one matrix product per axis over all images.
+    """
+    b, c, n, _ = img.shape
+    size = weights.shape[0]
+    out = img.reshape(b * c * n, n) @ weights.t()                  # columns: (B C N, size)
+    out = out.view(b, c, n, size).transpose(2, 3).reshape(b * c * size, n) @ weights.t()
+    return out.view(b, c, size, size).transpose(2, 3)              # rows
 
 
 class Attention(nn.Module):
@@ -92,11 +112,20 @@ class Attention(nn.Module):
 
 
 class FixedWindow(nn.Module):
-    """The no-attention ablation: the window is always the whole image (a bilinear resize)."""
+    """The no-attention ablation: the window is always the whole image (a bilinear resize).
+
+    The map is the identity (1, 0, 0) of ``warp``, the same for every image and step, so its
+    interpolation matrices are made once.
+    """
 
     def __init__(self, cfg):
         super().__init__()
         self.image_size, self.glimpse_size = cfg.image_size, cfg.glimpse_size
+        identity = torch.tensor([[1.0, 0.0, 0.0]])
+        self.register_buffer('down', warp_weights(identity, cfg.image_size,
+                                                  cfg.glimpse_size)[0, 0], persistent=False)
+        self.register_buffer('up', warp_weights(identity, cfg.glimpse_size,
+                                                cfg.image_size)[0, 0], persistent=False)
 
     def params(self, batch, like):
         """Return identity (1, 0, 0) parameters for ``batch`` rows."""
@@ -104,17 +133,11 @@ class FixedWindow(nn.Module):
 
     def glimpse(self, img, params):
         """Return the whole image resized to the window resolution."""
-        return warp(img, params, self.glimpse_size)
+        return resize(img, self.down)
 
     def inverse(self, win, params):
         """Return the window resized back to the image resolution."""
-        return warp(win, params, self.image_size)
-
-    @staticmethod
-    def focus(params):
-        """Return the image centre."""
-        return (params[:, 1:] + 1.0) * 0.5
-
+        return resize(win, self.up)
 
 class VWM2Transform(nn.Module):
     """The affine transform TRAN of VWM-2: scale exp(r * tanh(raw_0)), shift r' * tanh(raw_1:3)."""

@@ -423,8 +423,8 @@ def markdown(report):
 def _settings(report):
     """Return the planner's settings for the title when they are not the defaults."""
     p = report.get('planner')
-    if not p or (p['start'], p['patience'], p['lr']) == (DEFAULT_START, DEFAULT_PATIENCE,
-                                                       DEFAULT_LR):
+    defaults = (DEFAULT_START, DEFAULT_PATIENCE, DEFAULT_LR)
+    if not p or (p['start'], p['patience'], p['lr']) == defaults:
         return ''
     return f'start {p["start"]}, patience {p["patience"]}, lr {p["lr"]:g}, '
 

@@ -199,6 +199,57 @@ def test_separable_warp_is_grid_sample():
         assert torch.allclose(warp(src, p, size), ref, atol=1e-5)
 
 
+@pytest.mark.parametrize('preset', ['cpu', 'paper'])
+def test_deferred_weight_gradients_equal_autograd(preset):
+    # The weights used at every step get their gradient once per rollout (model/shared.py):
+    # the same gradients as autograd's per-step sums, for every parameter and the table rows.
+    cfg = load_config(preset, ['T=6'])
+    torch.manual_seed(0)
+    model = Model(cfg)
+    g = torch.Generator().manual_seed(1)
+    a_mu = torch.randn(2, 5, cfg.z_dim, generator=g).requires_grad_(True)
+    a_sigma = torch.full((2, 5, cfg.z_dim), -1.0, requires_grad=True)
+    pb = torch.randn(2, cfg.pb_dim, generator=g).requires_grad_(True)
+    frames = torch.rand(2, 6, 3, cfg.image_size, cfg.image_size, generator=g) * 2 - 1
+    joints = torch.rand(2, 6, cfg.n_joints, generator=g)
+    eps = torch.randn(2, 5, cfg.z_dim, generator=g)
+    words = torch.randint(0, 14, (2, 5), generator=g)
+    codes = model.proprio.code.encode(joints[:, 1:])
+    leaves = list(model.parameters()) + [a_mu, a_sigma, pb]
+    grads = {}
+    for defer in (True, False):
+        model.defer_weight_grads = defer
+        out = model.rollout(a_mu, a_sigma, pb, frames, joints, eps=eps)
+        total = free_energy(cfg, out, frames[:, 1:], codes, words, pb)['total']
+        grads[defer] = torch.autograd.grad(total, leaves)
+    assert model.step_linears()  # the maps whose gradients are deferred exist
+    for a, b in zip(grads[True], grads[False]):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * b.abs().max().item())
+
+
+def test_step_product_is_a_linear_map_used_at_every_step():
+    from fep_language_robot.model.shared import StepProduct
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(4, 3, generator=g, requires_grad=True)
+    b = torch.randn(4, generator=g, requires_grad=True)
+    x = torch.randn(2, 3, generator=g, requires_grad=True)
+    lin = StepProduct(w, b)
+    assert lin.defer
+    y = x
+    for _ in range(3):  # a recurrence through the same map
+        y = torch.tanh(lin(torch.cat([y, x], 1)[:, :3]))
+    got = torch.autograd.grad(y.sum(), (w, b, x))
+    y = x
+    for _ in range(3):
+        y = torch.tanh(torch.nn.functional.linear(torch.cat([y, x], 1)[:, :3], w, b))
+    want = torch.autograd.grad(y.sum(), (w, b, x))
+    for a, c in zip(got, want):
+        assert torch.allclose(a, c, atol=1e-6)
+    with torch.no_grad():
+        assert not StepProduct(w, b).defer      # nothing to defer without a graph
+    assert not StepProduct(w.detach(), b).defer  # nor for a frozen weight (planning)
+
+
 def test_fixed_window_is_the_identity_warp():
     # The no-attention window resizes with matrices made once: the same values and gradients
     # as the warp of the identity map (with zeros outside the window on the way back).

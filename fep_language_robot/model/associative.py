@@ -12,6 +12,8 @@ the prior and PB-tilde are computed for all steps after it, in one batched produ
 import torch
 from torch import nn
 
+from fep_language_robot.model.shared import StepLinear
+
 
 class Associative(nn.Module):
     """The MTRNN cell, the prior network and the PB-tilde readout."""
@@ -19,8 +21,8 @@ class Associative(nn.Module):
     def __init__(self, cfg, vision_top_flat):
         super().__init__()
         self.d_dim, self.z_dim, self.tau = cfg.d_dim, cfg.z_dim, cfg.tau
-        self.input = nn.Linear(cfg.d_dim + cfg.z_dim + vision_top_flat + cfg.proprio_units[-1],
-                               cfg.d_dim)
+        self.input = StepLinear(cfg.d_dim + cfg.z_dim + vision_top_flat + cfg.proprio_units[-1],
+                                cfg.d_dim)
         self.prior = nn.Linear(cfg.d_dim, 2 * cfg.z_dim)
         self.pb = nn.Linear(cfg.d_dim, cfg.pb_dim)
 

@@ -139,6 +139,7 @@ class FixedWindow(nn.Module):
         """Return the window resized back to the image resolution."""
         return resize(win, self.up)
 
+
 class VWM2Transform(nn.Module):
     """The affine transform TRAN of VWM-2: scale exp(r * tanh(raw_0)), shift r' * tanh(raw_1:3)."""
 

@@ -44,6 +44,7 @@ from fep_language_robot.model.attention import Attention, FixedWindow, VWM2Trans
 from fep_language_robot.model.keypoints import Keypoints
 from fep_language_robot.model.linguistic import Linguistic
 from fep_language_robot.model.proprio import ProprioPathway
+from fep_language_robot.model.shared import StepLinear
 from fep_language_robot.model.task import TaskDrive
 from fep_language_robot.model.vision import VisionPathway, flat
 
@@ -77,6 +78,8 @@ class Rollout:
 
 class Model(nn.Module):
     """The free-energy model of vision, proprioception and language."""
+
+    defer_weight_grads = True  # form the step weights' gradients once per rollout (shared.py)
 
     def __init__(self, cfg):
         super().__init__()
@@ -156,9 +159,29 @@ class Model(nn.Module):
         raw = self.proprio.apply_readout(fused, h0)[:, jr:jr + 3]
         return self.att.params(raw).expand(batch, 3)
 
+    def step_linears(self):
+        """Return the linear maps used at every step (``shared.StepLinear``)."""
+        return [m for m in self.modules() if isinstance(m, StepLinear)]
+
     def rollout(self, a_mu, a_sigma, pb, frames, joints, obs_ratio=None, eps=None,
                 generator=None, sample=True):
-        """Run the model for ``a_mu.shape[1]`` steps; return a ``Rollout`` (see the module doc)."""
+        """Run the model for ``a_mu.shape[1]`` steps; return a ``Rollout`` (see the module doc).
+
+        The gradients of the weights used at every step are formed once per rollout
+        (``model/shared.py``), except under ``cfg.compile``.
+        """
+        defer = self.defer_weight_grads and not self.cfg.compile
+        for m in self.step_linears():
+            m.begin(defer)
+        try:
+            return self._rollout(a_mu, a_sigma, pb, frames, joints, obs_ratio, eps, generator,
+                                 sample, defer)
+        finally:
+            for m in self.step_linears():
+                m.begin(None)
+
+    def _rollout(self, a_mu, a_sigma, pb, frames, joints, obs_ratio, eps, generator, sample,
+                 defer):
         cfg = self.cfg
         b, steps = a_mu.shape[:2]
         k_obs = frames.shape[1]
@@ -174,7 +197,7 @@ class Model(nn.Module):
                               dtype=a_mu.dtype).to(a_mu.device)
         mu_q, sigma_q, z = self.associative.posterior(a_mu, a_sigma, eps if sample else None)
         codes = self.proprio.code.encode(joints[:, :k_obs]).flatten(2)
-        fused = self.proprio.fused_readout()
+        fused = self.proprio.fused_readout(defer)
         # Initial state.
         zeros = frames.new_zeros
         vh = [zeros(b, *s) for s in self.vision.state_shapes()]

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from fep_language_robot.model.shared import StepLinear, StepProduct
 from fep_language_robot.model.vision import lstm_update
 
 
@@ -42,7 +43,7 @@ class LSTMLayer(nn.Module):
     def __init__(self, in_dim, lateral_dim, topdown_dim, units):
         super().__init__()
         self.units = units
-        self.gates = nn.Linear(in_dim + lateral_dim + topdown_dim + units, 4 * units)
+        self.gates = StepLinear(in_dim + lateral_dim + topdown_dim + units, 4 * units)
         self.split = (in_dim, lateral_dim, topdown_dim, units)
 
     def forward(self, inputs, c, bias=None):
@@ -97,8 +98,12 @@ class ProprioPathway(nn.Module):
         """Return the readout MLPs in use, in output order (joints, attention, VWM-2)."""
         return [r for r in (self.joints, self.attention, self.vwm2) if r is not None]
 
-    def fused_readout(self):
-        """Return the readouts' weights stacked for one-shot evaluation (see ``apply_readout``)."""
+    def fused_readout(self, defer=True):
+        """Return the readouts' weights stacked for one-shot evaluation (see ``apply_readout``).
+
+        The two products are ``StepProduct``s: used at every step, their gradients are formed
+        once per rollout (``defer``).
+        """
         mlps = self.readouts()
         w1 = torch.cat([m.hidden.weight for m in mlps])
         b1 = torch.cat([m.hidden.bias for m in mlps])
@@ -106,11 +111,11 @@ class ProprioPathway(nn.Module):
         b = torch.cat([m.norm.bias for m in mlps])
         w2 = torch.block_diag(*[m.out.weight for m in mlps])
         b2 = torch.cat([m.out.bias for m in mlps])
-        return len(mlps), w1, b1, g, b, w2, b2, mlps[0].norm.eps
+        return (len(mlps), StepProduct(w1, b1, defer), g, b, StepProduct(w2, b2, defer),
+                mlps[0].norm.eps)
 
     @staticmethod
     def apply_readout(fused, h):
         """Evaluate all readouts on h (B, units[0]); return the concatenated outputs."""
-        n, w1, b1, g, b, w2, b2, eps = fused
-        x = F.group_norm(F.linear(h, w1, b1), n, g, b, eps)
-        return F.linear(F.relu(x), w2, b2)
+        n, hidden, g, b, out, eps = fused
+        return out(F.relu(F.group_norm(hidden(h), n, g, b, eps)))

@@ -12,6 +12,8 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from fep_language_robot.model.shared import StepLinear
+
 N_GATES = 4  # input, forget, output, candidate
 
 
@@ -47,7 +49,7 @@ class ConvLSTMLayer(nn.Module):
         super().__init__()
         self.channels, self.size, self.fused = channels, size, fused
         gates = N_GATES * channels
-        self.vec = nn.Linear(vec_dim, gates * size * size, bias=False)
+        self.vec = StepLinear(vec_dim, gates * size * size, bias=False)
         # Layer normalisation of each gate's pre-activation over (channels, height, width).
         self.norm = nn.GroupNorm(N_GATES, gates)
         if fused:  # one conv over [space-to-depth(x), h, upsampled top-down]

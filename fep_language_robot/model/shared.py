@@ -1,0 +1,103 @@
+"""Weights used at every step of a rollout, with their gradients formed once per rollout.
+
+Autograd forms the gradient of a weight used at each of the S steps of a rollout S times and
+adds each into the gradient (reading and writing the whole weight every time); for the large
+lateral maps of the paper preset that is about a third of a training step.  Here each step's
+product keeps its input and its output gradient, and the weight's gradient is formed once, after
+the backward pass has been through every step, as one product of the stacked rows: the same
+sum in one pass over the weight.  Measured here (one thread, 49 steps, backward of the
+products alone): 0.71 -> 0.20 s for the paper preset's largest map (256 -> 25,600, batch 8),
+0.84 -> 0.43 s for its proprioceptive input map; about even for the cpu preset's small maps.
+The same for convolutions was measured slower (one large weight-gradient convolution costs more
+than 49 small ones with oneDNN here), so they are left to autograd.
+
+A per-rollout token carries this: every step's product depends on it, so autograd runs the
+token's backward (which forms the weight and bias gradients) only after all the steps' backward.
+Only while gradients are recorded and the weight needs one; otherwise, and under
+``torch.compile`` (``defer=False``), a step is a plain ``F.linear``.
+"""
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+
+class _Token(torch.autograd.Function):
+    """A scalar that every step's product depends on; its backward forms the weight gradient.
+
+    ``rows`` collects (input, output gradient) of every step's backward; ``grads(x, g)`` turns
+    them, stacked along the batch, into (weight gradient, bias gradient or None).
+    """
+
+    @staticmethod
+    def forward(ctx, weight, bias, rows, grads):
+        ctx.rows, ctx.grads = rows, grads
+        return weight.new_zeros(())
+
+    @staticmethod
+    def backward(ctx, _):
+        if not ctx.rows:
+            return None, None, None, None
+        x = torch.cat([r[0] for r in ctx.rows])
+        g = torch.cat([r[1] for r in ctx.rows])
+        ctx.rows.clear()
+        return (*ctx.grads(x, g), None, None)
+
+
+class _Product(torch.autograd.Function):
+    """x W^T + b of one step; the backward gives x its gradient and keeps (x, g) for the token."""
+
+    @staticmethod
+    def forward(ctx, token, x, weight, bias, rows):
+        ctx.save_for_backward(x, weight)
+        ctx.rows = rows
+        return F.linear(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, g):
+        x, weight = ctx.saved_tensors
+        g = g.contiguous()
+        ctx.rows.append((x, g))
+        grad_x = g @ weight if ctx.needs_input_grad[1] else None
+        return g.new_zeros(()), grad_x, None, None, None
+
+
+def _recording(weight):
+    """Whether a rollout's products of ``weight`` build a graph that needs its gradient."""
+    return torch.is_grad_enabled() and weight.requires_grad
+
+
+class StepProduct:
+    """``F.linear(x, weight, bias)`` for every step of one rollout (see the module doc)."""
+
+    def __init__(self, weight, bias=None, defer=True):
+        self.weight, self.bias = weight, bias
+        self.defer = defer and _recording(weight)
+        if self.defer:
+            self.rows = []
+            self.token = _Token.apply(weight, bias, self.rows, self._grads)
+
+    def _grads(self, x, g):
+        return g.t() @ x, (g.sum(0) if self.bias is not None else None)
+
+    def __call__(self, x):
+        """Return x W^T + b (x: (B, in))."""
+        if not self.defer:
+            return F.linear(x, self.weight, self.bias)
+        return _Product.apply(self.token, x, self.weight, self.bias, self.rows)
+
+
+class StepLinear(nn.Linear):
+    """An ``nn.Linear`` used at every step of a rollout: ``begin`` before each rollout."""
+
+    product = None
+
+    def begin(self, defer=True):
+        """Start a rollout: its steps share one deferred weight gradient (``None``: end)."""
+        self.product = None if defer is None else StepProduct(self.weight, self.bias, defer)
+
+    def forward(self, x):
+        """Apply the map (deferred inside a rollout begun with ``begin``)."""
+        if self.product is None:
+            return super().forward(x)
+        return self.product(x)

@@ -55,8 +55,8 @@ PARAMS = {
     'execute': Param(True, 'also send each plan to the arm on command_topic'),
     'iterations': Param(50, 'planning iterations per goal', 1, 100000),
     'samples': Param(5, 'stochastic samples per iteration (one batch)', 1, 10000),
-    'lr': Param(DEFAULT_LR, 'Adam step size of A and PB (0.03: better plans, 5x the time; '
-                            'README, issue 9)', 1e-6, 10.0),
+    'lr': Param(DEFAULT_LR, 'Adam step size of A and PB (0.03: a lower L^g in 4x the '
+                            'iterations, no better joints; README, issue 9)', 1e-6, 10.0),
     'patience': Param(DEFAULT_PATIENCE, 'a goal stops after this many iterations without '
                                         'improvement; 0: run all iterations', 0, 100000),
     'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N', check=device_problem),

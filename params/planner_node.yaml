@@ -5,7 +5,7 @@
     execute: true           # also send each plan to /arm_controller/joint_trajectory
     iterations: 50          # planning iterations per goal
     samples: 5              # stochastic samples per iteration, one batch
-    lr: 0.1                 # Adam step size of A and PB (0.03: better plans, 5x the time)
+    lr: 0.1                 # Adam step size of A and PB (0.03: lower L^g, 4x the iterations)
     patience: 3             # stop a goal after 3 iterations without improvement; 0: all
     device: auto            # auto, cpu, cuda, cuda:N
     seed: 0

@@ -13,14 +13,15 @@ the waiting.  Peak memory: the process's peak resident set on CPU
 (``ru_maxrss``, which includes the model and the Python runtime), the peak CUDA allocation on a
 GPU.
 
-Quality (``quality``): a fixed set of scenes, the first observation of every ``stride``-th demo
-of a bag (default ``bags/sample``: 40 demos, one per cell), planned with a trained checkpoint
-(default the shipped one) with the old and the new settings, all goals of a setting in one
-batch; for each setting the mean best L^g, its terms, the proprioceptive error of the plan
-against the demonstrator's joints of the same scene (mean absolute error of normalised joints,
-steps 1..T-1, as ``fep evaluate``), the iterations run and the seconds; optionally the same for
-descriptions of those demos (accuracy of the inferred sentence).  Task success needs the
-simulator: ``fep evaluate`` measures it.
+Quality (``quality``): a fixed set of scenes, every ``stride``-th demo of a bag (default
+``bags/sample``: 40 demos, one per cell), each laid out again in the simulator, planned from its
+first observation with a trained checkpoint (default the shipped one) with the old and the new
+settings, all goals of a setting in one batch, and each plan executed in its scene as ``fep
+evaluate`` does; for each setting the mean best L^g, its terms, task success, the
+proprioceptive error of the plan against the demonstrator's joints of the same scene (mean
+absolute error of normalised joints, steps 1..T-1, as ``fep evaluate``), the iterations run and
+the seconds; optionally the same for descriptions of those demos (accuracy of the inferred
+sentence).
 """
 
 import os
@@ -32,12 +33,13 @@ import time
 import numpy as np
 import torch
 
-from fep_language_robot.core.joints import JOINT_LIMITS, denormalise, normalise
-from fep_language_robot.data import load_bags
+from fep_language_robot.core.joints import JOINT_LIMITS, normalise
 from fep_language_robot.device import pick_device
+from fep_language_robot.evaluate import bag_scenes, execute, observe_start
 from fep_language_robot.inference import DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer, Planner
 from fep_language_robot.model.config import load_config
 from fep_language_robot.model.network import Model
+from fep_sim_bridge.dataset import DemoRunner
 
 BENCH_GOAL = 'put red on green .'
 BENCH_SEED = 0
@@ -142,43 +144,29 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
     first = Planner(checkpoint, iterations=iterations, **opts)
     planners = {'new': first, 'old': Planner(model=first.model, joint_ranges=first.joint_ranges,
                                              iterations=iterations, **opts, **OLD)}
-    data = load_bags(bags, T=first.T, image_size=first.image_size,
-                     joint_ranges=first.joint_ranges)
-    idx = list(range(0, len(data), int(stride))) if scenes is None else [int(i) for i in scenes]
-    if not idx or min(idx) < 0 or max(idx) >= len(data):
-        raise ValueError(f'scenes must be episode indices in 0..{len(data) - 1}, got {idx}')
     unknown = sorted(set(settings) - set(SETTINGS))
     if unknown or not settings:
         raise ValueError(f'settings must be some of {", ".join(SETTINGS)}, got {settings}')
-    goals = [data.sentences[i] for i in idx]
-    frames0 = data.frames[idx, 0].permute(0, 2, 3, 1).numpy()
-    q0 = denormalise(data.joints[idx, 0].double().numpy(), first.joint_ranges)
-    out = {'checkpoint': first.checkpoint, 'bags': bags, 'scenes': len(idx),
-           'goals': goals, 'iterations': iterations, 'samples': first.samples,
-           'load_average': [round(x, 2) for x in os.getloadavg()]}
-    for name in settings:
-        planner = planners[name]
-        t, c = time.perf_counter(), time.process_time()
-        plans = planner.plan(goals, frames0, q0)
-        seconds, cpu = time.perf_counter() - t, time.process_time() - c
-        prop = [float(np.mean(np.abs(normalise(p.joints[1:], planner.joint_ranges)
-                                     - data.joints[i, 1:].double().numpy())))
-                for p, i in zip(plans, idx)]
-        out[name] = {
-            'settings': {'start': planner.start, 'patience': planner.patience},
-            'seconds': round(seconds, 2), 'seconds_per_goal': round(seconds / len(idx), 2),
-            'cpu_seconds': round(cpu, 2),
-            'loss': round(float(np.mean([p.loss for p in plans])), 4),
-            'terms': {k: round(float(np.mean([p.terms[k] for p in plans])), 4)
-                      for k in plans[0].terms},
-            'proprio_error': round(float(np.mean(prop)), 4),
-            'iterations_run': round(float(np.mean([p.iterations for p in plans])), 1),
-            'per_scene': [{'sentence': g, 'loss': round(p.loss, 4), 'proprio_error': round(e, 4),
-                           'iterations': p.iterations}
-                          for g, p, e in zip(goals, plans, prop)]}
+    runner = DemoRunner(first.T)
+    try:
+        # The demos, each scene laid out again in the simulator: its first observation and goal.
+        demos = bag_scenes(runner, bags, first.T)
+        idx = (list(range(0, len(demos), int(stride))) if scenes is None
+               else [int(i) for i in scenes])
+        if not idx or min(idx) < 0 or max(idx) >= len(demos):
+            raise ValueError(f'scenes must be episode indices in 0..{len(demos) - 1}, got {idx}')
+        chosen = [demos[i] for i in idx]
+        goals = [c['sentence'] for c in chosen]
+        out = {'checkpoint': first.checkpoint, 'bags': bags, 'scenes': len(idx),
+               'goals': goals, 'iterations': iterations, 'samples': first.samples,
+               'load_average': [round(x, 2) for x in os.getloadavg()]}
+        for name in settings:
+            out[name] = _plan_quality(planners[name], chosen, runner)
+    finally:
+        runner.close()
     if describe:
-        frames = data.frames[idx].permute(0, 1, 3, 4, 2).numpy()
-        joints = denormalise(data.joints[idx].double().numpy(), first.joint_ranges)
+        frames = np.stack([c['frames'] for c in chosen])
+        joints = np.stack([c['joints'] for c in chosen])
         for name in settings:
             describer = Describer(model=first.model, joint_ranges=first.joint_ranges,
                                   sentences=first.sentences, table=first.table,
@@ -196,6 +184,41 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
                 'sentences': [d.sentence for d in descs]}
     out['load_average_end'] = [round(x, 2) for x in os.getloadavg()]
     return out
+
+
+def _plan_quality(planner, scenes, runner):
+    """Plan ``scenes`` (one batch), execute each plan in its scene; return the figures.
+
+    As ``fep evaluate`` does: the plan from the scene's first observation, executed by the
+    simulator from the same start and judged on the final state; the proprioceptive error
+    against the demonstrator's joints of the scene.
+    """
+    t, c = time.perf_counter(), time.process_time()
+    plans = planner.plan([s['sentence'] for s in scenes], np.stack([s['frame0'] for s in scenes]),
+                         np.stack([s['q0'] for s in scenes]))
+    seconds, cpu = time.perf_counter() - t, time.process_time() - c
+    ranges = planner.joint_ranges
+    prop = [float(np.mean(np.abs(normalise(p.joints[1:], ranges)
+                                 - normalise(s['joints'][1:], ranges))))
+            for p, s in zip(plans, scenes)]
+    success = []
+    for p, s in zip(plans, scenes):
+        observe_start(runner.sim, s['sentence'], s['seed'], s['grid'])
+        success.append(bool(execute(runner.sim, p, s['goal'])[0]))
+    return {
+        'settings': {'start': planner.start, 'patience': planner.patience, 'lr': planner.lr},
+        'seconds': round(seconds, 2), 'seconds_per_goal': round(seconds / len(scenes), 2),
+        'cpu_seconds': round(cpu, 2),
+        'loss': round(float(np.mean([p.loss for p in plans])), 4),
+        'terms': {k: round(float(np.mean([p.terms[k] for p in plans])), 4)
+                  for k in plans[0].terms},
+        'proprio_error': round(float(np.mean(prop)), 4),
+        'proprio_error_median': round(float(np.median(prop)), 4),
+        'success': round(float(np.mean(success)), 3), 'successes': int(sum(success)),
+        'iterations_run': round(float(np.mean([p.iterations for p in plans])), 1),
+        'per_scene': [{'sentence': s['sentence'], 'loss': round(p.loss, 4),
+                       'proprio_error': round(e, 4), 'success': ok, 'iterations': p.iterations}
+                      for s, p, e, ok in zip(scenes, plans, prop, success)]}
 
 
 def format_result(r):
@@ -221,12 +244,13 @@ def format_quality(q):
             f'{q["samples"]} samples, at most {q["iterations"]} iterations, load '
             f'{q["load_average"][0]}-{q["load_average_end"][0]}',
             f'{"settings":<9}{"L^g":>8}{"language":>10}{"binding":>9}{"kl":>8}'
-            f'{"proprio":>9}{"iters":>7}{"s/goal":>8}']
+            f'{"proprio":>9}{"success":>9}{"iters":>7}{"s/goal":>8}']
     for name in [n for n in SETTINGS if n in q]:
         s = q[name]
         t = s['terms']
         rows.append(f'{name:<9}{s["loss"]:>8.3f}{t["language"]:>10.3f}{t["binding"]:>9.3f}'
-                    f'{t["kl"]:>8.4f}{s["proprio_error"]:>9.4f}{s["iterations_run"]:>7.1f}'
+                    f'{t["kl"]:>8.4f}{s["proprio_error"]:>9.4f}'
+                    f'{s["successes"]:>6}/{q["scenes"]:<2}{s["iterations_run"]:>7.1f}'
                     f'{s["seconds_per_goal"]:>8.2f}')
     names = [n for n in SETTINGS if n in q and 'describe' in q[n]]
     if names:

@@ -378,9 +378,13 @@ def test_quality_check_plans_fixed_scenes_old_and_new(trained):
         rows = q[name]['per_scene']
         assert q[name]['loss'] == pytest.approx(np.mean([r['loss'] for r in rows]), abs=1e-3)
         assert all(0 <= r['proprio_error'] <= 1 for r in rows)
+        # each plan was executed and judged in its scene
+        assert q[name]['successes'] == sum(r['success'] is True for r in rows)
+        assert all(isinstance(r['success'], bool) for r in rows)
         assert 0 <= q[name]['describe']['accuracy'] <= 1
     assert q['old']['describe']['iterations_run'] == 3
     assert 'L^g' in format_quality(q) and 'accuracy' in format_quality(q)
+    assert f"{q['new']['successes']}/2" in format_quality(q)
     with pytest.raises(ValueError, match='no bags'):
         quality(path, bags='/nonexistent', device='cpu')
 

@@ -149,15 +149,11 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
         raise ValueError(f'settings must be some of {", ".join(SETTINGS)}, got {settings}')
     runner = DemoRunner(first.T)
     try:
-        # The demos, each scene laid out again in the simulator: its first observation and goal.
-        demos = bag_scenes(runner, bags, first.T)
-        idx = (list(range(0, len(demos), int(stride))) if scenes is None
-               else [int(i) for i in scenes])
-        if not idx or min(idx) < 0 or max(idx) >= len(demos):
-            raise ValueError(f'scenes must be episode indices in 0..{len(demos) - 1}, got {idx}')
-        chosen = [demos[i] for i in idx]
+        # The chosen demos, each laid out again in the simulator: first observation and goal.
+        chosen = bag_scenes(runner, bags, first.T, slice(0, None, int(stride)) if scenes is None
+                            else [int(i) for i in scenes])
         goals = [c['sentence'] for c in chosen]
-        out = {'checkpoint': first.checkpoint, 'bags': bags, 'scenes': len(idx),
+        out = {'checkpoint': first.checkpoint, 'bags': bags, 'scenes': len(chosen),
                'goals': goals, 'iterations': iterations, 'samples': first.samples,
                'load_average': [round(x, 2) for x in os.getloadavg()]}
         for name in settings:
@@ -176,7 +172,7 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
             descs = describer.describe(frames, joints)
             seconds = time.perf_counter() - t
             out[name]['describe'] = {
-                'seconds_per_sequence': round(seconds / len(idx), 2),
+                'seconds_per_sequence': round(seconds / len(chosen), 2),
                 'loss': round(float(np.mean([d.loss for d in descs])), 4),
                 'accuracy': round(float(np.mean([d.sentence == g
                                                  for d, g in zip(descs, goals)])), 3),

@@ -238,7 +238,10 @@ def add_topic_args(p):
 
 
 def _planner_options(p):
-    """Add the planner's settings (``inference.Planner``; unset: the planner's defaults)."""
+    """Add the planner's settings (``inference.Planner``; unset: the planner's defaults).
+
+    They set the planner only: the describer keeps its defaults, and ``--replay`` plans nothing.
+    """
     p.add_argument('--start', choices=('model', 'zero'),
                    help='where A and PB start: model (default; the prior and the trained PBs) '
                         'or zero (A = 0, PB = 0, the planner before issue 9)')

@@ -135,17 +135,24 @@ def replay(sim, demo_joints, goal, dt):
     return ok, reason, np.stack(frames), np.stack(joints)
 
 
-def bag_demos(bags, T):
+def bag_demos(bags, T, indices=None):
     """Return the demos of ``bags`` as scenes: sentence, seed, grid, frames, joints (radians).
 
     Loaded by the loader (successful episodes only; old-gripper bags are refused); each must
     carry the seed, grid and cells of this simulator's markers, and its cells must be today's
-    layout of (seed, grid, sentence), so that the scene can be laid out again.
+    layout of (seed, grid, sentence), so that the scene can be laid out again.  ``indices``:
+    only these episodes (a list or a slice of the loader's order; default all).
     """
     data = load_bags(bags, T=T)
     q = denormalise(data.joints.double().numpy(), data.joint_ranges.double().numpy())
+    if indices is None or isinstance(indices, slice):
+        indices = range(len(data))[indices or slice(None)]
+    elif not indices or min(indices) < 0 or max(indices) >= len(data):
+        raise ValueError(f'scenes must be episode indices in 0..{len(data) - 1}, got '
+                         f'{list(indices)}')
     scenes = []
-    for i, m in enumerate(data.meta):
+    for i in indices:
+        m = data.meta[i]
         where = f'{m["bag"]}: episode {m["episode"]} ("{data.sentences[i]}")'
         if m.get('seed') is None or m.get('grid') is None:
             raise DatasetError(f'{where} has no seed and grid: its scene cannot be laid out')
@@ -159,12 +166,12 @@ def bag_demos(bags, T):
     return scenes
 
 
-def bag_scenes(runner, bags, T):
+def bag_scenes(runner, bags, T, indices=None):
     """Return ``bag_demos`` with each scene's first observation and goal.
 
     Each scene is laid out in ``runner``'s simulator: frame0, q0 and goal (what ``judge`` needs).
     """
-    scenes = bag_demos(bags, T)
+    scenes = bag_demos(bags, T, indices)
     for c in scenes:
         c['frame0'], c['q0'] = observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
         c['goal'] = task_goal(c['sentence'], runner.sim.scene())

@@ -365,9 +365,16 @@ def test_fep_bench_plan_json():
 
 
 @pytest.mark.timeout(120)
-def test_quality_check_plans_fixed_scenes_old_and_new(trained):
+def test_quality_check_plans_fixed_scenes_old_and_new(trained, monkeypatch):
+    from fep_language_robot import bench_plan
     from fep_language_robot.bench_plan import format_quality, quality
     path, _ = trained
+    judged, real = [], bench_plan.execute
+
+    def execute(sim, plan, goal):  # the simulator's judgement, recorded
+        judged.append((plan.sentence, real(sim, plan, goal)[0]))
+        return judged[-1][1], ''
+    monkeypatch.setattr(bench_plan, 'execute', execute)
     q = quality(path, bags=str(ROOT / 'bags' / 'sample'), stride=20, device='cpu',
                 iterations=3, samples=2, describe=True)
     from fep_language_robot.data import load_bags
@@ -378,15 +385,19 @@ def test_quality_check_plans_fixed_scenes_old_and_new(trained):
         rows = q[name]['per_scene']
         assert q[name]['loss'] == pytest.approx(np.mean([r['loss'] for r in rows]), abs=1e-3)
         assert all(0 <= r['proprio_error'] <= 1 for r in rows)
-        # each plan was executed and judged in its scene
-        assert q[name]['successes'] == sum(r['success'] is True for r in rows)
-        assert all(isinstance(r['success'], bool) for r in rows)
+    # every plan of both settings was executed and judged in its scene, in order
+    assert [s for s, _ in judged] == q['goals'] * 2
+    for name, part in (('old', judged[:2]), ('new', judged[2:])):
+        assert [r['success'] for r in q[name]['per_scene']] == [ok for _, ok in part]
+        assert q[name]['successes'] == sum(ok for _, ok in part)
         assert 0 <= q[name]['describe']['accuracy'] <= 1
     assert q['old']['describe']['iterations_run'] == 3
     assert 'L^g' in format_quality(q) and 'accuracy' in format_quality(q)
     assert f"{q['new']['successes']}/2" in format_quality(q)
     with pytest.raises(ValueError, match='no bags'):
         quality(path, bags='/nonexistent', device='cpu')
+    with pytest.raises(ValueError, match='episode indices in 0..39'):
+        quality(path, bags=str(ROOT / 'bags' / 'sample'), scenes=[40], device='cpu')
 
 
 def test_evaluate_contrast_compares_sentences_of_one_first_frame():

@@ -199,6 +199,17 @@ def test_separable_warp_is_grid_sample():
         assert torch.allclose(warp(src, p, size), ref, atol=1e-5)
 
 
+def _count_nodes(fn, name):
+    """Count the autograd nodes called ``name`` in the graph of ``fn``."""
+    seen, todo = set(), [fn]
+    while todo:
+        node = todo.pop()
+        if node is not None and node not in seen:
+            seen.add(node)
+            todo.extend(n for n, _ in node.next_functions)
+    return sum(type(n).__name__ == name for n in seen)
+
+
 @pytest.mark.parametrize('preset', ['cpu', 'paper'])
 def test_deferred_weight_gradients_equal_autograd(preset):
     # The weights used at every step get their gradient once per rollout (model/shared.py):
@@ -216,13 +227,15 @@ def test_deferred_weight_gradients_equal_autograd(preset):
     words = torch.randint(0, 14, (2, 5), generator=g)
     codes = model.proprio.code.encode(joints[:, 1:])
     leaves = list(model.parameters()) + [a_mu, a_sigma, pb]
-    grads = {}
+    grads, tokens = {}, {}
     for defer in (True, False):
         model.defer_weight_grads = defer
         out = model.rollout(a_mu, a_sigma, pb, frames, joints, eps=eps)
         total = free_energy(cfg, out, frames[:, 1:], codes, words, pb)['total']
+        tokens[defer] = _count_nodes(total.grad_fn, '_TokenBackward')
         grads[defer] = torch.autograd.grad(total, leaves)
-    assert model.step_linears()  # the maps whose gradients are deferred exist
+    # one token per map used at every step (the model's StepLinears and the two readout products)
+    assert tokens == {True: len(model.step_linears()) + 2, False: 0}
     for a, b in zip(grads[True], grads[False]):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * b.abs().max().item())
 
@@ -230,21 +243,25 @@ def test_deferred_weight_gradients_equal_autograd(preset):
 def test_step_product_is_a_linear_map_used_at_every_step():
     from fep_language_robot.model.shared import StepProduct
     g = torch.Generator().manual_seed(0)
-    w = torch.randn(4, 3, generator=g, requires_grad=True)
-    b = torch.randn(4, generator=g, requires_grad=True)
+    w = torch.randn(3, 6, generator=g, requires_grad=True)
+    b = torch.randn(3, generator=g, requires_grad=True)
     x = torch.randn(2, 3, generator=g, requires_grad=True)
+
+    def recurrence(linear):  # three steps through the same map
+        y = torch.zeros(2, 3)
+        for _ in range(3):
+            y = torch.tanh(linear(torch.cat([y, x], 1)))
+        return y.sum()
+    want = torch.autograd.grad(recurrence(lambda v: torch.nn.functional.linear(v, w, b)),
+                               (w, b, x))
     lin = StepProduct(w, b)
     assert lin.defer
-    y = x
-    for _ in range(3):  # a recurrence through the same map
-        y = torch.tanh(lin(torch.cat([y, x], 1)[:, :3]))
-    got = torch.autograd.grad(y.sum(), (w, b, x))
-    y = x
-    for _ in range(3):
-        y = torch.tanh(torch.nn.functional.linear(torch.cat([y, x], 1)[:, :3], w, b))
-    want = torch.autograd.grad(y.sum(), (w, b, x))
-    for a, c in zip(got, want):
-        assert torch.allclose(a, c, atol=1e-6)
+    loss = recurrence(lin)
+    # a backward that stops short of the weights keeps nothing for them
+    assert torch.allclose(torch.autograd.grad(loss, x, retain_graph=True)[0], want[2])
+    assert lin.rows == []
+    for got, ref in zip(torch.autograd.grad(loss, (w, b, x)), want):
+        assert torch.allclose(got, ref, atol=1e-6)
     with torch.no_grad():
         assert not StepProduct(w, b).defer      # nothing to defer without a graph
     assert not StepProduct(w.detach(), b).defer  # nor for a frozen weight (planning)
@@ -254,7 +271,6 @@ def test_fixed_window_is_the_identity_warp():
     # The no-attention window resizes with matrices made once: the same values and gradients
     # as the warp of the identity map (with zeros outside the window on the way back).
     from fep_language_robot.model.attention import FixedWindow, warp
-    from fep_language_robot.model.config import load_config
     win = FixedWindow(load_config('cpu'))
     g = torch.Generator().manual_seed(0)
     identity = torch.tensor([[1.0, 0.0, 0.0]]).expand(3, 3)

@@ -105,11 +105,6 @@ class Attention(nn.Module):
         """Map a window (B, C, G, G) back to image space (B, C, N, N), zero outside it."""
         return warp(win, inverse_params(params), self.image_size)
 
-    @staticmethod
-    def focus(params):
-        """Return the focal position (B, 2) as (x, y) in [0, 1] image coordinates."""
-        return (params[:, 1:] + 1.0) * 0.5
-
 
 class FixedWindow(nn.Module):
     """The no-attention ablation: the window is always the whole image (a bilinear resize).

@@ -178,7 +178,7 @@ class Model(nn.Module):
                                  sample, defer)
         finally:
             for m in self.step_linears():
-                m.begin(None)
+                m.end()
 
     def _rollout(self, a_mu, a_sigma, pb, frames, joints, obs_ratio, eps, generator, sample,
                  defer):

@@ -25,41 +25,55 @@ import torch.nn.functional as F
 class _Token(torch.autograd.Function):
     """A scalar that every step's product depends on; its backward forms the weight gradient.
 
-    ``rows`` collects (input, output gradient) of every step's backward; ``grads(x, g)`` turns
-    them, stacked along the batch, into (weight gradient, bias gradient or None).
+    ``rows`` collects (input, output gradient) of every step's backward.
     """
 
     @staticmethod
-    def forward(ctx, weight, bias, rows, grads):
-        ctx.rows, ctx.grads = rows, grads
+    def forward(ctx, weight, bias, rows):
+        ctx.rows, ctx.bias, ctx.dtype = rows, bias is not None, weight.dtype
         return weight.new_zeros(())
 
     @staticmethod
     def backward(ctx, _):
         if not ctx.rows:
-            return None, None, None, None
+            return None, None, None
         x = torch.cat([r[0] for r in ctx.rows])
         g = torch.cat([r[1] for r in ctx.rows])
         ctx.rows.clear()
-        return (*ctx.grads(x, g), None, None)
+        grad_w = (g.t() @ x.to(g.dtype)).to(ctx.dtype)
+        return grad_w, (g.sum(0).to(ctx.dtype) if ctx.bias else None), None
 
 
 class _Product(torch.autograd.Function):
-    """x W^T + b of one step; the backward gives x its gradient and keeps (x, g) for the token."""
+    """x W^T + b of one step; the backward gives x its gradient and keeps (x, g) for the token.
+
+    The rows are kept only when this backward pass will run the token's (not for a backward
+    that stops short of the weights, e.g. ``autograd.grad`` of the inputs alone).
+    """
 
     @staticmethod
     def forward(ctx, token, x, weight, bias, rows):
         ctx.save_for_backward(x, weight)
-        ctx.rows = rows
+        ctx.rows, ctx.token = rows, token.grad_fn
         return F.linear(x, weight, bias)
 
     @staticmethod
     def backward(ctx, g):
         x, weight = ctx.saved_tensors
-        g = g.contiguous()
-        ctx.rows.append((x, g))
-        grad_x = g @ weight if ctx.needs_input_grad[1] else None
+        if _will_run(ctx.token):
+            # detached unless the backward itself is recorded (create_graph)
+            keep = (x, g) if torch.is_grad_enabled() else (x.detach(), g.detach())
+            ctx.rows.append(keep)
+        grad_x = None
+        if ctx.needs_input_grad[1]:
+            grad_x = (g @ weight.to(g.dtype)).to(x.dtype)
         return g.new_zeros(()), grad_x, None, None, None
+
+
+def _will_run(node):
+    """Whether the running backward pass will execute autograd ``node``."""
+    check = getattr(torch._C, '_will_engine_execute_node', None)
+    return True if check is None else check(node)
 
 
 def _recording(weight):
@@ -75,10 +89,7 @@ class StepProduct:
         self.defer = defer and _recording(weight)
         if self.defer:
             self.rows = []
-            self.token = _Token.apply(weight, bias, self.rows, self._grads)
-
-    def _grads(self, x, g):
-        return g.t() @ x, (g.sum(0) if self.bias is not None else None)
+            self.token = _Token.apply(weight, bias, self.rows)
 
     def __call__(self, x):
         """Return x W^T + b (x: (B, in))."""
@@ -88,13 +99,21 @@ class StepProduct:
 
 
 class StepLinear(nn.Linear):
-    """An ``nn.Linear`` used at every step of a rollout: ``begin`` before each rollout."""
+    """An ``nn.Linear`` used at every step of a rollout, between ``begin`` and ``end``.
+
+    The rollout's product is state of the module: one rollout at a time per model (two threads
+    that train one model at once would mix their rows).
+    """
 
     product = None
 
     def begin(self, defer=True):
-        """Start a rollout: its steps share one deferred weight gradient (``None``: end)."""
-        self.product = None if defer is None else StepProduct(self.weight, self.bias, defer)
+        """Start a rollout: its steps share one deferred weight gradient (if ``defer``)."""
+        self.product = StepProduct(self.weight, self.bias) if defer else None
+
+    def end(self):
+        """End the rollout (its graph keeps what its backward needs)."""
+        self.product = None
 
     def forward(self, x):
         """Apply the map (deferred inside a rollout begun with ``begin``)."""

@@ -13,6 +13,8 @@ API (stable; the planner and the training loop build on it)::
   per-sequence variables: training keeps a table of them, planning optimises fresh ones with the
   weights frozen (``model.requires_grad_(False)``).  For several stochastic samples of one plan,
   expand the variables over the batch (``a_mu.expand(5, -1, -1)``) and pass frames of batch 5.
+  A rollout sets per-rollout state on the model's step maps while it runs (``model/shared.py``,
+  deferred weight gradients): one rollout at a time per model.
 - ``frames``: (B, K, 3, N, N) float in [-1, 1] (``to_model_frames`` turns uint8 into this);
   ``joints``: (B, K, J) normalised to [0, 1].  K = 1: pure generation from the first observation
   (planning: nothing observed after t = 0).  K >= S: observations for the inputs of steps 2..S,

@@ -20,6 +20,7 @@ import threading
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import QosDurability
@@ -30,6 +31,7 @@ from fep_sim_bridge.bags import TOPIC_QOS, BagError, bag_summary, offered_qos, r
 from fep_sim_bridge.recorder_node import message_class
 
 NAME = 'player_node'
+ACK_TIMEOUT_S = 5.0  # at the end of a bag, how long to wait for subscribers to acknowledge
 PARAMS = {
     'bag': Param('', 'bag directory (or .mcap file) to play'),
     'rate': Param(1.0, 'playback speed: 1.0 as recorded, 2.0 twice as fast', 0.01, 1000.0),
@@ -153,8 +155,22 @@ class PlayerNode(Node):
                 break
         self.get_logger().info(f'played {self.playback.count} messages')
         if not self.playback.stopped.is_set():
-            time.sleep(0.2)  # let the last messages leave before shutting down
+            self.wait_acked(ACK_TIMEOUT_S)
             rclpy.try_shutdown(context=self.context)
+
+    def wait_acked(self, timeout):
+        """Wait until the subscribers have acknowledged every message sent (reliable topics).
+
+        Shutting down right after the last publish can drop what is still in flight (seen
+        under load: the end marker of an episode, the last message of a bag).
+        """
+        end = time.monotonic() + timeout
+        pubs = dict(self.pubs, **({'/clock': self.clock_pub} if self.clock_pub else {}))
+        for topic, pub in pubs.items():
+            left = max(0.0, end - time.monotonic())
+            if not pub.wait_for_all_acked(Duration(seconds=left)):
+                self.get_logger().warn(f'{topic}: not every message was acknowledged within '
+                                       f'{timeout} s')
 
     def close(self):
         self.playback.stop()

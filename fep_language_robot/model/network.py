@@ -105,6 +105,7 @@ class Model(nn.Module):
         self._step_fn = self._step
         if cfg.compile:
             self._step_fn = torch.compile(self._step, dynamic=False)
+        self._step_linears = tuple(m for m in self.modules() if isinstance(m, StepLinear))
 
     def forward(self, *args, **kwargs):
         """Run ``rollout`` (the module call, so that DDP can wrap the model)."""
@@ -163,7 +164,7 @@ class Model(nn.Module):
 
     def step_linears(self):
         """Return the linear maps used at every step (``shared.StepLinear``)."""
-        return [m for m in self.modules() if isinstance(m, StepLinear)]
+        return self._step_linears
 
     def rollout(self, a_mu, a_sigma, pb, frames, joints, obs_ratio=None, eps=None,
                 generator=None, sample=True):

@@ -39,7 +39,8 @@ from fep_language_robot.core.node_main import (Param, declare_params, device_pro
                                                topic_problem)
 from fep_language_robot.inference import Describer
 from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
-                                             WindowError, subscribe_observations)
+                                             WindowError, receive_ns,
+                                             subscribe_observations)
 from fep_language_robot.worker import WorkerThread
 
 NAME = 'describer_node'
@@ -310,18 +311,18 @@ class DescriberNode(Node):
     def now_ns(self):
         return self.get_clock().now().nanoseconds
 
-    def on_marker(self, msg):
-        self.worker.submit(self.triggers.on_marker(self.now_ns(), msg.data))
+    def on_marker(self, msg, info):
+        self.worker.submit(self.triggers.on_marker(receive_ns(self, info), msg.data))
 
-    def on_trajectory(self, msg):
+    def on_trajectory(self, msg, info):
         if not msg.points:
             return
         last = msg.points[-1].time_from_start
         self.worker.submit(self.triggers.on_trajectory(
-            self.now_ns(), last.sec + last.nanosec * 1e-9))
+            receive_ns(self, info), last.sec + last.nanosec * 1e-9))
 
-    def on_request(self, msg):
-        self.worker.submit(self.triggers.on_request(self.now_ns()))
+    def on_request(self, msg, info):
+        self.worker.submit(self.triggers.on_request(receive_ns(self, info)))
 
     def send(self, d):
         if not self.context.ok():

@@ -2,10 +2,11 @@
 
 ``ObservationBuffer`` keeps the last ``max_messages`` camera frames and joint vectors, each with
 its receive time (ns on the node's clock, the one clock both topics share, as bag time is for
-the loader).  The planner takes the latest of each (``latest`` / ``wait_latest``); the describer
-cuts a window of the past into ``T`` frames with the loader's resampling rule
-(``data.resample``: T evenly spaced instants from the window's start to its end, the
-nearest message in time among those received inside the window, at least T of each).
+the loader; ``receive_ns``: the middleware's arrival stamp, not the callback's time).  The
+planner takes the latest of each (``latest`` / ``wait_latest``); the describer cuts a window
+of the past into ``T`` frames with the loader's resampling rule (``data.resample``: T evenly
+spaced instants from the window's start to its end, the nearest message in time among those
+received inside the window, at least T of each).
 
 Joint states are picked by name in ``JOINT_NAMES`` order; joints may come in separate messages
 (each joint keeps its last value) and other joints are ignored.  A joint vector is stored once
@@ -154,24 +155,36 @@ class ObservationBuffer:
         return np.stack(picked[0]), np.stack(picked[1])
 
 
+def receive_ns(node, info):
+    """When a message arrived, on ``node``'s clock: the middleware's receive stamp if it has one.
+
+    DDS stamps each sample as it arrives (system time); on a busy machine the executor can run
+    the callback a tenth of a second later, which would shift the windows cut from these times.
+    Under sim time (``use_sim_time``) the node's clock is not system time, and its time at the
+    callback is used instead, as it is when the middleware gives no stamp.
+    """
+    clock = node.get_clock()
+    stamp = info.get('received_timestamp', 0) if info else 0
+    if stamp and not getattr(clock, 'ros_time_is_active', False):
+        return int(stamp)
+    return clock.now().nanoseconds
+
+
 def subscribe_observations(node, buffer, image_topic, joint_topic, image_size=None):
     """Feed ``buffer`` with ``node``'s camera frames and joint states, at their receive times.
 
     Both topics use sensor-data QoS; frames are resized to ``image_size`` (None: as they come).
     Unusable messages are dropped with a throttled warning.
     """
-    def now_ns():
-        return node.get_clock().now().nanoseconds
-
-    def on_image(msg):
+    def on_image(msg, info):
         try:
-            buffer.add_frame(now_ns(), image_to_rgb(msg, image_size))
+            buffer.add_frame(receive_ns(node, info), image_to_rgb(msg, image_size))
         except DatasetError as e:
             node.get_logger().warning(f'camera frame ignored: {e}',
                                       throttle_duration_sec=WARN_EVERY_S)
 
-    def on_joints(msg):
-        if not buffer.add_joint_state(now_ns(), msg.name, msg.position):
+    def on_joints(msg, info):
+        if not buffer.add_joint_state(receive_ns(node, info), msg.name, msg.position):
             node.get_logger().warning('joint state ignored: names and positions differ or a '
                                       'value is not finite', throttle_duration_sec=WARN_EVERY_S)
 

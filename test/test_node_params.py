@@ -106,3 +106,33 @@ def test_readme_sender_reaches_a_late_subscriber(probe):
         out = stop(sender)
     assert sender.returncode == 0, out
     assert [m.data for _, m in probe.got['/demo/command']] == ['put red on green', 'grasp blue']
+
+
+def test_observations_are_timed_by_arrival_not_by_a_late_callback(probe):
+    """A busy executor runs callbacks late; the buffer keeps the middleware's arrival times."""
+    import time
+    from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image, JointState
+    from fep_language_robot.core.joints import JOINT_NAMES
+    from fep_language_robot.observations import ObservationBuffer, receive_ns, \
+        subscribe_observations
+    buf = ObservationBuffer(10)
+    subscribe_observations(probe.node, buf, '/recv/image', '/recv/joints')
+    img = probe.node.create_publisher(Image, '/recv/image', qos_profile_sensor_data)
+    js = probe.node.create_publisher(JointState, '/recv/joints', qos_profile_sensor_data)
+    probe.spin_until(lambda: img.get_subscription_count() and js.get_subscription_count(), 10,
+                     'the subscriptions')
+    sent = probe.now_ns()
+    img.publish(Image(height=2, width=2, encoding='rgb8', step=6, data=bytes(12)))
+    js.publish(JointState(name=list(JOINT_NAMES), position=[0.0] * len(JOINT_NAMES)))
+    time.sleep(0.5)                                      # the executor is busy elsewhere
+    probe.spin_until(lambda: buf.frames and buf.joints, 10, 'the messages')
+    spun = probe.now_ns()
+    for t, _ in (buf.frames[-1], buf.joints[-1]):
+        assert sent <= t < sent + 200_000_000 < spun, (sent, t, spun)
+    # Without a middleware stamp, or under sim time, the node's clock at the callback.
+    assert spun <= receive_ns(probe.node, {'received_timestamp': 0}) <= probe.now_ns()
+    assert receive_ns(probe.node, {'received_timestamp': 123}) == 123
+    probe.node.set_parameters([Parameter('use_sim_time', value=True)])
+    assert receive_ns(probe.node, {'received_timestamp': 123}) == 0    # no /clock yet

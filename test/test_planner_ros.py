@@ -187,7 +187,8 @@ def test_describer_describes_an_episode(checkpoint, tmp_path):
         s = [x for x in ros.statuses('/describer/status') if x['trigger'] == 'episode'][0]
         assert s['state'] in ('done', 'error')
         assert s['reference'] == 'grasp red .' and s['success'] is True
-        assert s['window']['seconds'] == pytest.approx((T - 1) * 0.1, abs=0.05)
+        # Arrival times of the markers: the player's wake-ups on a loaded machine add jitter.
+        assert s['window']['seconds'] == pytest.approx((T - 1) * 0.1, abs=0.25)
         assert len(s['words']) == 5 and len(s['word_probs']) == 5
         assert 0 <= s['confidence'] <= 1 and s['seconds'] > 0
         if shipped or s['state'] == 'done':

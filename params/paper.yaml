@@ -22,3 +22,5 @@ lr: 5.0e-4
 lr_table: 1.5e-2
 grad_clip: 0.2
 checkpoint_every: 50
+# On a CPU with bf16 matrix units (AMX), --set product_dtype=bfloat16 trains about 1.25x
+# faster (the per-step products in bf16, weight gradients in float32; see the README).

@@ -240,6 +240,43 @@ def test_deferred_weight_gradients_equal_autograd(preset):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * b.abs().max().item())
 
 
+def test_bfloat16_products_track_float32():
+    # cfg.product_dtype bfloat16: the step products of training in bf16, the weight gradients
+    # formed in float32; the loss and every gradient close to float32's, planning untouched.
+    cfg = load_config('paper', ['T=6'])
+    torch.manual_seed(0)
+    model = Model(cfg)
+    g = torch.Generator().manual_seed(1)
+    a_mu = torch.randn(2, 5, cfg.z_dim, generator=g).requires_grad_(True)
+    a_sigma = torch.full((2, 5, cfg.z_dim), -1.0, requires_grad=True)
+    pb = torch.randn(2, cfg.pb_dim, generator=g).requires_grad_(True)
+    frames = torch.rand(2, 6, 3, cfg.image_size, cfg.image_size, generator=g) * 2 - 1
+    joints = torch.rand(2, 6, cfg.n_joints, generator=g)
+    eps = torch.randn(2, 5, cfg.z_dim, generator=g)
+    words = torch.randint(0, 14, (2, 5), generator=g)
+    codes = model.proprio.code.encode(joints[:, 1:])
+    leaves = list(model.parameters()) + [a_mu, a_sigma, pb]
+    loss, grads = {}, {}
+    for dtype in ('float32', 'bfloat16'):
+        model.cfg.product_dtype = dtype
+        out = model.rollout(a_mu, a_sigma, pb, frames, joints, eps=eps)
+        total = free_energy(cfg, out, frames[:, 1:], codes, words, pb)['total']
+        loss[dtype], grads[dtype] = total.item(), torch.autograd.grad(total, leaves)
+        model.requires_grad_(False)  # planning, description: frozen weights, float32 products
+        plan = model.rollout(a_mu, a_sigma, pb, frames[:, :1], joints[:, :1], eps=eps)
+        model.requires_grad_(True)
+        if dtype == 'float32':
+            plan32 = plan.joints
+        else:
+            assert torch.equal(plan.joints, plan32)
+    assert loss['bfloat16'] != loss['float32']           # the products did change dtype
+    assert loss['bfloat16'] == pytest.approx(loss['float32'], rel=1e-2)
+    for a, b in zip(grads['bfloat16'], grads['float32']):
+        assert torch.linalg.vector_norm(a - b) <= 0.05 * torch.linalg.vector_norm(b) + 1e-8
+    with pytest.raises(ConfigError, match='product_dtype'):
+        load_config('paper', ['product_dtype=float16'])
+
+
 def test_step_product_is_a_linear_map_used_at_every_step():
     from fep_language_robot.model.shared import StepProduct
     g = torch.Generator().manual_seed(0)

@@ -19,6 +19,7 @@ _SHARE_PARAMS = os.path.join('share', 'fep_language_robot', 'params')
 
 
 CONV_MODES = ('paper', 'fused')
+PRODUCT_DTYPES = ('float32', 'bfloat16')
 
 
 class ConfigError(ValueError):
@@ -104,6 +105,10 @@ class Config:
     checkpoint_every: int = 50       # epochs between checkpoints
     num_threads: int = 0             # torch threads (0: leave torch's default)
     compile: bool = False            # torch.compile the step function
+    # dtype of the rollout's per-step matrix products while training (model/shared.py):
+    # 'bfloat16' halves the weight traffic of the large maps on CPUs with bf16 matrix units;
+    # the weight gradients stay float32 (planning and description are always float32).
+    product_dtype: str = 'float32'
 
     @property
     def steps(self):
@@ -128,6 +133,9 @@ class Config:
         if self.conv_mode not in CONV_MODES:
             raise ConfigError(f'conv_mode must be one of {", ".join(CONV_MODES)}, '
                               f'got {self.conv_mode!r}')
+        if self.product_dtype not in PRODUCT_DTYPES:
+            raise ConfigError(f'product_dtype must be one of {", ".join(PRODUCT_DTYPES)}, '
+                              f'got {self.product_dtype!r}')
         if self.keypoints_only and not self.keypoints:
             raise ConfigError('keypoints_only needs keypoints: true')
         if self.T < 2:

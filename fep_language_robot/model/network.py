@@ -174,17 +174,19 @@ class Model(nn.Module):
         (``model/shared.py``), except under ``cfg.compile``.
         """
         defer = self.defer_weight_grads and not self.cfg.compile
+        low = getattr(torch, self.cfg.product_dtype)
+        low = None if low == torch.float32 else low
         for m in self.step_linears():
-            m.begin(defer)
+            m.begin(defer, low)
         try:
             return self._rollout(a_mu, a_sigma, pb, frames, joints, obs_ratio, eps, generator,
-                                 sample, defer)
+                                 sample, defer, low)
         finally:
             for m in self.step_linears():
                 m.end()
 
     def _rollout(self, a_mu, a_sigma, pb, frames, joints, obs_ratio, eps, generator, sample,
-                 defer):
+                 defer, low):
         cfg = self.cfg
         b, steps = a_mu.shape[:2]
         k_obs = frames.shape[1]
@@ -200,7 +202,7 @@ class Model(nn.Module):
                               dtype=a_mu.dtype).to(a_mu.device)
         mu_q, sigma_q, z = self.associative.posterior(a_mu, a_sigma, eps if sample else None)
         codes = self.proprio.code.encode(joints[:, :k_obs]).flatten(2)
-        fused = self.proprio.fused_readout(defer)
+        fused = self.proprio.fused_readout(defer, low)
         # Initial state.
         zeros = frames.new_zeros
         vh = [zeros(b, *s) for s in self.vision.state_shapes()]

@@ -98,11 +98,11 @@ class ProprioPathway(nn.Module):
         """Return the readout MLPs in use, in output order (joints, attention, VWM-2)."""
         return [r for r in (self.joints, self.attention, self.vwm2) if r is not None]
 
-    def fused_readout(self, defer=True):
+    def fused_readout(self, defer=True, low=None):
         """Return the readouts' weights stacked for one-shot evaluation (see ``apply_readout``).
 
         The two products are ``StepProduct``s: used at every step, their gradients are formed
-        once per rollout (``defer``).
+        once per rollout (``defer``), their products in dtype ``low`` (None: the weights').
         """
         mlps = self.readouts()
         w1 = torch.cat([m.hidden.weight for m in mlps])
@@ -111,8 +111,8 @@ class ProprioPathway(nn.Module):
         b = torch.cat([m.norm.bias for m in mlps])
         w2 = torch.block_diag(*[m.out.weight for m in mlps])
         b2 = torch.cat([m.out.bias for m in mlps])
-        return (len(mlps), StepProduct(w1, b1, defer), g, b, StepProduct(w2, b2, defer),
-                mlps[0].norm.eps)
+        return (len(mlps), StepProduct(w1, b1, defer, low), g, b,
+                StepProduct(w2, b2, defer, low), mlps[0].norm.eps)
 
     @staticmethod
     def apply_readout(fused, h):

@@ -11,6 +11,10 @@ products alone): 0.71 -> 0.20 s for the paper preset's largest map (256 -> 25,60
 The same for convolutions was measured slower (one large weight-gradient convolution costs more
 than 49 small ones with oneDNN here), so they are left to autograd.
 
+With a lower dtype (``cfg.product_dtype`` bfloat16) the weight is cast once per rollout and each
+step's forward product and input gradient run in it (half the weight traffic; AMX units do bf16
+products several times faster); the weight gradient is still formed in float32 from float32 rows.
+
 A per-rollout token carries this: every step's product depends on it, so autograd runs the
 token's backward (which forms the weight and bias gradients) only after all the steps' backward.
 Only while gradients are recorded and the weight needs one; otherwise, and under
@@ -48,14 +52,18 @@ class _Product(torch.autograd.Function):
     """x W^T + b of one step; the backward gives x its gradient and keeps (x, g) for the token.
 
     The rows are kept only when this backward pass will run the token's (not for a backward
-    that stops short of the weights, e.g. ``autograd.grad`` of the inputs alone).
+    that stops short of the weights, e.g. ``autograd.grad`` of the inputs alone).  ``w_low``:
+    the weight in a lower dtype for the products (None: the weight itself).
     """
 
     @staticmethod
-    def forward(ctx, token, x, weight, bias, rows):
-        ctx.save_for_backward(x, weight)
-        ctx.rows, ctx.token = rows, token.grad_fn
-        return F.linear(x, weight, bias)
+    def forward(ctx, token, x, weight, bias, rows, w_low):
+        ctx.save_for_backward(x, weight if w_low is None else w_low)
+        ctx.rows, ctx.token, ctx.low = rows, token.grad_fn, w_low is not None
+        if w_low is None:
+            return F.linear(x, weight, bias)
+        y = F.linear(x.to(w_low.dtype), w_low).to(x.dtype)
+        return y if bias is None else y + bias
 
     @staticmethod
     def backward(ctx, g):
@@ -66,8 +74,9 @@ class _Product(torch.autograd.Function):
             ctx.rows.append(keep)
         grad_x = None
         if ctx.needs_input_grad[1]:
-            grad_x = (g @ weight.to(g.dtype)).to(x.dtype)
-        return g.new_zeros(()), grad_x, None, None, None
+            low = weight.dtype if ctx.low else g.dtype
+            grad_x = (g.to(low) @ weight.to(low)).to(x.dtype)
+        return g.new_zeros(()), grad_x, None, None, None, None
 
 
 def _will_run(node):
@@ -84,18 +93,20 @@ def _recording(weight):
 class StepProduct:
     """``F.linear(x, weight, bias)`` for every step of one rollout (see the module doc)."""
 
-    def __init__(self, weight, bias=None, defer=True):
+    def __init__(self, weight, bias=None, defer=True, low=None):
         self.weight, self.bias = weight, bias
         self.defer = defer and _recording(weight)
         if self.defer:
             self.rows = []
             self.token = _Token.apply(weight, bias, self.rows)
+            self.w_low = (None if low is None or low == weight.dtype
+                          else weight.detach().to(low))
 
     def __call__(self, x):
         """Return x W^T + b (x: (B, in))."""
         if not self.defer:
             return F.linear(x, self.weight, self.bias)
-        return _Product.apply(self.token, x, self.weight, self.bias, self.rows)
+        return _Product.apply(self.token, x, self.weight, self.bias, self.rows, self.w_low)
 
 
 class StepLinear(nn.Linear):
@@ -107,9 +118,12 @@ class StepLinear(nn.Linear):
 
     product = None
 
-    def begin(self, defer=True):
-        """Start a rollout: its steps share one deferred weight gradient (if ``defer``)."""
-        self.product = StepProduct(self.weight, self.bias) if defer else None
+    def begin(self, defer=True, low=None):
+        """Start a rollout: its steps share one deferred weight gradient (if ``defer``).
+
+        ``low``: the dtype of the steps' products (None: the weight's; see the module doc).
+        """
+        self.product = StepProduct(self.weight, self.bias, low=low) if defer else None
 
     def end(self):
         """End the rollout (its graph keeps what its backward needs)."""

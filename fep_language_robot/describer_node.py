@@ -13,7 +13,10 @@ inference (``fep_language_robot.inference.Describer``) whenever
 - ``request``: a ``std_msgs/Empty`` on ``/describer/request``; window = the last (T - 1) * dt
   seconds (4.9 s for T = 50 at 10 Hz) before the request.
 
-The window becomes T frames with the loader's rule (``fep_language_robot.observations``).  The
+Receive times are the middleware's arrival stamps (``observations.receive_ns``); a window is
+cut once both topics have a message from after its end (at most ``max_edge_gap_s`` later), so
+that messages still waiting for the executor are in it.  The window becomes T frames with the
+loader's rule (``fep_language_robot.observations``).  The
 sentence goes out on ``/describer/sentence`` (``std_msgs/String``), the details on
 ``/describer/status`` (JSON: state ``done`` with sentence, words, confidence, word_probs,
 trigger, window, seconds, loss and, for ``method`` compare, the ranking of the best candidate
@@ -39,7 +42,7 @@ from fep_language_robot.core.node_main import (Param, declare_params, device_pro
                                                topic_problem)
 from fep_language_robot.inference import Describer
 from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
-                                             WindowError, receive_ns,
+                                             SilentTopicError, WindowError, receive_ns,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
 
@@ -258,6 +261,12 @@ class DescribeWorker(WorkerThread):
         if 'error' in job.info:
             self.publish(error_status(job, job.info.pop('error')))
             return
+        # Messages that arrived before the window's end may still wait for the executor (the
+        # window ends at a marker's arrival): wait until both topics have one from after it.
+        try:
+            self.buffer.wait_latest(job.t1_ns, self.max_edge_gap_s, self.stopped)
+        except SilentTopicError:
+            pass  # the stream ended; window() says what is missing
         try:
             frames, joints = self.buffer.window(job.t0_ns, job.t1_ns, self.T,
                                                 self.max_edge_gap_s)

@@ -65,7 +65,7 @@ class ObservationBuffer:
         if rgb.ndim != 3 or rgb.shape[2] != 3:
             raise ValueError(f'a frame must be (H, W, 3), got {rgb.shape}')
         with self._cond:
-            self.frames.append((int(t_ns), rgb))
+            self.frames.append((self._after(self.frames, t_ns), rgb))
             self._cond.notify_all()
 
     def add_joint_state(self, t_ns, names, positions):
@@ -83,9 +83,14 @@ class ObservationBuffer:
             self._known.update(update)
             if len(self._known) == len(JOINT_NAMES) and update:
                 q = np.array([self._known[n] for n in JOINT_NAMES], dtype=np.float64)
-                self.joints.append((int(t_ns), q))
+                self.joints.append((self._after(self.joints, t_ns), q))
                 self._cond.notify_all()
         return True
+
+    @staticmethod
+    def _after(buf, t_ns):
+        """Return ``t_ns``, or the last time of ``buf`` if earlier (times never go back)."""
+        return max(int(t_ns), buf[-1][0]) if buf else int(t_ns)
 
     def _silent(self, after_ns):
         silent = []

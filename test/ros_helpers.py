@@ -41,7 +41,8 @@ def stop(proc, sig=signal.SIGINT, timeout=10):
 class Probe:
     """A test node in a private context, spun by the test's thread; ``close()`` when done.
 
-    ``listen`` collects (receive time in ns of the node's clock, message) in ``got[topic]``.
+    ``listen`` collects (receive time in ns of the node's clock, message) in ``got[topic]``: the
+    middleware's arrival stamp, as the nodes' own buffers use (``observations.receive_ns``).
     """
 
     def __init__(self, name='probe'):
@@ -58,9 +59,11 @@ class Probe:
         return self.node.get_clock().now().nanoseconds
 
     def listen(self, msg_type, topic, qos=10):
+        from fep_language_robot.observations import receive_ns
         self.got[topic] = []
         self.node.create_subscription(
-            msg_type, topic, lambda m: self.got[topic].append((self.now_ns(), m)), qos)
+            msg_type, topic, lambda m, info: self.got[topic].append((receive_ns(self.node, info),
+                                                                     m)), qos)
 
     def spin(self, seconds, until=None):
         """Spin for ``seconds``, or until ``until()``; return whether ``until()`` came true."""

@@ -270,6 +270,37 @@ def test_describe_worker_reports_short_windows():
     assert 'not enough data' in sent[-1]['reason'] and sent[-1]['window']['seconds'] == 4.9
 
 
+def test_describe_worker_waits_for_messages_still_in_the_executor():
+    # The window ends at a marker's arrival; frames that arrived before it may be buffered a
+    # little later (the executor runs one callback at a time): the worker waits for them.
+    buf, got = filled(90), []               # 0 .. 4.45 s; the window runs to 4.9 s
+    d = SimpleNamespace(sentence='grasp red .', words=['grasp', 'red', '.', '.', '.'],
+                        word_probs=np.ones(5), confidence=0.9, loss=1.0, seconds=0.1,
+                        ranking=[])
+    describer = SimpleNamespace(describe=lambda f, j: got.append((f, j)) or [d])
+    sent = []
+    w = describer_node.DescribeWorker(describer, buf, sent.append, lambda: 0, 50)
+
+    def late():
+        time.sleep(0.1)
+        for i in range(90, 100):             # 4.5 .. 4.95 s
+            buf.add_frame(i * 50 * MS, frame(i))
+            buf.add_joint_state(i * 50 * MS, JOINT_NAMES, [i * 0.01] * 6)
+    threading.Thread(target=late).start()
+    w.handle(describer_node.Triggers(50, 0.1).on_request(4900 * MS))
+    assert sent[-1]['state'] == 'done', sent[-1]
+    frames, joints = got[0]
+    assert frames.shape[1] == 50 and frames[0, -1, 0, 0, 0] == 98   # the frame at 4.9 s
+    assert joints[0, -1, 0] == pytest.approx(0.98)
+
+
+def test_observation_times_never_go_back():
+    buf = filled(3)                          # 0, 50, 100 ms
+    buf.add_frame(20 * MS, frame(7))
+    buf.add_joint_state(20 * MS, JOINT_NAMES, [0.5] * 6)
+    assert buf.frames[-1][0] == buf.joints[-1][0] == 100 * MS
+
+
 def test_description_status():
     job = describer_node.Job(3, 'episode', 0, 4900 * MS, 0, {'reference': 'grasp red .'})
     d = SimpleNamespace(sentence='grasp red .', words=['grasp', 'red', '.', '.', '.'],

@@ -163,7 +163,8 @@ def test_describer_describes_an_episode(checkpoint, tmp_path):
     path, T, shipped = checkpoint
     generate(tmp_path / 'bag', per_cell=1, cells=['grasp red'], grid='train', seed=5, T=T,
              progress=False)
-    ros = Listener({'/describer/status': String, '/describer/sentence': String})
+    ros = Listener({'/describer/status': String, '/describer/sentence': String,
+                    '/task/episode': String})
     # The trained model gets enough iterations to find a sentence.
     describer = start_node('fep_language_robot.describer_node', f'checkpoint:={path}',
                            *(SHIPPED_DESCRIBE if shipped else FAST))
@@ -187,7 +188,12 @@ def test_describer_describes_an_episode(checkpoint, tmp_path):
         s = [x for x in ros.statuses('/describer/status') if x['trigger'] == 'episode'][0]
         assert s['state'] in ('done', 'error')
         assert s['reference'] == 'grasp red .' and s['success'] is True
-        # Arrival times of the markers: the player's wake-ups on a loaded machine add jitter.
+        # The window runs between the markers' arrivals (as this probe saw them too); the
+        # player's wake-ups on a loaded machine make it differ from the recorded 4.9 s.
+        marks = [t for t, _ in ros.got['/task/episode']]
+        assert len(marks) == 2
+        assert s['window']['start_ns'] == pytest.approx(marks[0], abs=0.02e9)
+        assert s['window']['end_ns'] == pytest.approx(marks[1], abs=0.02e9)
         assert s['window']['seconds'] == pytest.approx((T - 1) * 0.1, abs=0.25)
         assert len(s['words']) == 5 and len(s['word_probs']) == 5
         assert 0 <= s['confidence'] <= 1 and s['seconds'] > 0

@@ -107,7 +107,8 @@ class Config:
     compile: bool = False            # torch.compile the step function
     # dtype of the rollout's per-step matrix products while training (model/shared.py):
     # 'bfloat16' halves the weight traffic of the large maps on CPUs with bf16 matrix units;
-    # the weight gradients stay float32 (planning and description are always float32).
+    # the weight gradients stay float32 (planning and description are always float32; under
+    # compile, whose steps are plain products, the setting has no effect).
     product_dtype: str = 'float32'
 
     @property

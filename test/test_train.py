@@ -227,6 +227,7 @@ def test_model_info_and_bench_train():
     bench = json.loads(r.stdout)
     assert bench['batch'] == 2 and bench['seconds_per_sequence'] > 0
     assert bench['peak_memory_mb'] > 0
+    assert (bench['product_dtype'], bench['compile']) == ('float32', False)
 
 
 @pytest.mark.timeout(240)

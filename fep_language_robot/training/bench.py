@@ -54,7 +54,8 @@ def bench_train(cfg, batch, steps=3, seed=0):
             'seconds_per_sequence': round(step_s / batch, 4),
             'peak_memory_mb': round(peak_memory_mb(device), 1), 'device': str(device),
             'threads': torch.get_num_threads(), 'torch': torch.__version__,
-            'params': sum(p.numel() for p in model.parameters()), 'T': cfg.T}
+            'params': sum(p.numel() for p in model.parameters()), 'T': cfg.T,
+            'product_dtype': cfg.product_dtype, 'compile': cfg.compile}
 
 
 def format_bench(r):
@@ -62,4 +63,5 @@ def format_bench(r):
     return (f'batch {r["batch"]}: {r["seconds_per_step"]:.3f} s/step, '
             f'{r["seconds_per_sequence"]:.4f} s/sequence, peak memory {r["peak_memory_mb"]:.0f} '
             f'MiB ({r["device"]}, {r["threads"]} threads, torch {r["torch"]}, '
-            f'{r["params"]:,} parameters, T = {r["T"]})')
+            f'{r["params"]:,} parameters, T = {r["T"]}, {r["product_dtype"]} step products'
+            f'{", compiled" if r["compile"] else ""})')

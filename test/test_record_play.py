@@ -35,9 +35,11 @@ def test_recorder_records_and_survives_sigkill(probe, tmp_path):
                          20, 'the recorder to subscribe')
         marker = {'sentence': 'grasp red .', 'seed': 3}
         pub_ep.publish(String(data=json.dumps(dict(marker, phase='start'))))
+        sent = []
         for i in range(40):
             js = JointState(name=list(JOINT_NAMES), position=[i * 0.01] * 6, velocity=[0.0] * 6)
             js.header.stamp.sec, js.header.stamp.nanosec = 1000 + i, 7
+            sent.append(probe.now_ns())
             pub_js.publish(js)
             img = Image(height=64, width=64, encoding='rgb8', step=192,
                         data=frame(i).tobytes())
@@ -75,9 +77,11 @@ def test_recorder_records_and_survives_sigkill(probe, tmp_path):
         np.testing.assert_array_equal(m.data.reshape(64, 64, 3), frame(i))
     phases = [json.loads(m.data)['phase'] for _, m in got['/task/episode']]
     assert phases == ['start', 'end']
-    # Receive times: 20 Hz apart, monotonic.
+    # Receive times (not the header stamps, 1000 + i s): after each publish, monotonic.  How
+    # long after depends on the load (a stalled recorder or disk once made it 2.4 s).
     t = np.array([t for t, _ in js])
-    assert np.all(np.diff(t) > 0) and 1.5 < (t[-1] - t[0]) / 1e9 < 3.5
+    lag = (t - np.array(sent)) / 1e9
+    assert np.all(np.diff(t) > 0) and np.all(lag > 0) and np.all(lag < 10), lag
 
 
 def write_bag(path, n=40):

@@ -13,7 +13,7 @@ inference (``fep_language_robot.inference.Describer``) whenever
 - ``request``: a ``std_msgs/Empty`` on ``/describer/request``; window = the last (T - 1) * dt
   seconds (4.9 s for T = 50 at 10 Hz) before the request.
 
-Receive times are the middleware's arrival stamps (``observations.receive_ns``); a window is
+Receive times are the middleware's arrival stamps (``core.node_main.receive_ns``); a window is
 cut once both topics have a message from after its end (at most ``max_edge_gap_s`` later), so
 that messages still waiting for the executor are in it.  The window becomes T frames with the
 loader's rule (``fep_language_robot.observations``).  The
@@ -38,11 +38,11 @@ from trajectory_msgs.msg import JointTrajectory
 from fep_language_robot.checkpoint import CheckpointError
 from fep_language_robot.core.episode import parse_marker
 from fep_language_robot.core.messages import finite, status_json
-from fep_language_robot.core.node_main import (Param, declare_params, device_problem, run_node,
-                                               topic_problem)
+from fep_language_robot.core.node_main import (Param, declare_params, device_problem,
+                                               receive_ns, run_node, topic_problem)
 from fep_language_robot.inference import Describer
 from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
-                                             SilentTopicError, WindowError, receive_ns,
+                                             SilentTopicError, WindowError,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
 

@@ -2,11 +2,11 @@
 
 ``ObservationBuffer`` keeps the last ``max_messages`` camera frames and joint vectors, each with
 its receive time (ns on the node's clock, the one clock both topics share, as bag time is for
-the loader; ``receive_ns``: the middleware's arrival stamp, not the callback's time).  The
-planner takes the latest of each (``latest`` / ``wait_latest``); the describer cuts a window
-of the past into ``T`` frames with the loader's resampling rule (``data.resample``: T evenly
-spaced instants from the window's start to its end, the nearest message in time among those
-received inside the window, at least T of each).
+the loader; ``core.node_main.receive_ns``: the middleware's arrival stamp, not the callback's
+time).  The planner takes the latest of each (``latest`` / ``wait_latest``); the describer cuts
+a window of the past into ``T`` frames with the loader's resampling rule (``data.resample``: T
+evenly spaced instants from the window's start to its end, the nearest message in time among
+those received inside the window, at least T of each).
 
 Joint states are picked by name in ``JOINT_NAMES`` order; joints may come in separate messages
 (each joint keeps its last value) and other joints are ignored.  A joint vector is stored once
@@ -23,6 +23,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, JointState
 
 from fep_language_robot.core.joints import JOINT_NAMES
+from fep_language_robot.core.node_main import receive_ns
 from fep_language_robot.data import DatasetError, image_to_rgb, resample
 
 # A window must hold a message this close (seconds) to each of its ends, so that a buffer that
@@ -158,21 +159,6 @@ class ObservationBuffer:
                     f'{len(buf)} messages)')
             picked.append([buf[i][1] for i in idx])
         return np.stack(picked[0]), np.stack(picked[1])
-
-
-def receive_ns(node, info):
-    """When a message arrived, on ``node``'s clock: the middleware's receive stamp if it has one.
-
-    DDS stamps each sample as it arrives (system time); on a busy machine the executor can run
-    the callback a tenth of a second later, which would shift the windows cut from these times.
-    Under sim time (``use_sim_time``) the node's clock is not system time, and its time at the
-    callback is used instead, as it is when the middleware gives no stamp.
-    """
-    clock = node.get_clock()
-    stamp = info.get('received_timestamp', 0) if info else 0
-    if stamp and not getattr(clock, 'ros_time_is_active', False):
-        return int(stamp)
-    return clock.now().nanoseconds
 
 
 def subscribe_observations(node, buffer, image_topic, joint_topic, image_size=None):

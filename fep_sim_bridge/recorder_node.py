@@ -2,7 +2,8 @@
 
 Subscribes raw (the exact CDR bytes, no deserialisation) to each topic once it has a publisher,
 with the publishers' reliability and durability (so a best-effort camera and a latched topic are
-both matched), and writes every message at its receive time.  The publishers' offered QoS go
+both matched), and writes every message at its receive time (the middleware's arrival stamp,
+``receive_ns``, so that a busy recorder does not shift it).  The publishers' offered QoS go
 into the bag (``offered_qos_profiles`` in ``metadata.yaml``, as rosbag2 stores them), so that
 ``player_node`` offers them again.  Chunks are flushed every
 ``flush_s`` seconds, so a bag cut off by a crash is readable up to its last flushed chunk; on
@@ -19,7 +20,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
                                 QosTime)
 
-from fep_language_robot.core.node_main import Param, declare_params, run_node, topic_problem
+from fep_language_robot.core.node_main import (Param, declare_params, receive_ns, run_node,
+                                               topic_problem)
 from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagError, BagWriter, typestore
 
 NAME = 'recorder_node'
@@ -125,8 +127,8 @@ class RecorderNode(Node):
                                    f'{qos.durability.name.lower()})')
 
     def make_callback(self, topic, msgtype):
-        def callback(data):
-            self.writer.write_raw(topic, self.get_clock().now().nanoseconds, data, msgtype)
+        def callback(data, info):
+            self.writer.write_raw(topic, receive_ns(self, info), data, msgtype)
         return callback
 
     def close(self):

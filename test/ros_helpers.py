@@ -42,7 +42,7 @@ class Probe:
     """A test node in a private context, spun by the test's thread; ``close()`` when done.
 
     ``listen`` collects (receive time in ns of the node's clock, message) in ``got[topic]``: the
-    middleware's arrival stamp, as the nodes' own buffers use (``observations.receive_ns``).
+    middleware's arrival stamp, as the nodes use (``core.node_main.receive_ns``).
     """
 
     def __init__(self, name='probe'):
@@ -59,7 +59,7 @@ class Probe:
         return self.node.get_clock().now().nanoseconds
 
     def listen(self, msg_type, topic, qos=10):
-        from fep_language_robot.observations import receive_ns
+        from fep_language_robot.core.node_main import receive_ns
         self.got[topic] = []
         self.node.create_subscription(
             msg_type, topic, lambda m, info: self.got[topic].append((receive_ns(self.node, info),

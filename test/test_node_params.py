@@ -115,8 +115,8 @@ def test_observations_are_timed_by_arrival_not_by_a_late_callback(probe):
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image, JointState
     from fep_language_robot.core.joints import JOINT_NAMES
-    from fep_language_robot.observations import ObservationBuffer, receive_ns, \
-        subscribe_observations
+    from fep_language_robot.core.node_main import receive_ns
+    from fep_language_robot.observations import ObservationBuffer, subscribe_observations
     buf = ObservationBuffer(10)
     subscribe_observations(probe.node, buf, '/recv/image', '/recv/joints')
     img = probe.node.create_publisher(Image, '/recv/image', qos_profile_sensor_data)

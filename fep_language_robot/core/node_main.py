@@ -1,4 +1,7 @@
-"""What every node's ``main()`` shares: ``--help``, parameters, spin and clean shutdown."""
+"""What every node's ``main()`` shares: ``--help``, parameters, spin and clean shutdown.
+
+Also ``receive_ns``: when a message arrived, for every node that times what it hears.
+"""
 
 import difflib
 import re
@@ -94,6 +97,21 @@ def device_problem(name):
     if re.fullmatch(r'auto|cpu|mps|cuda(:\d+)?', name):
         return None
     return f'must be auto, cpu, cuda, cuda:N or mps, got "{name}"'
+
+
+def receive_ns(node, info):
+    """When a message arrived, on ``node``'s clock: the middleware's receive stamp if it has one.
+
+    DDS stamps each sample as it arrives (system time); on a busy machine the executor can run
+    the callback a second later, which would shift the times a bag or a window is cut by.
+    Under sim time (``use_sim_time``) the node's clock is not system time, and its time at the
+    callback is used instead, as it is when the middleware gives no stamp.
+    """
+    clock = node.get_clock()
+    stamp = info.get('received_timestamp', 0) if info else 0
+    if stamp and not getattr(clock, 'ros_time_is_active', False):
+        return int(stamp)
+    return clock.now().nanoseconds
 
 
 def unknown_overrides(names, params):

@@ -60,12 +60,18 @@ def live_bag(tmp_path_factory):
         def ended():
             return sum(json.loads(m)['phase'] == 'end' for m in markers) == len(DEMOS)
         assert ros.spin(60, ended), f'demos did not end: {markers}'
+        # A loaded machine can leave the recorder a second behind: stop it once the bag on disk
+        # holds the last end marker and a joint state stamped at it (or after 20 s).
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and not recorded(path):
+            time.sleep(0.2)
         time.sleep(0.5)
         out = stop(rec)
         assert rec.returncode == 0, out
     finally:
-        for p in procs:
-            stop(p, signal.SIGKILL)
+        for p in procs:   # shown with a failing test ("Captured stdout setup")
+            print(f'--- {p.args[2]}:\n{stop(p, signal.SIGKILL)}')
+        print('--- markers heard:', *markers, sep='\n')
         ros.close()
     return path
 
@@ -86,6 +92,19 @@ def test_demonstrator_and_recorder_make_a_bag_fep_inspect_lists(live_bag):
     for e in eps:
         assert e['duration_s'] == pytest.approx(4.92, abs=0.05)
         assert 95 <= e['frames'] <= 101  # 20 Hz over 4.9 s
+
+
+def recorded(bag):
+    """Whether the (unfinished) bag holds every demo's end marker and the frames up to it."""
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')      # an unfinished bag is read up to its last chunk
+        ends = [m for _, m in live_markers(bag) if m['phase'] == 'end']
+        if len(ends) < len(DEMOS):
+            return False
+        last = max(int(m['stamp_ns']) for m in ends)
+        return any(bags.header_stamp_ns(m.data) >= last
+                   for m in bags.read_raw(bag, ['/joint_states']))
 
 
 def live_markers(bag):

@@ -7,7 +7,8 @@ both matched), and writes every message at its receive time (the middleware's ar
 into the bag (``offered_qos_profiles`` in ``metadata.yaml``, as rosbag2 stores them), so that
 ``player_node`` offers them again.  Chunks are flushed every
 ``flush_s`` seconds, so a bag cut off by a crash is readable up to its last flushed chunk; on
-Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written).
+Ctrl-C or SIGTERM the bag is closed properly (metadata.yaml written), with the messages that
+had arrived but were still queued for the executor (``drain``).
 """
 
 import importlib
@@ -25,6 +26,7 @@ from fep_language_robot.core.node_main import (Param, declare_params, receive_ns
 from fep_sim_bridge.bags import CHUNK_BYTES, TOPIC_TYPES, BagError, BagWriter, typestore
 
 NAME = 'recorder_node'
+DRAIN_S = 2.0   # at shutdown, at most this long to write the messages still queued
 PARAMS = {
     'bag': Param('', 'output bag directory (must not exist); empty: '
                      'bags/rosbag2_YYYY_MM_DD-HH_MM_SS'),
@@ -83,8 +85,8 @@ def bag_qos(profiles):
 class RecorderNode(Node):
     """Record the topics as they appear into one bag (see the module doc)."""
 
-    def __init__(self):
-        super().__init__(NAME)
+    def __init__(self, **node_args):
+        super().__init__(NAME, **node_args)
         p = declare_params(self, PARAMS)
         self.path = Path(p['bag'] or default_bag_name())
         self.depth = int(p['depth'])
@@ -131,10 +133,33 @@ class RecorderNode(Node):
             self.writer.write_raw(topic, receive_ns(self, info), data, msgtype)
         return callback
 
+    def drain(self, limit_s=DRAIN_S):
+        """Write what the subscriptions hold but the executor has not handed over; return how many.
+
+        At Ctrl-C the executor stops with the messages it has not run yet still queued (a
+        recorder behind on a loaded machine: the last frames, an episode's end marker); taking
+        them here loses nothing that had arrived.  At most ``limit_s`` seconds.
+        """
+        end, n = time.monotonic() + limit_s, 0
+        for topic, sub in list(self.subs.items()):
+            while time.monotonic() < end:
+                try:
+                    with sub.handle:
+                        got = sub.handle.take_message(sub.msg_type, sub.raw)
+                except Exception:  # the subscription is gone: nothing more to take
+                    break
+                if got is None:
+                    break
+                self.writer.write_raw(topic, receive_ns(self, got[1]), got[0])
+                n += 1
+        return n
+
     def close(self):
-        """Finish the bag (called by run_node on shutdown)."""
+        """Finish the bag (called by run_node on shutdown), with what is still queued."""
+        n = self.drain()
         self.writer.close()
-        self.get_logger().info(f'{self.writer.count} messages in {self.path}')
+        self.get_logger().info(f'{self.writer.count} messages in {self.path}'
+                               + (f' ({n} taken from the queues at shutdown)' if n else ''))
 
 
 def main(argv=None):

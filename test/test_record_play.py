@@ -224,3 +224,38 @@ def test_repeated_signals_during_close_leave_a_complete_bag(probe, tmp_path):
     from rosbags.rosbag2 import Reader
     with Reader(path) as r:                           # rosbags: strict, needs the summary
         assert r.message_count == len(js)
+
+
+@pytest.mark.timeout(60)
+def test_recorder_writes_what_is_still_queued_at_shutdown(tmp_path):
+    # A recorder behind on a loaded machine has messages queued that its executor has not run
+    # when Ctrl-C stops it; closing takes them from the queues, so the bag loses nothing.
+    import rclpy
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import String
+    from fep_sim_bridge.recorder_node import RecorderNode
+    from ros_helpers import DOMAIN
+    ctx = rclpy.Context()
+    rclpy.init(args=['--ros-args', '-p', f'bag:={tmp_path / "bag"}', '-p',
+                     "topics:=['/task/episode']"], context=ctx, domain_id=DOMAIN)
+    try:
+        rec = RecorderNode(context=ctx)
+        sender = rclpy.create_node('sender', context=ctx)
+        pub = sender.create_publisher(String, '/task/episode', 100)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(rec)
+        deadline = time.monotonic() + 20
+        while not rec.subs or pub.get_subscription_count() == 0:   # discovered
+            assert time.monotonic() < deadline, 'the recorder did not subscribe'
+            ex.spin_once(timeout_sec=0.05)
+        for i in range(30):
+            pub.publish(String(data=str(i)))
+        assert pub.wait_for_all_acked(Duration(seconds=10))   # delivered, not yet handed over
+        rec.close()
+        sender.destroy_node()
+        rec.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    got = [m.data for _, _, m in bags.read_messages(tmp_path / 'bag')]
+    assert got == [str(i) for i in range(30)]

@@ -33,9 +33,9 @@ import time
 import numpy as np
 import torch
 
-from fep_language_robot.core.joints import JOINT_LIMITS, normalise
+from fep_language_robot.core.joints import JOINT_LIMITS
 from fep_language_robot.device import pick_device
-from fep_language_robot.evaluate import bag_scenes, execute, observe_start
+from fep_language_robot.evaluate import bag_scenes, execute, observe_start, proprio_error
 from fep_language_robot.inference import DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer, Planner
 from fep_language_robot.model.config import load_config
 from fep_language_robot.model.network import Model
@@ -193,9 +193,7 @@ def _plan_quality(planner, scenes, runner):
     plans = planner.plan([s['sentence'] for s in scenes], np.stack([s['frame0'] for s in scenes]),
                          np.stack([s['q0'] for s in scenes]))
     seconds, cpu = time.perf_counter() - t, time.process_time() - c
-    ranges = planner.joint_ranges
-    prop = [float(np.mean(np.abs(normalise(p.joints[1:], ranges)
-                                 - normalise(s['joints'][1:], ranges))))
+    prop = [proprio_error(p.joints, s['joints'], planner.joint_ranges)
             for p, s in zip(plans, scenes)]
     success = []
     for p, s in zip(plans, scenes):

@@ -95,6 +95,12 @@ def start_scene(messages):
                        if topic == '/sim/scene' and t <= t0][-1])
 
 
+def proprio_error(joints_a, joints_b, ranges):
+    """Mean |difference| of two joint trajectories (radians, (T, J)), normalised, steps 1..T-1."""
+    a, b = normalise(joints_a[1:], ranges), normalise(joints_b[1:], ranges)
+    return float(np.mean(np.abs(a - b)))
+
+
 def observe_start(sim, sentence, seed, grid):
     """Lay out the scene and run the lead-in as a recording does; return (frame, joints)."""
     sim.reset(seed, grid, sentence)
@@ -228,8 +234,7 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
         if c['replay_frames'] is not None:
             vis = float(np.mean((c['replay_frames'][1:] / 255.0
                                  - c['frames'][1:] / 255.0) ** 2))
-            prop = float(np.mean(np.abs(normalise(c['replay_joints'][1:], ranges)
-                                        - normalise(c['joints'][1:], ranges))))
+            prop = proprio_error(c['replay_joints'], c['joints'], ranges)
             row.update(visual_error=vis, proprio_error=prop, vp_error=vis + prop)
         rows.append(row)
     grids = sorted({c['grid'] for c in scenes})
@@ -336,8 +341,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     for c in scenes:
         plan, d = c['plan'], c.get('description')
         vis = float(np.mean((plan.frames[1:] / 255.0 - c['frames'][1:] / 255.0) ** 2))
-        prop = float(np.mean(np.abs(normalise(plan.joints[1:], ranges)
-                                    - normalise(c['joints'][1:], ranges))))
+        prop = proprio_error(plan.joints, c['joints'], ranges)
         rows.append({'sentence': c['sentence'], 'seed': c['seed'],
                      'tag': tag_of(c['sentence'], trained, c['grid']),
                      'success': c['success'],
@@ -367,12 +371,10 @@ def contrast(scenes, ranges):
     The mean |difference| of normalised joints 1..T-1 between the plans (and between the demos)
     of two different sentences from the same first frame.
     """
-    def diff(ja, jb):
-        return float(np.mean(np.abs(normalise(ja[1:], ranges) - normalise(jb[1:], ranges))))
     pairs = [(a, b) for a, b in itertools.combinations(scenes, 2)
              if a['sentence'] != b['sentence'] and np.array_equal(a['frame0'], b['frame0'])]
-    plans = [diff(a['plan'].joints, b['plan'].joints) for a, b in pairs]
-    demos = [diff(a['joints'], b['joints']) for a, b in pairs]
+    plans = [proprio_error(a['plan'].joints, b['plan'].joints, ranges) for a, b in pairs]
+    demos = [proprio_error(a['joints'], b['joints'], ranges) for a, b in pairs]
     return {'pairs': len(pairs), 'plans': float(np.mean(plans)) if pairs else None,
             'demos': float(np.mean(demos)) if pairs else None}
 

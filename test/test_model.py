@@ -210,28 +210,40 @@ def _count_nodes(fn, name):
     return sum(type(n).__name__ == name for n in seen)
 
 
-@pytest.mark.parametrize('preset', ['cpu', 'paper'])
-def test_deferred_weight_gradients_equal_autograd(preset):
-    # The weights used at every step get their gradient once per rollout (model/shared.py):
-    # the same gradients as autograd's per-step sums, for every parameter and the table rows.
+def _training_rollout_inputs(preset):
+    """A model of ``preset`` (T = 6) and seeded inputs of a training rollout of 2 sequences."""
     cfg = load_config(preset, ['T=6'])
     torch.manual_seed(0)
     model = Model(cfg)
     g = torch.Generator().manual_seed(1)
-    a_mu = torch.randn(2, 5, cfg.z_dim, generator=g).requires_grad_(True)
-    a_sigma = torch.full((2, 5, cfg.z_dim), -1.0, requires_grad=True)
-    pb = torch.randn(2, cfg.pb_dim, generator=g).requires_grad_(True)
-    frames = torch.rand(2, 6, 3, cfg.image_size, cfg.image_size, generator=g) * 2 - 1
-    joints = torch.rand(2, 6, cfg.n_joints, generator=g)
-    eps = torch.randn(2, 5, cfg.z_dim, generator=g)
-    words = torch.randint(0, 14, (2, 5), generator=g)
-    codes = model.proprio.code.encode(joints[:, 1:])
-    leaves = list(model.parameters()) + [a_mu, a_sigma, pb]
+    x = {'a_mu': torch.randn(2, 5, cfg.z_dim, generator=g).requires_grad_(True),
+         'a_sigma': torch.full((2, 5, cfg.z_dim), -1.0, requires_grad=True),
+         'pb': torch.randn(2, cfg.pb_dim, generator=g).requires_grad_(True),
+         'frames': torch.rand(2, 6, 3, cfg.image_size, cfg.image_size, generator=g) * 2 - 1,
+         'joints': torch.rand(2, 6, cfg.n_joints, generator=g),
+         'eps': torch.randn(2, 5, cfg.z_dim, generator=g),
+         'words': torch.randint(0, 14, (2, 5), generator=g)}
+    x['codes'] = model.proprio.code.encode(x['joints'][:, 1:])
+    return model, x
+
+
+def _training_free_energy(model, x):
+    """The training free energy (eq. 31) of one rollout of ``x``."""
+    out = model.rollout(x['a_mu'], x['a_sigma'], x['pb'], x['frames'], x['joints'], eps=x['eps'])
+    return free_energy(model.cfg, out, x['frames'][:, 1:], x['codes'], x['words'],
+                       x['pb'])['total']
+
+
+@pytest.mark.parametrize('preset', ['cpu', 'paper'])
+def test_deferred_weight_gradients_equal_autograd(preset):
+    # The weights used at every step get their gradient once per rollout (model/shared.py):
+    # the same gradients as autograd's per-step sums, for every parameter and the table rows.
+    model, x = _training_rollout_inputs(preset)
+    leaves = list(model.parameters()) + [x['a_mu'], x['a_sigma'], x['pb']]
     grads, tokens = {}, {}
     for defer in (True, False):
         model.defer_weight_grads = defer
-        out = model.rollout(a_mu, a_sigma, pb, frames, joints, eps=eps)
-        total = free_energy(cfg, out, frames[:, 1:], codes, words, pb)['total']
+        total = _training_free_energy(model, x)
         tokens[defer] = _count_nodes(total.grad_fn, '_TokenBackward')
         grads[defer] = torch.autograd.grad(total, leaves)
     # one token per map used at every step (the model's StepLinears and the two readout products)
@@ -243,27 +255,16 @@ def test_deferred_weight_gradients_equal_autograd(preset):
 def test_bfloat16_products_track_float32():
     # cfg.product_dtype bfloat16: the step products of training in bf16, the weight gradients
     # formed in float32; the loss and every gradient close to float32's, planning untouched.
-    cfg = load_config('paper', ['T=6'])
-    torch.manual_seed(0)
-    model = Model(cfg)
-    g = torch.Generator().manual_seed(1)
-    a_mu = torch.randn(2, 5, cfg.z_dim, generator=g).requires_grad_(True)
-    a_sigma = torch.full((2, 5, cfg.z_dim), -1.0, requires_grad=True)
-    pb = torch.randn(2, cfg.pb_dim, generator=g).requires_grad_(True)
-    frames = torch.rand(2, 6, 3, cfg.image_size, cfg.image_size, generator=g) * 2 - 1
-    joints = torch.rand(2, 6, cfg.n_joints, generator=g)
-    eps = torch.randn(2, 5, cfg.z_dim, generator=g)
-    words = torch.randint(0, 14, (2, 5), generator=g)
-    codes = model.proprio.code.encode(joints[:, 1:])
-    leaves = list(model.parameters()) + [a_mu, a_sigma, pb]
+    model, x = _training_rollout_inputs('paper')
+    leaves = list(model.parameters()) + [x['a_mu'], x['a_sigma'], x['pb']]
     loss, grads = {}, {}
     for dtype in ('float32', 'bfloat16'):
         model.cfg.product_dtype = dtype
-        out = model.rollout(a_mu, a_sigma, pb, frames, joints, eps=eps)
-        total = free_energy(cfg, out, frames[:, 1:], codes, words, pb)['total']
+        total = _training_free_energy(model, x)
         loss[dtype], grads[dtype] = total.item(), torch.autograd.grad(total, leaves)
         model.requires_grad_(False)  # planning, description: frozen weights, float32 products
-        plan = model.rollout(a_mu, a_sigma, pb, frames[:, :1], joints[:, :1], eps=eps)
+        plan = model.rollout(x['a_mu'], x['a_sigma'], x['pb'], x['frames'][:, :1],
+                             x['joints'][:, :1], eps=x['eps'])
         model.requires_grad_(True)
         if dtype == 'float32':
             plan32 = plan.joints

@@ -56,7 +56,13 @@ def test_run_time_changes_are_refused_with_a_reason_and_yaml_survives_renames(pr
                          'the renamed sim_node', [sim])
 
         def call(client, request):
-            future = client.call_async(request)
+            # A service reports ready before its reply can reach a new client (seen once under
+            # load: no reply in 10 s); these requests can be sent again, so send up to 3 times.
+            for attempt in range(3):
+                future = client.call_async(request)
+                if probe.spin(5, future.done) or attempt == 2:
+                    break
+                client.remove_pending_request(future)
             probe.spin_until(future.done, 10, 'a parameter service reply', [sim])
             return future.result()
 

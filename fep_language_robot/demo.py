@@ -46,6 +46,7 @@ from trajectory_msgs.msg import JointTrajectory
 from fep_language_robot.checkpoint import read_checkpoint
 from fep_language_robot.core.atomic import write_bytes, write_text
 from fep_language_robot.core.language import parse
+from fep_language_robot.core.node_main import receive_ns
 from fep_language_robot.data import image_to_rgb
 from fep_language_robot.inference import default_checkpoint
 from fep_language_robot.observations import ObservationBuffer, WindowError
@@ -69,6 +70,10 @@ RESET_TIMEOUT_S = 20.0
 # After the trajectory's last point, the arm and the cubes settle this long before judging.
 SETTLE_S = 0.5
 HOME_TOLERANCE = 0.05
+# A plan's frame 0 (the frame it was planned from) and the camera at the start of its execution
+# show the same resting scene: they differ by rendering noise (< 0.1 of 255 measured), where two
+# layouts of the five cubes differ by 5-8.  Above this the plan is flagged.
+FRAME0_TOLERANCE = 2.0
 NODES = (('sim_node', 'fep_sim_bridge.sim_node'),
          ('planner_node', 'fep_language_robot.planner_node'),
          ('describer_node', 'fep_language_robot.describer_node'))
@@ -93,6 +98,12 @@ class GoalResult:
     confidence: float = None
     png: str = ''
     error: str = ''
+    frame0_diff: float = None  # mean |imagined frame 0 - camera at execution start|, 0-255
+
+
+def frame0_differs(result):
+    """Whether the plan started from another scene than the camera showed as it executed."""
+    return result.frame0_diff is not None and result.frame0_diff > FRAME0_TOLERANCE
 
 
 def default_goals(split, n_train=N_TRAIN_GOALS, n_held_out=N_HELD_OUT_GOALS):
@@ -127,9 +138,10 @@ def cell_kind(sentence, split):
 def montage(imagined, observed, every=FRAME_EVERY, scale=UPSCALE, gap=GAP_PX):
     """Return one RGB image: imagined frames (T, H, W, 3) in a row above the observed ones.
 
-    Every ``every``-th instant (and the last) is shown, each frame upscaled ``scale`` times.
+    Every ``every``-th instant (and the last) is shown, each frame upscaled ``scale`` times;
+    ``observed`` None: the imagined row alone.
     """
-    imagined, observed = np.asarray(imagined), np.asarray(observed)
+    imagined = np.asarray(imagined)
     idx = sorted(set(range(0, len(imagined), every)) | {len(imagined) - 1})
 
     def row(frames):
@@ -137,7 +149,10 @@ def montage(imagined, observed, every=FRAME_EVERY, scale=UPSCALE, gap=GAP_PX):
         h = tiles[0].shape[0]
         sep = np.full((h, gap, 3), 255, np.uint8)
         return np.concatenate(sum(([t, sep] for t in tiles), [])[:-1], axis=1)
-    top, bottom = row(imagined), row(observed)
+    top = row(imagined)
+    if observed is None:
+        return top
+    bottom = row(np.asarray(observed))
     sep = np.full((gap, top.shape[1], 3), 255, np.uint8)
     return np.concatenate([top, sep, bottom], axis=0)
 
@@ -168,12 +183,16 @@ def format_table(results):
         said = r.described if r.described is not None else '-'
         if r.confidence is not None:
             said += f' ({r.confidence:.2f})'
+        if frame0_differs(r):
+            ok += f'; planned from another scene (frame 0 differs by {r.frame0_diff:.1f})'
         rows.append(f'| {r.sentence} | {r.cell or "-"} | {plan} | {ok} | {said} |')
     done = [r for r in results if r.success is not None]
     right = [r for r in results if r.described == r.sentence]
     rows.append('')
+    stale = sum(frame0_differs(r) for r in results)
     rows.append(f'task success {sum(r.success for r in done)}/{len(results)}, described '
-                f'correctly {len(right)}/{len(results)}')
+                f'correctly {len(right)}/{len(results)}, planned from another scene than the '
+                f'camera showed {stale}/{len(results)}')
     return '\n'.join(rows)
 
 
@@ -281,13 +300,13 @@ class DemoNode(Node):
             items.append(item)
             self.lock.notify_all()
 
-    def on_image(self, msg):
-        """Keep a camera frame."""
-        self.camera.add_frame(self.now_ns(), image_to_rgb(msg))
+    def on_image(self, msg, info):
+        """Keep a camera frame, timed by its arrival."""
+        self.camera.add_frame(receive_ns(self, info), image_to_rgb(msg))
 
-    def on_joints(self, msg):
-        """Keep a joint state."""
-        self.camera.add_joint_state(self.now_ns(), msg.name, msg.position)
+    def on_joints(self, msg, info):
+        """Keep a joint state, timed by its arrival."""
+        self.camera.add_joint_state(receive_ns(self, info), msg.name, msg.position)
         self.sim.on_joints(msg.name, msg.position)
 
     def wait(self, cond, timeout_s, what, procs=None):
@@ -362,9 +381,16 @@ def run_goal(client, procs, i, sentence, seed, grid, split, out):
     result.success, result.reason = judge(goal, client.sim.scene)
     try:
         observed, _ = client.camera.window(t0, t0 + int(duration * 1e9), T)
-    except WindowError as e:
-        observed = np.zeros_like(imagined)
-        result.reason += f' (camera: {e})'
+    except WindowError as e:      # the PNG gets no camera row, the table says why
+        observed = None
+        result.error = f'no camera frames of the execution: {e}'
+    if observed is not None:
+        result.frame0_diff = round(float(np.abs(imagined[0].astype(np.float32)
+                                                - observed[0].astype(np.float32)).mean()), 3)
+    if frame0_differs(result):
+        print(f'[{i + 1}] warning: the plan\'s frame 0 differs from the camera at the start '
+              f'of its execution by {result.frame0_diff:.1f} (of 255; the same scene: < '
+              f'{FRAME0_TOLERANCE:g}): planned from another scene', flush=True)
 
     def description():
         for s in client.describer_status[n_desc:]:

@@ -18,8 +18,12 @@ planner (``fep_language_robot.inference.Planner``) and publishes
 Goal policy: goals are planned one at a time, in order, by a worker thread (subscriptions keep
 flowing while it plans).  Goals that arrive meanwhile wait in a queue of ``queue_size``; a goal
 that finds the queue full is rejected with an ``error`` status (stage ``queue``), never dropped
-silently.  With ``execute`` the next goal is planned from an observation received after the
-previous plan's execution ended (T0 + its duration + ``settle_s``).  A sentence that does not
+silently.  A plan starts from the world as it is when its goal arrives: the camera frame and
+joint state it is planned from were both received after the goal (arrival stamps of the
+middleware, ``core.node_main.receive_ns``), so a frame of the scene before a reset that is
+still in the buffer is never used; at 20 Hz this waits at most one camera period.  With
+``execute`` the next goal is planned from an observation received after the previous plan's
+execution ended (T0 + its duration + ``settle_s``) too.  A sentence that does not
 parse gets an ``error`` status naming the problem at once and is not queued; a silent camera or
 joint topic gets an ``error`` naming it.  A checkpoint that is missing, corrupt or of another
 vocabulary stops the node at start-up with a clear message and exit status 1.
@@ -42,8 +46,8 @@ from fep_language_robot.core.joints import JOINT_LIMITS
 from fep_language_robot.core.language import SentenceError, parse, shown
 from fep_language_robot.core.messages import (finite, joint_trajectory, rgb8_image, seconds_ns,
                                               status_json)
-from fep_language_robot.core.node_main import (Param, declare_params, device_problem, run_node,
-                                               topic_problem)
+from fep_language_robot.core.node_main import (Param, declare_params, device_problem,
+                                               receive_ns, run_node, topic_problem)
 from fep_language_robot.inference import DEFAULT_LR, DEFAULT_PATIENCE, Planner
 from fep_language_robot.observations import (ObservationBuffer, SilentTopicError,
                                              subscribe_observations)
@@ -180,8 +184,11 @@ class GoalIntake:
         self.count = 0
         self._lock = threading.Lock()
 
-    def receive(self, text):
-        """Parse and queue ``text``; return the Goal, or None if it was rejected."""
+    def receive(self, text, received_ns=None):
+        """Parse and queue ``text``; return the Goal, or None if it was rejected.
+
+        ``received_ns``: when the goal arrived (default: the clock now).
+        """
         with self._lock:
             self.count += 1
             goal_id = self.count
@@ -192,7 +199,8 @@ class GoalIntake:
                                  'sentence': shown(text, 200), 'stage': 'parse',
                                  'reason': str(e)})
             return None
-        goal = Goal(goal_id, task.sentence, text, self.clock_ns())
+        goal = Goal(goal_id, task.sentence, text,
+                    self.clock_ns() if received_ns is None else int(received_ns))
         try:
             position = self.queue.put(goal)
         except QueueFull as e:
@@ -250,6 +258,8 @@ class PlanWorker(WorkerThread):
         self.wait_for_execution()
         after = self.clock_ns() - self.max_age_ns
         since = f' in the last {self.max_age_ns / 1e9:g} s'
+        if goal.received_ns > after:
+            after, since = goal.received_ns, ' since the goal arrived'
         if self.busy_until_ns is not None and self.busy_until_ns > after:
             after, since = self.busy_until_ns, ' since the previous plan was executed'
         try:
@@ -321,8 +331,8 @@ class PlannerNode(Node):
             self.now_ns, execute=p['execute'], settle_s=p['settle_s'],
             max_age_s=p['max_age_s'], observation_timeout_s=p['observation_timeout_s'],
             progress_every=p['progress_every'])
-        self.create_subscription(String, p['goal_topic'],
-                                 lambda m: self.intake.receive(m.data), 10)
+        self.create_subscription(String, p['goal_topic'], lambda m, info: self.intake.receive(
+            m.data, receive_ns(self, info)), 10)
         subscribe_observations(self, self.observations, p['image_topic'], p['joint_topic'])
         self.worker.start()
         ckpt = p['checkpoint'] or 'the shipped checkpoint'

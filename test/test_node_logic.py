@@ -216,6 +216,42 @@ def test_worker_reports_the_silent_topic_and_waits_for_execution():
     assert 'since the previous plan was executed' in sent[-1]['reason']
 
 
+def test_a_plan_starts_from_an_observation_received_after_its_goal():
+    """A frame of the scene before a reset, still the newest when the goal arrives, is not used.
+
+    The worker must wait for the first frame and joint state received after the goal.
+    """
+    used = []
+
+    class Recorder:       # records what the worker plans from; the planning is not under test
+        def plan(self, goals, frames0, joints0, progress=None):
+            used.append((frames0[0, 0, 0, 0], joints0[0, 0]))
+            return [SimpleNamespace(joints=np.zeros((3, 6)), dt=0.1, seconds=0.0, loss=1.0,
+                                    terms={}, iterations=1)]
+
+    now = [10**9]
+    sent = []
+    buf = ObservationBuffer(8)
+    worker = planner_node.PlanWorker(Recorder(), planner_node.GoalQueue(1), buf,
+                                     lambda plan, t0: None, sent.append, lambda: now[0],
+                                     execute=False, observation_timeout_s=2.0)
+    buf.add_frame(now[0] - 10 * MS, frame(1))           # the old scene, 10 ms before the goal
+    buf.add_joint_state(now[0] - 10 * MS, JOINT_NAMES, [0.1] * 6)
+
+    def new_scene():
+        buf.add_frame(now[0] + 40 * MS, frame(2))
+        buf.add_joint_state(now[0] + 40 * MS, JOINT_NAMES, [0.2] * 6)
+    threading.Timer(0.2, new_scene).start()
+    worker.handle(planner_node.Goal(1, 'grasp red .', 'grasp red .', now[0]))
+    assert used == [(2, 0.2)], (used, sent)
+    assert sent[-1]['state'] == 'done'
+    # Nothing after the goal: the error says so.
+    worker.observation_timeout_s = 0.1
+    worker.handle(planner_node.Goal(2, 'grasp red .', 'grasp red .', now[0] + 100 * MS))
+    assert sent[-1]['state'] == 'error' and 'since the goal arrived' in sent[-1]['reason']
+    assert len(used) == 1
+
+
 # -- describer logic -----------------------------------------------------------------------
 
 def marker(phase, **kw):
@@ -408,7 +444,16 @@ def test_demo_montage_and_table(tmp_path):
     table = demo.format_table(results)
     assert '| grasp red . | train | 1.23 | yes | grasp red . (0.90) |' in table
     assert 'error: no message on /goal' in table
-    assert 'task success 1/2, described correctly 1/2' in table
+    assert ('task success 1/2, described correctly 1/2, planned from another scene than the '
+            'camera showed 0/2') in table
+    # A plan whose frame 0 is not the scene the camera showed is flagged.
+    results[0].frame0_diff = 7.4
+    assert 'planned from another scene (frame 0 differs by 7.4)' in demo.format_table(results)
+    assert 'camera showed 1/2' in demo.format_table(results)
+    results[0].frame0_diff = 0.05
+    assert 'another scene (' not in demo.format_table(results)
+    # No camera frames: the imagined row alone, never a black row.
+    assert demo.montage(imagined, None, every=5, scale=2, gap=1).shape == (16, 4 * 16 + 3, 3)
 
 
 @pytest.mark.timeout(60)

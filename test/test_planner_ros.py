@@ -226,8 +226,72 @@ def test_demo_runs_the_closed_loop(checkpoint, tmp_path, capsys):
     img = cv2.imread(r.png)
     n = len(set(range(0, T, 5)) | {T - 1})     # instants shown
     assert img.shape == (2 * 64 * 3 + 4, n * 64 * 3 + (n - 1) * 4, 3)
+    # The camera row shows the scene: not black, not one colour, and its first frame is the
+    # frame the plan started from (the same resting scene: rendering noise only).
+    camera = img[64 * 3 + 4:, :64 * 3].astype(float)
+    assert camera.mean() > 20 and camera.std() > 10, (camera.mean(), camera.std())
+    from fep_language_robot.demo import FRAME0_TOLERANCE
+    assert r.frame0_diff is not None and r.frame0_diff < FRAME0_TOLERANCE, r
     assert json.loads((tmp_path / 'results.json').read_text())[0]['png'] == r.png
     # Every node was stopped cleanly.
     for name in ('sim_node', 'planner_node', 'describer_node'):
         log = (tmp_path / 'logs' / f'{name}.log').read_text()
         assert 'Traceback' not in log, log
+
+
+@pytest.mark.timeout(150)
+def test_a_goal_sent_right_after_a_reset_is_planned_from_the_new_scene(checkpoint):
+    """Reset the scene, send a goal at once: the plan's frame 0 is the new scene's camera frame.
+
+    A frame of the old layout is still the newest in the planner's buffer when the goal
+    arrives (the camera runs at 20 Hz); the planner must wait for one received after the goal.
+    """
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+    from fep_language_robot.data import image_to_rgb
+    path, T, _ = checkpoint
+    ros = Listener({'/planner/status': String, '/planner/imagined/image_raw': Image,
+                    '/camera/image_raw': Image})
+    planner = start_node('fep_language_robot.planner_node', f'checkpoint:={path}',
+                         'execute:=false', *FAST)
+    sim = start_node('fep_sim_bridge.sim_node', 'seed:=3')
+    try:
+        pub = ros.node.create_publisher(String, '/goal', 10)
+        setter = ros.node.create_client(SetParameters, '/sim_node/set_parameters')
+        reset = ros.node.create_client(Trigger, '/sim/reset')
+        ros.spin_until(lambda: pub.get_subscription_count() > 0 and reset.service_is_ready()
+                       and setter.service_is_ready() and len(ros.got['/camera/image_raw']) > 5,
+                       60, 'the planner and the simulator', [planner, sim])
+        done = setter.call_async(SetParameters.Request(
+            parameters=[Parameter('seed', value=11).to_parameter_msg()]))
+        ros.spin_until(done.done, 20, 'the seed parameter', [sim])
+        ros.spin(1.0)                  # the planner's buffer fills with frames of seed 3
+        old = image_to_rgb(ros.got['/camera/image_raw'][-1][1]).astype(float)
+        done = reset.call_async(Trigger.Request())
+        ros.spin_until(done.done, 20, 'the reset', [sim])
+        pub.publish(String(data='grasp red .'))
+        t_goal = ros.now_ns()
+        assert done.result().success, done.result().message
+        ros.spin_until(lambda: any(s['state'] in ('done', 'error')
+                                   for s in ros.statuses('/planner/status')), 60, 'the plan',
+                       [planner, sim])
+        ros.spin_until(lambda: len(ros.got['/planner/imagined/image_raw']) >= T, 10,
+                       'the imagined frames')
+        status = ros.statuses('/planner/status')[-1]
+        assert status['state'] == 'done', status
+        frame0 = image_to_rgb(ros.got['/planner/imagined/image_raw'][0][1]).astype(float)
+        new = image_to_rgb([m for t, m in ros.got['/camera/image_raw'] if t > t_goal][-1])
+        # The arm rests at home, so every frame of a layout is the same (to rendering noise);
+        # two layouts differ by their five cubes, a few percent of the pixels.
+        d_new = np.abs(frame0 - new.astype(float)).mean()
+        d_old = np.abs(frame0 - old).mean()
+        d_layouts = np.abs(new.astype(float) - old).mean()
+        assert d_layouts > 0.5, d_layouts
+        assert d_new < 0.1 * d_layouts and d_old > 0.5 * d_layouts, (d_new, d_old, d_layouts)
+    finally:
+        outs = [stop(p) for p in (planner, sim)]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs

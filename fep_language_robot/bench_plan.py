@@ -127,8 +127,10 @@ def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1,
 
 def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='auto',
             iterations=None, samples=None, threads=None, describe=False, scenes=None,
-            settings=('old', 'new')):
+            settings=('old', 'new'), log=None):
     """Plan fixed scenes of ``bags`` with the old and the new settings; return the figures.
+
+    ``log(text)``: progress lines (each stage as it starts).
 
     ``scenes``: episode indices of the bags (default every ``stride``-th); ``settings``: which
     of ``SETTINGS`` to run.  ``describe``: also describe the demos of those scenes (accuracy,
@@ -139,6 +141,7 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
                          'pass --bags)')
     if int(stride) < 1:
         raise ValueError(f'--stride must be at least 1, got {stride}')
+    log = log or (lambda text: None)
     opts = _opts(device, samples, threads)
     iterations = iterations or DEFAULT_ITERATIONS
     first = Planner(checkpoint, iterations=iterations, **opts)
@@ -157,6 +160,7 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
                'goals': goals, 'iterations': iterations, 'samples': first.samples,
                'load_average': [round(x, 2) for x in os.getloadavg()]}
         for name in settings:
+            log(f'quality: planning and executing {len(chosen)} scenes, {name} settings ...')
             out[name] = _plan_quality(planners[name], chosen, runner)
     finally:
         runner.close()
@@ -168,6 +172,7 @@ def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='a
                                   sentences=first.sentences, table=first.table,
                                   iterations=iterations, **opts, **SETTINGS[name],
                                   **DESCRIBE_SETTINGS[name])
+            log(f'quality: describing {len(chosen)} demos, {name} settings ...')
             t = time.perf_counter()
             descs = describer.describe(frames, joints)
             seconds = time.perf_counter() - t

@@ -237,13 +237,23 @@ def test_model_start_is_the_prior_and_the_fitted_trained_pb(trained):
 
 @pytest.mark.timeout(180)
 def test_planning_lowers_the_goal_loss_of_a_trained_model(trained):
-    """On the model trained on two sentences, 30 iterations beat the starting point."""
+    """On the model trained on two sentences, 30 iterations beat the starting point.
+
+    The best of 30 noisy evaluations is below the first one even without any step, so the
+    gain is held against that luck: the same planner with a step size of 1e-6 (measured on an
+    AMD EPYC: gain 0.12 of a start of 2.5-3.3 against a luck of 0.009; the language term, 2.35
+    and 3.13, is the tiny model's floor and stays, the binding and KL terms, 0.14, fall to
+    0.03).  The margins (a gain 4x the luck and over 0.02) hold whatever the CPU's kernels do
+    to the trained weights, where a fixed ratio of the start (0.95) failed on one CPU (0.951).
+    """
     path, data = trained
-    planner = Planner(path, iterations=30, samples=5, device='cpu', start='zero', patience=0)
     frames0, q0 = first_observation(data)
-    old = planner.plan(list(SENTENCES), frames0[:2], q0[:2])
-    for plan in old:
-        assert plan.loss < 0.95 * plan.history[0], plan.history
+    settings = dict(iterations=30, samples=5, device='cpu', start='zero', patience=0)
+    old = Planner(path, **settings).plan(list(SENTENCES), frames0[:2], q0[:2])
+    still = Planner(path, lr=1e-6, **settings).plan(list(SENTENCES), frames0[:2], q0[:2])
+    for plan, ref in zip(old, still):
+        gain, luck = plan.history[0] - plan.loss, ref.history[0] - ref.loss
+        assert gain > 0.02 and gain > 4 * luck, (plan.history, ref.history)
     # The defaults (the model's start, early stop) do at least as well in fewer iterations.
     new = Planner(path, iterations=30, samples=5, device='cpu').plan(list(SENTENCES),
                                                                      frames0[:2], q0[:2])
@@ -321,6 +331,8 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
         cwd=ROOT, capture_output=True, text=True, timeout=170)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
+    # Progress goes to stderr with --json too (stdout is the report alone).
+    assert 'planning 2/2' in proc.stderr and 'describing 2/2' in proc.stderr, proc.stderr
     cells = {c['sentence']: c for c in report['cells']}
     assert set(cells) == {'grasp red .', 'put blue on green .'}
     assert cells['grasp red .']['tag'] == 'U-P' and cells['put blue on green .']['tag'] == 'U-C'

@@ -60,14 +60,20 @@ def test_probe_tells_a_dead_latent_from_a_live_one(tmp_path):
     dead = probe(dead_path, data, plan_scenes=2, iterations=10, samples=1)
     live = probe(live_path, data, plan_scenes=2, iterations=10, samples=1)
     assert dead['trained_sequences'] == live['trained_sequences'] == 4
-    assert dead['sensitivity'] == {'a_to_zero': 0.0, 'pb_of_other_sentence': 0.0}
-    assert live['sensitivity']['a_to_zero'] > 1e-5, live['sensitivity']
+    # A dead path leaves only float rounding: the same rollout computed in another batch row
+    # or order differs by a few float32 ulps of joints of order 1 (measured: 0 to 3e-9 for the
+    # contrast, 1.5e-8 for the spread, depending on the CPU's kernels), so NOISE = 1e-6 is far
+    # above any rounding and far below what the live model gives (7e-5 .. 0.12 measured;
+    # its weights are set by hand here, not trained, so they are the same on every CPU).
+    NOISE = 1e-6
+    assert all(v < NOISE for v in dead['sensitivity'].values()), dead['sensitivity']
+    assert live['sensitivity']['a_to_zero'] > 10 * NOISE, live['sensitivity']
     assert live['sensitivity']['pb_of_other_sentence'] > 1e-3, live['sensitivity']
     # Plans of two sentences from one scene: identical without a path from PB and A.
-    assert dead['plans']['contrast'] == 0.0 and dead['plans']['plans'] == 4
-    assert live['plans']['contrast'] > 1e-5
-    assert dead['spread_free']['across_sentences'] == 0.0
-    assert live['spread_free']['across_sentences'] > 0.0
+    assert dead['plans']['contrast'] < NOISE and dead['plans']['plans'] == 4
+    assert live['plans']['contrast'] > 100 * NOISE
+    assert dead['spread_free']['across_sentences'] < NOISE
+    assert live['spread_free']['across_sentences'] > 1000 * NOISE
     assert live['kl_nats'] > dead['kl_nats'] >= 0.0
     # The training regime and generation from frame 0 agree when nothing is mixed in.
     assert abs(live['train_regime']['joint_mae'] - live['free']['joint_mae']) < 1e-6

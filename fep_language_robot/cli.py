@@ -78,7 +78,7 @@ def cmd_dataset(args):
     from fep_sim_bridge.dataset import format_summary, generate
     try:
         summary = generate(args.out, per_cell=args.per_cell, cells=args.cells, grid=args.grid,
-                           seed=args.seed, T=args.T, progress=not args.json,
+                           seed=args.seed, T=args.T, progress=True,
                            share=args.share)
     except (SentenceError, BagError, ValueError) as e:
         raise CliError(str(e))
@@ -154,7 +154,8 @@ def cmd_bench_plan(args):
             r['quality'] = quality(args.quality_checkpoint, bags=args.bags, stride=args.stride,
                                    device=args.device, iterations=args.iterations,
                                    samples=args.samples, threads=args.threads,
-                                   describe=args.describe, scenes=args.scenes)
+                                   describe=args.describe, scenes=args.scenes,
+                                   log=lambda text: print(text, file=sys.stderr, flush=True))
     except (ConfigError, CheckpointError, ValueError) as e:
         raise CliError(str(e))
     if args.json:
@@ -179,8 +180,27 @@ def cmd_bench_yardstick(args):
     try:
         r = yardstick(args.out, preset=args.preset, overrides=parse_overrides(args.set),
                       epochs=args.epochs, seed=args.seed, scenes=args.scenes,
-                      heldout=args.heldout, progress=not args.json)
+                      heldout=args.heldout, progress=True)
     except (ConfigError, DatasetError, TrainError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_result(r))
+
+
+def cmd_bench_time_to_quality(args):
+    """Train from scratch; every few epochs plan and execute new scenes; minutes to success."""
+    from fep_language_robot.bench_quality import format_result, time_to_quality
+    from fep_language_robot.checkpoint import CheckpointError
+    from fep_language_robot.data import DatasetError
+    from fep_language_robot.model.config import ConfigError, parse_overrides
+    from fep_language_robot.training.checks import TrainError
+    try:
+        r = time_to_quality(args.bags, args.out, preset=args.preset,
+                            overrides=parse_overrides(args.set), split=args.split or None,
+                            split_seed=args.split_seed, seed=args.seed, epochs=args.epochs,
+                            every=args.every, cells=args.cells, per_cell=args.per_cell,
+                            iterations=args.iterations, samples=args.samples,
+                            target=args.target, progress=not args.no_progress)
+    except (ConfigError, DatasetError, TrainError, CheckpointError, ValueError) as e:
         raise CliError(str(e))
     print(json.dumps(r) if args.json else format_result(r))
 
@@ -209,6 +229,25 @@ def cmd_probe(args):
         r = probe(args.checkpoint, data, plan_scenes=args.plan_scenes,
                   iterations=args.iterations, samples=args.samples, seed=args.seed)
     except (CheckpointError, DatasetError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_report(r))
+
+
+def cmd_analyse_pb(args):
+    """Draw the PB space of a checkpoint (paper Figure 5) and print how compositional it is."""
+    from fep_language_robot.analyse import AnalyseError, analyse, format_report
+    from fep_language_robot.checkpoint import CheckpointError
+    if args.scenes < 1:
+        raise CliError(f'--scenes must be at least 1, got {args.scenes}')
+    if args.gamma is not None and (args.kernel != 'rbf' or args.gamma <= 0):
+        raise CliError('--gamma needs --kernel rbf and a positive value')
+    if args.checkpoint is not None and not os.path.exists(args.checkpoint):
+        raise CliError(f'no checkpoint at {args.checkpoint}')
+    try:
+        r = analyse(args.checkpoint, out=args.out or None, kernel=args.kernel, gamma=args.gamma,
+                    scenes=args.scenes, seed=args.seed, grid=args.grid, device=args.device,
+                    log=lambda text: print(text, file=sys.stderr, flush=True))
+    except (CheckpointError, AnalyseError) as e:
         raise CliError(str(e))
     print(json.dumps(r) if args.json else format_report(r))
 
@@ -306,7 +345,8 @@ def build_parser():
                    help='sentences demonstrated in each scene, at most (default 4; 1: one '
                         'sentence per scene)')
     p.add_argument('--T', type=int, default=50, help='frames per demo at 10 Hz (default 50)')
-    p.add_argument('--json', action='store_true', help='print the summary as JSON, no bar')
+    p.add_argument('--json', action='store_true',
+                   help='print the summary as JSON (the bar stays on stderr)')
     p.set_defaults(func=cmd_dataset)
 
     p = sub.add_parser('bench', help='benchmarks',
@@ -383,8 +423,39 @@ def build_parser():
     p.add_argument('--heldout', type=int, default=5,
                    help='new scenes in which the four sentences are planned, executed and '
                         'judged after training (default 5; 0: none)')
-    p.add_argument('--json', action='store_true', help='print one JSON object, no bars')
+    p.add_argument('--json', action='store_true',
+                   help='print one JSON object (the bars stay on stderr)')
     p.set_defaults(func=cmd_bench_yardstick)
+
+    p = bench.add_parser('time-to-quality', help='training minutes until plans succeed',
+                         description='Train a recipe from scratch on bags and, every --every '
+                                     'epochs, plan, execute and judge a fixed set of new scenes '
+                                     'of learned sentences (U-P on the test grid, T on the '
+                                     'training grid); report training minutes (evaluations not '
+                                     'counted) against task success, a table, OUT/quality.jsonl '
+                                     'and OUT/time_to_quality.png. Resumes OUT/run if it '
+                                     'exists.')
+    p.add_argument('--bags', nargs='+', required=True, help='training bags (as fep train)')
+    p.add_argument('--out', default='runs/time_to_quality', help='folder of run and report')
+    p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--split', default='A1',
+                   help='training cells of this group (default A1; "" for all cells)')
+    p.add_argument('--split-seed', type=int, default=0, help='split seed (default 0)')
+    p.add_argument('--seed', type=int, default=0, help='training seed (default 0)')
+    p.add_argument('--epochs', type=int, help='epochs (default: the preset\'s)')
+    p.add_argument('--every', type=int, default=4, help='evaluate every N epochs (default 4)')
+    p.add_argument('--cells', type=int, default=8,
+                   help='learned sentences evaluated, spread over the trained ones (default 8)')
+    p.add_argument('--per-cell', type=int, default=1,
+                   help='new scenes per sentence and grid (default 1)')
+    p.add_argument('--iterations', type=int, help='planning iterations (default 50)')
+    p.add_argument('--samples', type=int, help='samples per iteration (default 5)')
+    p.add_argument('--target', type=float, default=0.8,
+                   help='success that U-P and T must both reach (default 0.8)')
+    p.add_argument('--no-progress', action='store_true', help='no training progress bar')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_bench_time_to_quality)
 
     p = sub.add_parser('evaluate', help='plan, execute and judge sentences in the simulator',
                        description='Lay out scenes, plan each sentence from the first '
@@ -472,6 +543,41 @@ def build_parser():
     p.add_argument('checkpoint', help='checkpoint file or run folder')
     p.add_argument('out', help='output file, e.g. fep_language_robot/pretrained/checkpoint.pt')
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser('analyse', help='analyses of a trained checkpoint',
+                       description='Analyses of a trained checkpoint.')
+    analyse = p.add_subparsers(dest='analyse', metavar='ANALYSIS')
+    analyse.required = True
+    p = analyse.add_parser('pb', help='the PB space as the paper\'s Figure 5, and how '
+                                      'compositional it is',
+                           description='Draw the parametric-bias space of a checkpoint as the '
+                                       'paper\'s Figure 5 (kernel PCA; colour = noun, marker = '
+                                       'verb): the trained PB of each learned sentence and the '
+                                       'PB the planner infers for each held-out composition '
+                                       '(U-C) of its split. Print how well PB = V[verb] + '
+                                       'N[noun] fits the learned PBs (R^2, leave-one-out) and '
+                                       'predicts the held-out ones (compositionality: the share '
+                                       'of held-out PBs nearest their own additive prediction).')
+    p.add_argument('--checkpoint', help='checkpoint file or run folder, trained with --split '
+                                        '(default: the one shipped in the package)')
+    p.add_argument('--out', default='pb_space.png', metavar='PNG',
+                   help='the figure (default pb_space.png; "" for none)')
+    p.add_argument('--kernel', default='linear', choices=('linear', 'rbf'),
+                   help='kernel of the PCA (default linear, as the paper)')
+    p.add_argument('--gamma', type=float,
+                   help='RBF kernel width (default 1 / the median squared distance between '
+                        'learned PBs)')
+    p.add_argument('--scenes', type=int, default=3, metavar='N',
+                   help='simulator scenes whose first observation the planner infers each '
+                        'held-out PB from; the point is their mean (default 3)')
+    p.add_argument('--grid', default='test', choices=('train', 'test'),
+                   help='object positions of those scenes (default test, as fep evaluate)')
+    p.add_argument('--seed', type=int, default=0,
+                   help='first scene seed; scenes use seed, seed+1, ... (default 0)')
+    p.add_argument('--device', default='cpu', help='torch device: cpu (default), cuda, auto')
+    p.add_argument('--json', action='store_true',
+                   help='print the report as one JSON object (progress stays on stderr)')
+    p.set_defaults(func=cmd_analyse_pb)
 
     p = sub.add_parser('demo', help='plan, execute and describe a few goals in the simulator',
                        description='Start sim_node, planner_node and describer_node, send goal '

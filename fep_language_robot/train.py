@@ -81,13 +81,14 @@ def read_resume(out):
 
 
 def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progress=True,
-          log=print):
+          log=print, on_checkpoint=None):
     """Train on ``data`` (a SequenceData already restricted to the training cells).
 
     Writes ``out/last.pt`` every ``cfg.checkpoint_every`` epochs and at the end, one JSON line per
     epoch to ``out/metrics.jsonl`` and ``out/loss_curves.png``.  ``resume``: continue from
     ``out/last.pt`` (its configuration and seed are used; ``epochs`` may extend the run; a
-    ``Resume`` already read by ``read_resume`` is used as it is).  Returns
+    ``Resume`` already read by ``read_resume`` is used as it is).  ``on_checkpoint(epoch,
+    path)`` is called after each checkpoint is written (e.g. to evaluate it).  Returns
     the last epoch's metrics.  Validates everything before writing anything.
     """
     rank, world, local_rank = dist_env()
@@ -179,6 +180,8 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
                 bar.set_postfix({k[:4]: f'{last[k]:.3g}' for k in TERMS + ('total',)})
             if (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == epochs:
                 save(epoch + 1)
+                if writer and on_checkpoint is not None:
+                    on_checkpoint(epoch + 1, os.path.join(out, LAST))
     finally:
         if bar is not None:
             bar.close()

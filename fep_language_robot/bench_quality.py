@@ -1,0 +1,181 @@
+"""``fep bench time-to-quality``: minutes of training until the plans do the tasks.
+
+Trains a recipe from scratch on bags (as ``fep train`` does, split included) and, after every
+``every`` epochs, plans and executes a fixed small set of new scenes of learned sentences as
+``fep evaluate`` does (each plan from the scene's first observation, executed in the simulator,
+judged by the demonstrator's success test): ``U-P`` on the test grid and ``T`` on the training
+grid, the same cells and scene seeds at every evaluation.  Each evaluation gives one row:
+epoch, training minutes (wall clock of training alone: the evaluations' own time is counted
+apart, in ``eval_minutes``), U-P and T success.  The figure to improve is ``minutes_to_target``:
+the training minutes at the first evaluation where both reach ``target``; the training loss is
+not the measure.
+
+Files in ``OUT``: ``run/`` (the training run: ``last.pt``, metrics), ``quality.jsonl`` (one row
+per evaluation) and ``time_to_quality.png`` (success against training minutes).  An ``OUT``
+whose ``run/last.pt`` exists is resumed: training continues from it and the minutes from its
+last row (what was trained after that row and before the stop is not counted).
+"""
+
+import json
+import os
+import sys
+import time
+
+from fep_language_robot.checkpoint import LAST
+from fep_language_robot.core.atomic import atomic_path, write_text
+from fep_language_robot.core.language import parse
+from fep_language_robot.data import load_bags
+from fep_language_robot.evaluate import evaluate
+from fep_language_robot.model.config import load_config
+from fep_language_robot.train import read_resume, train
+from fep_language_robot.training.checks import select_split
+
+ROWS = 'quality.jsonl'
+PLOT = 'time_to_quality.png'
+TARGET = 0.8
+EVERY = 4
+CELLS = 8
+# Scene seeds of the evaluation scenes: far from the training data's (fep dataset's seeds).
+EVAL_SEED = 500_000
+
+
+def spread(sentences, n):
+    """Return ``n`` of ``sentences`` spread over their sorted order (all if fewer)."""
+    sentences = sorted(set(sentences))
+    if len(sentences) <= n:
+        return sentences
+    return [sentences[int(i * len(sentences) / n)] for i in range(n)]
+
+
+def read_rows(out):
+    """Return the rows of ``out/quality.jsonl`` (empty when there is none)."""
+    path = os.path.join(out, ROWS)
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def minutes_to(rows, target):
+    """Return the training minutes of the first row where U-P and T both reach ``target``."""
+    for r in rows:
+        if r['U-P'] >= target and r['T'] >= target:
+            return r['train_minutes']
+    return None
+
+
+def plot(rows, path, target, title=''):
+    """Write the PNG of U-P and T success against training minutes, atomically."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    minutes = [r['train_minutes'] for r in rows]
+    for tag, style in (('U-P', 'o-'), ('T', 's--')):
+        ax.plot(minutes, [100 * r[tag] for r in rows], style, label=f'{tag} success')
+    ax.axhline(100 * target, color='grey', lw=0.8, ls=':', label=f'target {target:.0%}')
+    ax.set_xlabel('training minutes (evaluations not counted)')
+    ax.set_ylabel('task success, new scenes (%)')
+    ax.set_ylim(-5, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path, '.png') as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
+def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_seed=0, seed=0,
+                    epochs=None, every=EVERY, cells=CELLS, per_cell=1, iterations=None,
+                    samples=None, target=TARGET, progress=True, log=None):
+    """Train and evaluate as the module docstring says; return the report dict."""
+    log = log or (lambda text: print(text, file=sys.stderr, flush=True))
+    if int(every) < 1 or int(cells) < 1 or int(per_cell) < 1:
+        raise ValueError(f'--every, --cells and --per-cell must be at least 1, got {every}, '
+                         f'{cells} and {per_cell}')
+    if not 0 < float(target) <= 1:
+        raise ValueError(f'--target must be in (0, 1], got {target}')
+    run = os.path.join(out, 'run')
+    resume = read_resume(run) if os.path.isfile(os.path.join(run, LAST)) else False
+    cfg = resume.cfg if resume else load_config(preset, dict(overrides or {}))
+    if resume:
+        split, split_seed = ((resume.split['group'], resume.split['seed']) if resume.split
+                             else (None, 0))
+    cfg.checkpoint_every = int(every)
+    t = time.perf_counter()
+    data = load_bags(bags, T=cfg.T, image_size=cfg.image_size,
+                     joint_ranges=resume.joint_ranges if resume else None)
+    data, split_info = select_split(data, split, split_seed)
+    data_minutes = (time.perf_counter() - t) / 60
+    chosen = spread([parse(s).sentence for s in data.sentences], cells)
+    rows = [r for r in read_rows(out) if not resume or r['epoch'] <= resume.epoch]
+    offset = rows[-1]['train_minutes'] if rows else 0.0
+    log(f'time to quality: {len(data)} training sequences; every {every} epochs, '
+        f'{len(chosen)} learned sentences x {per_cell} new scene(s) on each grid'
+        + (f'; resuming at epoch {resume.epoch}' if resume else ''))
+    clock = {'start': time.perf_counter(), 'eval': 0.0}
+
+    def on_checkpoint(epoch, path):
+        t = time.perf_counter()
+        success = {}
+        for tag, grid in (('U-P', 'test'), ('T', 'train')):
+            report = evaluate(path, cells=chosen, grid=grid, per_cell=per_cell, seed=EVAL_SEED,
+                              iterations=iterations, samples=samples, device='cpu',
+                              describe=False)
+            success[tag] = float(sum(r['success'] for r in report['scenes'])
+                                 / len(report['scenes']))
+        clock['eval'] += time.perf_counter() - t
+        train_s = time.perf_counter() - clock['start'] - clock['eval']
+        row = {'epoch': epoch, 'train_minutes': round(offset + train_s / 60, 2),
+               'eval_minutes': round((time.perf_counter() - t) / 60, 2), **success}
+        rows.append(row)
+        write_text(os.path.join(out, ROWS), ''.join(json.dumps(r) + '\n' for r in rows))
+        plot(rows, os.path.join(out, PLOT), target, title)
+        log(f'epoch {epoch}: {row["train_minutes"]:.1f} min of training, U-P '
+            f'{success["U-P"]:.0%}, T {success["T"]:.0%} (evaluation {row["eval_minutes"]:.1f} '
+            'min, not counted)')
+
+    title = f'{preset} preset{" (resumed)" if resume else ""}, split {split or "none"}'
+    os.makedirs(out, exist_ok=True)
+    train(data, cfg, run, seed=seed, epochs=epochs, resume=resume, split=split_info,
+          progress=progress, log=log, on_checkpoint=on_checkpoint)
+    return {'bags': str(bags), 'out': str(out), 'preset': preset,
+            'overrides': dict(overrides or {}), 'split': split_info and split_info['group'],
+            'sequences': len(data), 'cells': chosen, 'per_cell': int(per_cell),
+            'every': int(every), 'target': float(target), 'rows': rows,
+            'data_minutes': round(data_minutes, 2),
+            'minutes_to_target': minutes_to(rows, target),
+            'machine': machine()}
+
+
+def machine():
+    """Return the CPU model, its vector extensions torch uses, and the load average."""
+    import torch
+    model = ''
+    try:
+        with open('/proc/cpuinfo') as f:
+            model = next((line.split(':', 1)[1].strip() for line in f
+                          if line.startswith('model name')), '')
+    except OSError:
+        pass
+    return {'cpu': model, 'cpu_capability': torch.backends.cpu.get_cpu_capability(),
+            'cpus': os.cpu_count(), 'torch': torch.__version__,
+            'load_average': [round(x, 2) for x in os.getloadavg()]}
+
+
+def format_result(r):
+    """Return the report as a few lines of text and a table."""
+    lines = [f'time to quality: {r["preset"]} preset, split {r["split"]}, {r["sequences"]} '
+             f'sequences; evaluated on {len(r["cells"])} learned sentences x {r["per_cell"]} new '
+             f'scene(s) per grid every {r["every"]} epochs ({r["machine"]["cpu"]}, '
+             f'{r["machine"]["cpu_capability"]})', '',
+             '| epoch | training min | U-P | T | evaluation min |', '|---:|---:|---:|---:|---:|']
+    for row in r['rows']:
+        lines.append(f'| {row["epoch"]} | {row["train_minutes"]:.1f} | {row["U-P"]:.0%} | '
+                     f'{row["T"]:.0%} | {row["eval_minutes"]:.1f} |')
+    m = r['minutes_to_target']
+    lines += ['', f'U-P and T >= {r["target"]:.0%} after '
+              + (f'{m:.1f} minutes of training' if m is not None else 'no evaluation yet')
+              + f'; {os.path.join(r["out"], PLOT)}']
+    return '\n'.join(lines)

@@ -1,0 +1,150 @@
+"""fep analyse pb: a compositional PB space is told from an unstructured one; the figure is drawn.
+
+The checkpoints are built directly (a tiny random model, no training): the training table of the
+A1 split's 32 learned cells, two sequences per cell, gets PB rows set by hand, either
+``V[verb] + N[noun]`` plus small noise or pure noise.  The PBs come from a seeded numpy
+generator (PCG64 gives the same numbers on every machine), so the measured scores differ across
+CPUs only by float rounding (~1e-12); the margins asserted are > 0.2 (see each assertion).
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from fep_language_robot.analyse import (additive_fit, heldout_scores, kernel_pca,
+                                        leave_one_out)
+from fep_language_robot.checkpoint import atomic_save, make_checkpoint
+from fep_language_robot.cli import main
+from fep_language_robot.core.language import Task, encode
+from fep_language_robot.model.config import load_config
+from fep_language_robot.model.network import Model
+from fep_language_robot.splits import make_split
+from fep_language_robot.training.table import init_table, sentence_groups
+
+TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'num_threads': 1,
+        'pb_drive': True, 'obs_ratio': 0.0, 'use_attention': False, 'keypoints': False,
+        'keypoints_only': False, 'pb_per_sentence': True, 'compile': False}
+SPLIT = make_split('A1', 0)
+NOISE = 0.05    # of the compositional PBs, against verb and noun parts of scale 1
+
+
+def pb_rows(tasks, compositional, dim, seed=0):
+    """Return one PB per task: V[verb] + N[noun] + noise, or noise of the same overall scale."""
+    rng = np.random.default_rng(seed)
+    if not compositional:
+        return rng.normal(0.0, np.sqrt(2.0), (len(tasks), dim))
+    verbs, nouns = SPLIT.verbs, SPLIT.nouns
+    v, n = rng.normal(size=(len(verbs), dim)), rng.normal(size=(len(nouns), dim))
+    return np.stack([v[verbs.index(t.verb)] + n[nouns.index(t.noun)]
+                     + rng.normal(0.0, NOISE, dim) for t in tasks])
+
+
+def checkpoint(path, compositional, split=True, pb=True):
+    """Write a tiny checkpoint of the A1 split's training cells with hand-set PB rows."""
+    cfg = load_config('cpu', TINY)
+    torch.manual_seed(0)
+    model = Model(cfg)
+    sentences = [t.sentence for t in SPLIT.train for _ in range(2)]
+    table = init_table(cfg, len(sentences), seed=0, groups=sentence_groups(sentences))
+    per_cell = pb_rows(SPLIT.train, compositional, cfg.pb_dim)
+    table['pb'] = torch.as_tensor(np.repeat(per_cell, 2, axis=0), dtype=torch.float32)
+    if not pb:
+        del table['pb']
+    words = np.stack([encode(s) for s in sentences])
+    ck = make_checkpoint(cfg, model, table, torch.tensor([[-1.0, 1.0]] * 6), sentences, words,
+                         epoch=1, seed=0,
+                         split=({'group': 'A1', 'seed': 0,
+                                 'train': [t.sentence for t in SPLIT.train]} if split else None))
+    atomic_save(ck, path)
+    return path
+
+
+def run_cli(argv, capsys):
+    """Return (exit status, stdout, stderr) of ``fep`` with ``argv``."""
+    try:
+        rc = main(argv)
+    except SystemExit as e:
+        rc = e.code
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_compositional_pb_space_is_told_from_an_unstructured_one(tmp_path, capsys):
+    reports = {}
+    for name, comp in (('compositional', True), ('random', False)):
+        path = checkpoint(tmp_path / f'{name}.pt', comp)
+        png = tmp_path / f'{name}.png'
+        rc, out, err = run_cli(['analyse', 'pb', '--checkpoint', str(path), '--out', str(png),
+                                '--scenes', '1', '--json'], capsys)
+        assert rc == 0, err
+        assert 'inferring the PBs' in err          # progress on stderr, JSON alone on stdout
+        reports[name] = r = json.loads(out)
+        # The PNG is whole and a valid image of the figure's size.
+        import matplotlib.image
+        image = matplotlib.image.imread(png)
+        assert image.ndim == 3 and image.shape[0] > 300 and image.shape[1] > 300
+        assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+        assert not list(tmp_path.glob('*.tmp*'))
+        assert len(r['learned']) == 32 and len(r['heldout']) == 8
+        assert {p['sentence'] for p in r['heldout']} == {t.sentence for t in SPLIT.test}
+        assert all(1 <= p['rank'] <= 40 for p in r['heldout'])
+        assert 0.0 <= r['compositionality'] <= 1.0
+    comp, rand = reports['compositional'], reports['random']
+    # Additive structure plus 5% noise: R^2 ~ 1 - 0.05^2 / 2 ~ 0.999 (measured 0.9988); pure
+    # noise: expected (rank - 1) / (n - 1) = 11 / 31 ~ 0.35 (its chance figure), std ~ 0.06
+    # over 4 dimensions (measured 0.397).
+    assert comp['additive']['r2'] > 0.95
+    assert rand['additive']['r2'] < 0.7
+    assert rand['additive']['r2_chance'] == pytest.approx(11 / 31, abs=1e-3)
+    # Leave-one-out: with 5% noise every prediction lands by its own PB (the next PB is ~1.5
+    # away; measured 32/32); for noise, nearest-own is chance (1/32 each; measured 1/32).
+    assert comp['additive']['loo']['share'] > 0.9
+    assert rand['additive']['loo']['share'] < 0.5
+    assert comp['additive']['loo']['predictable'] == 32
+    rc, out, _ = run_cli(['analyse', 'pb', '--checkpoint', str(tmp_path / 'random.pt'),
+                          '--out', '', '--scenes', '1'], capsys)
+    assert rc == 0 and 'compositionality = ' in out and 'leave-one-out' in out
+
+
+def test_heldout_ranks_and_kernel_pca():
+    train, test = list(SPLIT.train), list(SPLIT.test)
+    cells = [Task(n, v) for v in SPLIT.verbs for n in SPLIT.nouns]
+    for comp in (True, False):
+        pbs = pb_rows(train + test, comp, 4, seed=1)
+        learned, inferred = pbs[:len(train)], pbs[len(train):]
+        fit = additive_fit(learned, train, list(SPLIT.verbs), list(SPLIT.nouns))
+        rows = heldout_scores(inferred, test, fit, cells, learned, train)
+        ranks = [r['rank'] for r in rows]
+        if comp:   # each held-out PB is its own additive sum + 5% noise: nearest its own
+            assert ranks == [1] * len(test), rows
+            assert max(r['relative_distance'] for r in rows) < 0.3
+        else:      # unrelated to the fit: rank 1 by chance (1/40 each), far from all 8
+            assert sum(r == 1 for r in ranks) <= 3, rows
+    loo = leave_one_out(learned, train, list(SPLIT.verbs), list(SPLIT.nouns))
+    assert loo['predictable'] == 32
+    # Linear kernel PCA is PCA: the same variance shares as the SVD of the centred PBs, and
+    # the training rows project onto their own points.
+    x = pb_rows(train, True, 4, seed=2)
+    pca = kernel_pca(x, 'linear')
+    s = np.linalg.svd(x - x.mean(0), compute_uv=False) ** 2
+    assert pca['explained'] == pytest.approx((s[:2] / s.sum()).tolist(), abs=1e-9)
+    assert pca['transform'](x) == pytest.approx(pca['points'], abs=1e-9)
+    rbf = kernel_pca(x, 'rbf')
+    assert rbf['gamma'] > 0 and rbf['transform'](x) == pytest.approx(rbf['points'], abs=1e-9)
+
+
+def test_checkpoints_that_cannot_be_analysed_are_named(tmp_path, capsys):
+    rc, _, err = run_cli(['analyse', 'pb', '--checkpoint', str(tmp_path / 'none.pt')], capsys)
+    assert rc == 2 and 'no checkpoint at' in err
+    path = checkpoint(tmp_path / 'nosplit.pt', True, split=False)
+    rc, _, err = run_cli(['analyse', 'pb', '--checkpoint', str(path), '--out', ''], capsys)
+    assert rc == 2 and 'records no data split' in err, err
+    path = checkpoint(tmp_path / 'nopb.pt', True, pb=False)
+    rc, _, err = run_cli(['analyse', 'pb', '--checkpoint', str(path), '--out', ''], capsys)
+    assert rc == 2 and 'holds no PBs' in err, err
+    (tmp_path / 'junk.pt').write_bytes(b'not a checkpoint')
+    rc, _, err = run_cli(['analyse', 'pb', '--checkpoint', str(tmp_path / 'junk.pt')], capsys)
+    assert rc == 2 and 'not a readable checkpoint' in err, err

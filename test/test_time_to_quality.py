@@ -1,0 +1,56 @@
+"""fep bench time-to-quality on a tiny problem: rows per evaluation, minutes apart, resume."""
+
+import json
+import time
+
+import pytest
+
+from fep_language_robot.bench_quality import (PLOT, ROWS, format_result, minutes_to, spread,
+                                              time_to_quality)
+from fep_sim_bridge.dataset import generate
+
+TINY = {'T': 10, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 2}
+CELLS = ['grasp red', 'move blue left']
+
+
+def test_minutes_to_target_and_spread():
+    rows = [{'train_minutes': 5.0, 'U-P': 0.9, 'T': 0.5},
+            {'train_minutes': 9.0, 'U-P': 0.75, 'T': 0.9},
+            {'train_minutes': 12.5, 'U-P': 0.8, 'T': 0.8}]
+    assert minutes_to(rows, 0.8) == 12.5      # both at once, not each on its own
+    assert minutes_to(rows, 0.5) == 5.0 and minutes_to(rows, 0.95) is None
+    assert spread(['d', 'a', 'c', 'b'], 2) == ['a', 'c'] and spread(['b', 'a'], 5) == ['a', 'b']
+
+
+@pytest.mark.timeout(600)
+def test_time_to_quality_evaluates_every_checkpoint_and_resumes(tmp_path):
+    bag = tmp_path / 'bag'
+    generate(bag, per_cell=1, cells=CELLS, grid='train', seed=0, T=TINY['T'], progress=False)
+    out = tmp_path / 'ttq'
+    lines = []
+    t = time.perf_counter()
+    r = time_to_quality(bag, out, overrides=TINY, split=None, epochs=2, every=1, cells=2,
+                        iterations=2, samples=1, progress=False, log=lines.append)
+    wall = (time.perf_counter() - t) / 60
+    rows = r['rows']
+    assert [x['epoch'] for x in rows] == [1, 2] and r['cells'] == ['grasp red .',
+                                                                   'move blue left .']
+    for x in rows:
+        assert 0.0 <= x['U-P'] <= 1.0 and 0.0 <= x['T'] <= 1.0 and x['eval_minutes'] > 0
+    # Training minutes exclude the evaluations: with them they make up the wall clock.
+    assert 0 < rows[0]['train_minutes'] <= rows[1]['train_minutes']
+    counted = rows[-1]['train_minutes'] + sum(x['eval_minutes'] for x in rows)
+    assert counted <= wall + 0.02 and rows[-1]['train_minutes'] < wall - 0.5 * sum(
+        x['eval_minutes'] for x in rows), (rows, wall)
+    assert [json.loads(x) for x in (out / ROWS).read_text().splitlines()] == rows
+    assert (out / PLOT).stat().st_size > 1000
+    assert any('epoch 2:' in x and 'not counted' in x for x in lines)
+    assert '| 2 |' in format_result(r) and r['machine']['cpu_capability']
+    # Resumed with more epochs: the run continues, the minutes go on from the last row.
+    again = time_to_quality(bag, out, epochs=3, every=1, cells=2, iterations=2, samples=1,
+                            progress=False, log=lines.append)
+    assert [x['epoch'] for x in again['rows']] == [1, 2, 3]
+    assert again['rows'][:2] == rows and again['rows'][2]['train_minutes'] > rows[1][
+        'train_minutes']
+    assert any('resuming at epoch 2' in x for x in lines)

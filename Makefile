@@ -10,7 +10,14 @@ SOURCES := $(shell find fep_language_robot fep_sim_bridge -name '*.py' -o -name 
 PYTEST_ARGS ?=
 DEMO_ARGS ?=
 
-.PHONY: test venv install clean lint demo
+# The interface package (the planner's action), built with plain cmake and installed into the venv.
+IFACE := interfaces/fep_interfaces
+IFACE_SOURCES := $(IFACE)/package.xml $(IFACE)/CMakeLists.txt $(wildcard $(IFACE)/action/*.action)
+IFACE_BUILD := $(VENV)/build/fep_interfaces
+PREFIX = $(abspath $(VENV))
+JOBS ?= 2
+
+.PHONY: test venv install interfaces clean lint demo
 
 # Dependencies: reinstalled only when the requirement files change (the stamp is older).
 $(VENV)/.deps: requirements.txt requirements-test.txt
@@ -29,16 +36,40 @@ $(VENV)/.installed: $(VENV)/.deps $(SOURCES)
 	rm -rf build *.egg-info
 	touch $@
 
-venv: $(VENV)/.installed
+# The interfaces: rebuilt only when their files (or the dependencies) change.  The wheels' cmake
+# exports name the Python they were built with (/opt/python/cp311-cp311): pointed at this venv's
+# Python include and numpy first.  The full cmake output goes to $(IFACE_BUILD).log.
+$(VENV)/.interfaces: $(VENV)/.deps $(IFACE_SOURCES)
+	@set -e; start=$$(date +%s); log=$(IFACE_BUILD).log; \
+	inc=$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["include"])'); \
+	np=$$($(PY) -c 'import numpy; print(numpy.get_include())'); \
+	fixed=$$(grep -rlF /opt/python/cp311-cp311/ $(VENV)/share/*/cmake || true); \
+	echo "fep_interfaces: cmake include paths of the ROS wheels -> $$inc, $$np ($$(echo $$fixed | wc -w) files)"; \
+	[ -z "$$fixed" ] || sed -i -e "s|/opt/python/cp311-cp311/include/python3.11|$$inc|g" \
+	  -e "s|/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include|$$np|g" $$fixed; \
+	rm -rf $(IFACE_BUILD); mkdir -p $(IFACE_BUILD); \
+	echo "fep_interfaces: cmake configure, build (-j$(JOBS)) and install into $(VENV) (log: $$log)"; \
+	{ AMENT_PREFIX_PATH=$(PREFIX) CMAKE_PREFIX_PATH=$(PREFIX) cmake -S $(IFACE) -B $(IFACE_BUILD) \
+	    -DCMAKE_INSTALL_PREFIX=$(PREFIX) -DPython3_EXECUTABLE=$(PREFIX)/bin/python \
+	    -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release \
+	  && cmake --build $(IFACE_BUILD) -j$(JOBS) && cmake --install $(IFACE_BUILD); } > $$log 2>&1 \
+	  || { tail -n 40 $$log; echo "fep_interfaces: build failed, see $$log"; exit 1; }; \
+	$(PY) -c 'from fep_interfaces.action import PlanSentence'; \
+	echo "fep_interfaces: installed in $$(( $$(date +%s) - start )) s"
+	touch $@
 
-test: $(VENV)/.installed
+interfaces: $(VENV)/.interfaces
+
+venv: $(VENV)/.installed $(VENV)/.interfaces
+
+test: $(VENV)/.installed $(VENV)/.interfaces
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # The closed loop: sim, planner and describer nodes, a few goals, a table and PNGs in runs/demo.
-demo: $(VENV)/.installed
+demo: $(VENV)/.installed $(VENV)/.interfaces
 	$(PY) -m fep_language_robot.cli demo $(DEMO_ARGS)
 
-lint: $(VENV)/.installed
+lint: $(VENV)/.installed $(VENV)/.interfaces
 	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
 
 clean:

@@ -12,6 +12,8 @@
   <maintainer email="maintainers@fep-language-robot.org">fep_language_robot maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- The planner's action (interfaces/fep_interfaces, in this repository). -->
+  <depend>fep_interfaces</depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

@@ -49,7 +49,11 @@ import torch
 
 from fep_language_robot.core.atomic import atomic_path
 from fep_language_robot.core.language import SentenceError, Task, decode, encode, parse
+from fep_language_robot.evaluate import observe_start
+from fep_language_robot.inference import Planner, default_checkpoint
+from fep_language_robot.model.compose import additive_fit
 from fep_language_robot.splits import GROUPS, make_split
+from fep_sim_bridge.sim import ArmSim
 
 KERNELS = ('linear', 'rbf')
 DEFAULT_KERNEL = 'linear'      # the paper's
@@ -116,58 +120,6 @@ def kernel_pca(x, kernel=DEFAULT_KERNEL, gamma=None, components=2):
     explained = (w[:components] / w.sum()).tolist() if w.sum() > 0 else [0.0] * components
     return {'points': points, 'explained': explained + [0.0] * (components - len(explained)),
             'gamma': None if kernel == 'linear' else float(gamma), 'transform': transform}
-
-
-def _design(tasks, verbs, nouns):
-    """Return the one-hot design (n, V + N) of verb and noun of each task."""
-    x = np.zeros((len(tasks), len(verbs) + len(nouns)))
-    for i, t in enumerate(tasks):
-        x[i, verbs.index(t.verb)] = 1.0
-        x[i, len(verbs) + nouns.index(t.noun)] = 1.0
-    return x
-
-
-def _estimable(tasks, verbs, nouns):
-    """Return a function (verb, noun) -> whether V[verb] + N[noun] is fixed by ``tasks``.
-
-    In a two-way additive model it is when verb and noun lie in one connected part of the
-    bipartite graph of the fitted cells (any verb joined to any noun it was fitted with).
-    """
-    parent = {}
-
-    def root(a):
-        while parent.setdefault(a, a) != a:
-            a = parent[a]
-        return a
-    for t in tasks:
-        parent[root(('v', t.verb))] = root(('n', t.noun))
-    seen = {('v', t.verb) for t in tasks} | {('n', t.noun) for t in tasks}
-    return lambda verb, noun: (('v', verb) in seen and ('n', noun) in seen
-                               and root(('v', verb)) == root(('n', noun)))
-
-
-def additive_fit(pbs, tasks, verbs, nouns):
-    """Fit ``PB ~ V[verb] + N[noun]`` by least squares; return a dict.
-
-    Keys: ``r2`` (1 - residual / total sum of squares around the mean PB), ``r2_chance`` (its
-    expected value for i.i.d. noise), ``predict(tasks)`` (the fitted sums; NaN rows for cells
-    the fit does not determine) and ``estimable(verb, noun)``.
-    """
-    y = np.asarray(pbs, dtype=np.float64)
-    x = _design(tasks, verbs, nouns)
-    coef, _, rank, _ = np.linalg.lstsq(x, y, rcond=None)
-    res = float(((y - x @ coef) ** 2).sum())
-    tot = float(((y - y.mean(0)) ** 2).sum())
-    estimable = _estimable(tasks, verbs, nouns)
-
-    def predict(cells):
-        out = _design(cells, verbs, nouns) @ coef
-        out[[not estimable(t.verb, t.noun) for t in cells]] = np.nan
-        return out
-    n = len(y)
-    return {'r2': 1.0 - res / tot if tot > 0 else 1.0,
-            'r2_chance': (rank - 1) / (n - 1) if n > 1 else 1.0,
-            'predict': predict, 'estimable': estimable}
 
 
 def leave_one_out(pbs, tasks, verbs, nouns):
@@ -284,8 +236,6 @@ def decode_pbs(model, pbs):
 
 def first_observations(tasks, scenes, seed, grid, log):
     """Return frames (n * scenes, H, W, 3) and joints of each task's first ``scenes`` scenes."""
-    from fep_language_robot.evaluate import observe_start
-    from fep_sim_bridge.sim import ArmSim
     sim = ArmSim()
     frames, joints = [], []
     try:
@@ -331,7 +281,6 @@ def analyse(checkpoint=None, out=DEFAULT_OUT, kernel=DEFAULT_KERNEL, gamma=None,
     ``out``: the figure's path (None: no figure).  Raises ``CheckpointError`` for a checkpoint
     that cannot be read, ``AnalyseError`` for one without a split or PBs.
     """
-    from fep_language_robot.inference import Planner, default_checkpoint
     if kernel not in KERNELS:
         raise AnalyseError(f'unknown kernel "{kernel}", expected one of {", ".join(KERNELS)}')
     if int(scenes) < 1:

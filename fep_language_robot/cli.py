@@ -205,6 +205,26 @@ def cmd_bench_time_to_quality(args):
     print(json.dumps(r) if args.json else format_result(r))
 
 
+def cmd_bench_compose(args):
+    """Train on 12 of 15 compositions; plan, execute and judge the 3 held out."""
+    from fep_language_robot.analyse import AnalyseError
+    from fep_language_robot.bench_compose import compose_bench, format_result
+    from fep_language_robot.data import DatasetError
+    from fep_language_robot.model.config import ConfigError, parse_overrides
+    from fep_language_robot.training.checks import TrainError
+    if args.epochs < 1 or args.scenes < 1 or args.per_cell < 1:
+        raise CliError('--epochs, --scenes and --per-cell must be at least 1')
+    try:
+        r = compose_bench(args.out, preset=args.preset, overrides=parse_overrides(args.set),
+                          epochs=args.epochs, seed=args.seed, per_cell=args.per_cell,
+                          scenes=args.scenes, starts=args.starts,
+                          describe=not args.no_describe,
+                          log=lambda text: print(text, file=sys.stderr, flush=True))
+    except (ConfigError, DatasetError, TrainError, AnalyseError, ValueError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r, default=str) if args.json else format_result(r))
+
+
 def cmd_evaluate(args):
     """Plan, execute and judge sentences in the simulator; describe the demonstrator's demos."""
     from fep_language_robot.evaluate import run_from_cli
@@ -281,9 +301,11 @@ def _planner_options(p):
 
     They set the planner only: the describer keeps its defaults, and ``--replay`` plans nothing.
     """
-    p.add_argument('--start', choices=('model', 'zero'),
-                   help='where A and PB start: model (default; the prior and the trained PBs) '
-                        'or zero (A = 0, PB = 0, the planner before issue 9)')
+    p.add_argument('--start', choices=('model', 'zero', 'compose', 'compose-only'),
+                   help='where A and PB start: model (default; the prior and the trained PBs), '
+                        'zero (A = 0, PB = 0, the earlier planner), compose (an unlearned '
+                        'sentence\'s PB from the verb + noun structure of the trained PBs, then '
+                        'fitted) or compose-only (that PB, not fitted)')
     p.add_argument('--patience', type=int, metavar='N',
                    help='stop a plan after N iterations without improvement (default 3; 0: '
                         'run every iteration)')
@@ -457,6 +479,29 @@ def build_parser():
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_time_to_quality)
 
+    p = bench.add_parser('compose', help='do unlearned compositions work? (a small problem)',
+                         description='Group C1 (5 nouns x grasp, move left, put on green): '
+                                     'train on its 12 training cells in shared scenes, then '
+                                     'plan, execute and judge its 3 held-out compositions in '
+                                     'new scenes of both grids, once per planner start, beside '
+                                     'the learned ones; describe them; the PB space. Resumes '
+                                     'OUT/run if it exists.')
+    p.add_argument('--out', default='runs/compose', help='folder of data, run and report')
+    p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--epochs', type=int, default=40, help='epochs (default 40)')
+    p.add_argument('--seed', type=int, default=0, help='data and run seed (default 0)')
+    p.add_argument('--per-cell', type=int, default=20,
+                   help='demos per training cell (default 20; read when OUT/data is made)')
+    p.add_argument('--scenes', type=int, default=3,
+                   help='new scenes per held-out cell and grid (default 3)')
+    p.add_argument('--starts', nargs='+', default=['model', 'compose', 'compose-only'],
+                   choices=('model', 'zero', 'compose', 'compose-only'),
+                   help='planner starts to compare on the held-out cells')
+    p.add_argument('--no-describe', action='store_true', help='plans only, no descriptions')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=cmd_bench_compose)
+
     p = sub.add_parser('evaluate', help='plan, execute and judge sentences in the simulator',
                        description='Lay out scenes, plan each sentence from the first '
                                    'observation, execute the plan in the simulator, apply the '
@@ -486,6 +531,17 @@ def build_parser():
     p.add_argument('--bags', nargs='+', metavar='BAG',
                    help='evaluate on the scenes of these recorded demos instead of new ones '
                         '(with --replay: replay these demos)')
+    p.add_argument('--describe-start', default='model',
+                   choices=('model', 'zero', 'compose', 'compose-only'),
+                   help='where the describer\'s candidate plans start (as --start; default '
+                        'model)')
+    p.add_argument('--perturb', default='none', choices=('none', 'cube', 'arm'),
+                   help='0.8 s into each execution, before the grasp: move the sentence\'s cube '
+                        '3-5 cm (cube) or push the arm joints 0.15 rad (arm); default none')
+    p.add_argument('--replan-every', type=int, default=0, metavar='K',
+                   help='also execute each plan replanning every K instants of 0.1 s from the '
+                        'observed past (5: 2 Hz), beside the open-loop execution (default 0: '
+                        'open loop only)')
     p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
     p.add_argument('--json', action='store_true', help='print the report as one JSON object')
     p.set_defaults(func=cmd_evaluate)

@@ -16,7 +16,10 @@ markers, its recording the reference):
    = mean squared error of the imagined frames 1..T-1 against the demonstrator's, pixels in
    [0, 1]; proprioceptive error = mean absolute error of the joints 1..T-1 normalised with the
    checkpoint's ranges; ``vp_error`` their sum.  Frame 0 is the observation in both, so it is
-   left out.
+   left out.  ``visual_error_arm`` and ``visual_error_cubes``: the same visual error on the
+   pixels where the arm (the cubes) is in the demonstrator's frame of each instant (the
+   simulator's segmentation mask, recorded with the demo by ``SegmentingRunner``); None for
+   the scenes of bags, which hold no mask.
 4. Description (unless ``describe`` is off): the ``Describer`` (``describe_method``, default
    ``'compare'``) infers the sentence of the demonstrator's sequence; accuracy is the share of
    exact matches.
@@ -24,6 +27,11 @@ markers, its recording the reference):
    seeds are shared by the sentences that fit the seed's first layout), the mean absolute
    difference of their normalised planned joints 1..T-1, beside the same figure of their demos:
    a plan that ignores the sentence has contrast 0.
+6. Failure analysis: a failed plan's scene row carries ``failure``, one of
+   ``success.FAILURE_TAGS`` (wrong object, wrong verb, wrong direction, wrong base, short,
+   nothing moved, swapped), and ``failure_reason``, from the scenes before and after its
+   execution (``success.failure_tag``; a plan that is not executable moved nothing); None for
+   a success.  The summaries count them per cell, per tag of cells and in all.
 
 Cells are tagged ``U-P`` (a sentence the checkpoint was trained on, at test positions), ``U-C``
 (a sentence it never saw) or ``T`` (a trained sentence at training positions, ``--grid
@@ -36,8 +44,9 @@ judged by the same test: the ceiling of any model trained on such data.  The dem
 demonstrator's of the cells and seeds as above, or those of ``--bags`` (read by the loader,
 which refuses bags of the old gripper semantics; each scene is laid out again from its
 markers).  Its errors compare what the replay did (the camera frame and joint state at the T
-instants of the execution) with the demo; there is no description.  Tags are the checkpoint's
-when one is given, else ``demo``.
+instants of the execution) with the demo, its failure tags come from the scenes before and
+after the replay; there is no description.  Cell tags are the checkpoint's when one is given,
+else ``demo``.
 """
 
 import itertools
@@ -49,6 +58,7 @@ import time
 import numpy as np
 
 from fep_language_robot.checkpoint import CheckpointError
+from fep_language_robot.closed_loop import PERTURBATIONS, execute_closed_loop
 from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.episode import DATA_RATE_HZ, DEFAULT_T, GRIDS
 from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
@@ -59,12 +69,39 @@ from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, 
                                           Describer, Planner, default_checkpoint)
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
-from fep_sim_bridge.success import judge, task_goal
+from fep_sim_bridge.success import FAILURE_TAGS, failure_tag, judge, task_goal
 
 # Scenes tried per cell beyond ``per_cell`` when demonstrator demos fail.
 MAX_EXTRA_SCENES = 10
 DEFAULT_BATCH = 8
 TAGS = ('U-P', 'U-C', 'T')
+MASK_TOPIC = '/camera/segmentation'
+PARTS = ('arm', 'cubes')
+
+
+class SegmentingRunner(DemoRunner):
+    """A ``DemoRunner`` that also records, with every camera frame, the frame's part masks.
+
+    Each rendered tick adds ``(MASK_TOPIC, t_ns, 'mask', {'arm', 'cubes'})`` (boolean (H, W)
+    masks, ``ArmSim.part_masks``) at the frame's time; the rest of the demo is unchanged (the
+    segmentation render does not step the simulation).  Not for ``write_messages``.
+    """
+
+    def _tick(self, out, t_ns, last_scene):
+        last_scene = super()._tick(out, t_ns, last_scene)
+        if self.render:
+            out.append((MASK_TOPIC, t_ns, 'mask', self.sim.part_masks()))
+        return last_scene
+
+
+def _pick(messages, topic, T):
+    """Return the payloads of ``topic`` at the T instants of the episode (the loader's rule)."""
+    marks = [(t, json.loads(p)) for tp, t, kind, p in messages if tp == '/task/episode']
+    t0 = next(t for t, m in marks if m['phase'] == 'start')
+    t1 = next(t for t, m in marks if m['phase'] == 'end')
+    rows = [(t, p) for tp, t, kind, p in messages if tp == topic]
+    _, idx = resample([t for t, _ in rows], t0, t1, T)
+    return [rows[i][1] for i in idx]
 
 
 def resample_demo(messages, T):
@@ -74,17 +111,42 @@ def resample_demo(messages, T):
     the nearest frame and joint state recorded between the markers are taken (the loader's
     rule).
     """
-    marks = [(t, json.loads(p)) for topic, t, kind, p in messages if topic == '/task/episode']
-    t0 = next(t for t, m in marks if m['phase'] == 'start')
-    t1 = next(t for t, m in marks if m['phase'] == 'end')
-
-    def pick(topic):
-        rows = [(t, p) for tp, t, kind, p in messages if tp == topic]
-        _, idx = resample([t for t, _ in rows], t0, t1, T)
-        return [rows[i][1] for i in idx]
-    frames = np.stack(pick('/camera/image_raw'))
-    joints = np.stack([q for q, _ in pick('/joint_states')])
+    frames = np.stack(_pick(messages, '/camera/image_raw', T))
+    joints = np.stack([q for q, _ in _pick(messages, '/joint_states', T)])
     return frames, joints
+
+
+def resample_masks(messages, T):
+    """Return {'arm', 'cubes'}: (T, H, W) bool masks of the frames ``resample_demo`` takes.
+
+    None when the demo holds no masks (not run by a ``SegmentingRunner``).  The masks are
+    recorded at the frames' times, so the same rule picks the same instants.
+    """
+    if not any(topic == MASK_TOPIC for topic, *_ in messages):
+        return None
+    masks = _pick(messages, MASK_TOPIC, T)
+    return {part: np.stack([m[part] for m in masks]) for part in PARTS}
+
+
+def visual_error(frames, reference, mask=None):
+    """Return the MSE (pixels in [0, 1]) of uint8 frames (T, H, W, 3) against ``reference``.
+
+    Frames 1..T-1 only (frame 0 is the observation).  ``mask`` ((T, H, W) bool): only the
+    pixels where it is set in each frame count; None if it sets none of frames 1..T-1.
+    """
+    sq = (frames[1:] / 255.0 - reference[1:] / 255.0) ** 2
+    if mask is None:
+        return float(np.mean(sq))
+    m = np.asarray(mask[1:], dtype=bool)
+    if not m.any():
+        return None
+    return float(sq[m].mean())
+
+
+def part_errors(frames, reference, masks):
+    """Return {visual_error_arm, visual_error_cubes} (None each without ``masks``)."""
+    return {f'visual_error_{part}': None if masks is None
+            else visual_error(frames, reference, masks[part]) for part in PARTS}
 
 
 def start_scene(messages):
@@ -202,7 +264,7 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
     if checkpoint is not None:
         model = Planner(os.fspath(checkpoint), device='cpu')
         T, ranges, trained = model.T, model.joint_ranges, set(model.sentences)
-    runner = DemoRunner(T)
+    runner = SegmentingRunner(T)
     try:
         if bags:
             scenes = bag_scenes(runner, bags, T)
@@ -212,10 +274,13 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
             raise ValueError('no scenes to replay: every demonstrator demo failed')
         for k, c in enumerate(scenes):
             observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
+            before = runner.sim.scene()
             ok, reason, frames, joints = replay(runner.sim, c['joints'], c['goal'],
                                                 1.0 / DATA_RATE_HZ)
+            tag, why = failure_tag(c['goal'], before, runner.sim.scene())
             c.update(success=bool(ok), reason=reason, replay_frames=frames,
-                     replay_joints=joints)
+                     replay_joints=joints, failure=None if ok else tag,
+                     failure_reason=None if ok else why)
             if not ok:
                 say(f'{c["sentence"]} seed {c["seed"]} ({c["grid"]}): replay failed: {reason}')
             if (k + 1) % 10 == 0:
@@ -228,14 +293,16 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
     for c in scenes:
         row = {'sentence': c['sentence'], 'seed': c['seed'], 'grid': c['grid'],
                'tag': 'demo' if trained is None else tag_of(c['sentence'], trained, c['grid']),
-               'success': c['success'], 'reason': c['reason'], 'visual_error': None,
+               'success': c['success'], 'reason': c['reason'], 'failure': c['failure'],
+               'failure_reason': c['failure_reason'], 'visual_error': None,
+               'visual_error_arm': None, 'visual_error_cubes': None,
                'proprio_error': None, 'vp_error': None, 'plan_loss': None, 'plan_seconds': 0.0,
                'described': None, 'described_ok': None, 'confidence': None}
         if c['replay_frames'] is not None:
-            vis = float(np.mean((c['replay_frames'][1:] / 255.0
-                                 - c['frames'][1:] / 255.0) ** 2))
+            vis = visual_error(c['replay_frames'], c['frames'])
             prop = proprio_error(c['replay_joints'], c['joints'], ranges)
-            row.update(visual_error=vis, proprio_error=prop, vp_error=vis + prop)
+            row.update(visual_error=vis, proprio_error=prop, vp_error=vis + prop,
+                       **part_errors(c['replay_frames'], c['frames'], c.get('masks')))
         rows.append(row)
     grids = sorted({c['grid'] for c in scenes})
     return {'checkpoint': 'replay of the demos' + (f' of {", ".join(map(str, bags))}'
@@ -243,8 +310,8 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
             'replay': True, 'grid': ', '.join(grids), 'seed': int(seed),
             'per_cell': int(per_cell), 'iterations': 0, 'samples': 0, 'device': 'cpu',
             'split': None, 'T': int(T), 'cells': summarise(rows, key='sentence'),
-            'tags': summarise(rows, key='tag'), 'scenes': rows,
-            'success': float(np.mean([r['success'] for r in rows])),
+            'tags': summarise(rows, key='tag'), 'failures': count_failures(rows),
+            'scenes': rows, 'success': float(np.mean([r['success'] for r in rows])),
             'seconds': round(time.perf_counter() - started, 2)}
 
 
@@ -252,7 +319,8 @@ def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
     """Run the demonstrator's demos of ``tasks``: ``per_cell`` successful scenes each.
 
     Return scenes (sentence, seed, grid, frames, joints resampled to T, goal, frame0,
-    q0); a scene whose demo fails is replaced by the next seed.
+    q0, masks: ``resample_masks``, None unless ``runner`` is a ``SegmentingRunner``); a scene
+    whose demo fails is replaced by the next seed.
     """
     scenes = []
     for task in tasks:
@@ -270,7 +338,8 @@ def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
             frame0, q0 = observe_start(runner.sim, task.sentence, s, grid)
             scenes.append({'sentence': task.sentence, 'seed': s, 'grid': grid,
                            'frames': frames, 'joints': joints, 'goal': goal,
-                           'frame0': frame0, 'q0': q0})
+                           'frame0': frame0, 'q0': q0,
+                           'masks': resample_masks(messages, T)})
             kept += 1
     return scenes
 
@@ -285,16 +354,25 @@ def tag_of(sentence, trained, grid):
 def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, iterations=None,
              samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
              describe_method=DEFAULT_DESCRIBE, start=DEFAULT_START, patience=DEFAULT_PATIENCE,
-             lr=DEFAULT_LR, log=None):
+             lr=DEFAULT_LR, log=None, perturb='none', replan_every=0,
+             describe_start=DEFAULT_START):
     """Run the evaluation (see the module docstring); return the report as a dict.
 
     ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
-    ``start``, ``patience``, ``lr``: the planner's settings (``inference.Planner``).
+    ``start``, ``patience``, ``lr``: the planner's settings (``inference.Planner``);
+    ``describe_start``: where the describer's candidate plans start (its ``start``).
+    ``perturb`` (``closed_loop.PERTURBATIONS``): a perturbation during each execution;
+    ``replan_every`` k > 0: each plan is executed a second time, from the same start with the
+    same perturbation, replanning every k instants (``closed_loop.execute_closed_loop``);
+    ``success`` stays the open-loop execution's, ``success_replan`` is the second's.
     """
     if grid not in GRIDS:
         raise ValueError(f'unknown grid "{grid}", expected one of {", ".join(GRIDS)}')
     if int(per_cell) < 1:
         raise ValueError(f'--per-cell must be at least 1, got {per_cell}')
+    if perturb not in PERTURBATIONS or int(replan_every) < 0:
+        raise ValueError(f'--perturb must be one of {", ".join(PERTURBATIONS)} and '
+                         f'--replan-every >= 0, got {perturb!r} and {replan_every}')
     tasks = cell_tasks(cells)
     path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
     opts = dict(device=device, iterations=iterations or DEFAULT_ITERATIONS,
@@ -302,11 +380,11 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     planner = Planner(path, start=start, patience=patience, lr=lr, **opts)
     describer = Describer(model=planner.model, joint_ranges=planner.joint_ranges,
                           sentences=planner.sentences, table=planner.table,
-                          method=describe_method, **opts)
+                          method=describe_method, start=describe_start, **opts)
     trained = set(planner.sentences)
     say = log or (lambda text: None)
     started = time.perf_counter()
-    runner = DemoRunner(planner.T)
+    runner = SegmentingRunner(planner.T)
     try:
         # 1. Reference demos and first observations.
         if bags:
@@ -324,8 +402,24 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                                  np.stack([c['q0'] for c in chunk]))
             for c, plan in zip(chunk, plans):
                 observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
-                ok, reason = execute(runner.sim, plan, c['goal'])
-                c.update(plan=plan, success=bool(ok), reason=reason)
+                before = runner.sim.scene()
+                if perturb == 'none':
+                    ok, reason = execute(runner.sim, plan, c['goal'])
+                else:
+                    r = execute_closed_loop(runner.sim, planner, plan, perturb, 0, c['seed'])
+                    ok, reason = r['success'], r['reason']
+                    c['perturbation'] = r['perturbation']
+                tag, why = failure_tag(c['goal'], before, runner.sim.scene())
+                if replan_every:
+                    observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
+                    r = execute_closed_loop(runner.sim, planner, plan, perturb,
+                                            int(replan_every), c['seed'])
+                    c.update(success_replan=r['success'], reason_replan=r['reason'],
+                             replans=r['replans'], replan_seconds=(
+                                 float(np.mean(r['cycle_seconds'])) if r['cycle_seconds']
+                                 else None))
+                c.update(plan=plan, success=bool(ok), reason=reason,
+                         failure=None if ok else tag, failure_reason=None if ok else why)
         # 3. Descriptions of the demonstrator's sequences.
         for i in range(0, len(scenes) if describe else 0, int(batch)):
             chunk = scenes[i:i + int(batch)]
@@ -340,12 +434,19 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     rows = []
     for c in scenes:
         plan, d = c['plan'], c.get('description')
-        vis = float(np.mean((plan.frames[1:] / 255.0 - c['frames'][1:] / 255.0) ** 2))
+        vis = visual_error(plan.frames, c['frames'])
         prop = proprio_error(plan.joints, c['joints'], ranges)
         rows.append({'sentence': c['sentence'], 'seed': c['seed'],
                      'tag': tag_of(c['sentence'], trained, c['grid']),
-                     'success': c['success'],
-                     'reason': c['reason'], 'visual_error': vis, 'proprio_error': prop,
+                     'success': c['success'], 'reason': c['reason'],
+                     'failure': c['failure'], 'failure_reason': c['failure_reason'],
+                     'perturbation': c.get('perturbation'),
+                     'success_replan': c.get('success_replan'),
+                     'reason_replan': c.get('reason_replan'), 'replans': c.get('replans'),
+                     'replan_seconds': c.get('replan_seconds'),
+                     'visual_error': vis,
+                     **part_errors(plan.frames, c['frames'], c.get('masks')),
+                     'proprio_error': prop,
                      'vp_error': vis + prop, 'plan_loss': plan.loss,
                      'plan_seconds': plan.seconds,
                      'described': d and d.sentence,
@@ -361,7 +462,8 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                         'lr': planner.lr},
             'device': str(planner.device), 'split': planner.split,
             'cells': summarise(rows, key='sentence'), 'tags': summarise(rows, key='tag'),
-            'contrast': contrast(scenes, ranges), 'scenes': rows,
+            'failures': count_failures(rows), 'contrast': contrast(scenes, ranges),
+            'scenes': rows, 'perturb': perturb, 'replan_every': int(replan_every),
             'seconds': round(time.perf_counter() - started, 2)}
 
 
@@ -379,22 +481,34 @@ def contrast(scenes, ranges):
             'demos': float(np.mean(demos)) if pairs else None}
 
 
+def count_failures(rows):
+    """Return {failure tag: number of rows}, every tag of ``FAILURE_TAGS`` (0 included)."""
+    return {t: sum(r.get('failure') == t for r in rows) for t in FAILURE_TAGS}
+
+
 def summarise(rows, key):
-    """Average the per-scene rows grouped by ``key`` (sentence or tag), in first-seen order."""
+    """Average the per-scene rows grouped by ``key`` (sentence or tag), in first-seen order.
+
+    ``failures``: the failure tags of the group counted (``count_failures``).
+    """
     groups = {}
     for r in rows:
         groups.setdefault(r[key], []).append(r)
     out = []
 
     def mean(rs, name):
-        values = [r[name] for r in rs if r[name] is not None]
+        values = [r.get(name) for r in rs if r.get(name) is not None]
         return float(np.mean(values)) if values else None
     for name, rs in groups.items():
         out.append({key: name, 'tag': rs[0]['tag'], 'n': len(rs),
                     'success': mean(rs, 'success'), 'visual_error': mean(rs, 'visual_error'),
+                    'visual_error_arm': mean(rs, 'visual_error_arm'),
+                    'visual_error_cubes': mean(rs, 'visual_error_cubes'),
                     'proprio_error': mean(rs, 'proprio_error'), 'vp_error': mean(rs, 'vp_error'),
                     'description_accuracy': mean(rs, 'described_ok'),
-                    'plan_seconds': mean(rs, 'plan_seconds')})
+                    'plan_seconds': mean(rs, 'plan_seconds'), 'failures': count_failures(rs),
+                    'success_replan': mean(rs, 'success_replan'),
+                    'replan_seconds': mean(rs, 'replan_seconds')})
     return out
 
 
@@ -403,9 +517,13 @@ def _cell(value, spec):
 
 
 def markdown(report):
-    """Return the report as a Markdown table: one row per cell, then one per tag."""
-    head = ('| cell | tag | n | success | visual error | proprio error | vis + prop '
-            '| description | plan s |')
+    """Return the report as Markdown: a row per cell, then per tag; the failures counted.
+
+    The visual error also on the arm's and the cubes' pixels (``-`` without masks); after the
+    table the failure tags per tag of cells and in all, and the failed scenes one a line.
+    """
+    head = ('| cell | tag | n | success | visual error | visual arm | visual cubes '
+            '| proprio error | vis + prop | description | plan s |')
     if report.get('replay'):
         title = (f'`fep evaluate --replay`: {report["checkpoint"]} (the ceiling of a model '
                  f'trained on them) on the {report["grid"]} grid, seed {report["seed"]}, '
@@ -419,14 +537,45 @@ def markdown(report):
                                 for t in report['tags']]:
         lines.append(f'| {r["sentence"]} | {r["tag"]} | {r["n"]} | {r["success"]:.2f} '
                      f'| {_cell(r["visual_error"], ".4f")} '
+                     f'| {_cell(r.get("visual_error_arm"), ".4f")} '
+                     f'| {_cell(r.get("visual_error_cubes"), ".4f")} '
                      f'| {_cell(r["proprio_error"], ".4f")} | {_cell(r["vp_error"], ".4f")} '
                      f'| {_cell(r["description_accuracy"], ".2f")} '
                      f'| {r["plan_seconds"]:.1f} |')
+    if report.get('replan_every'):
+        lines += ['', f'Perturbation: {report["perturb"]}; open loop against replanning every '
+                      f'{report["replan_every"]} instants ({report["replan_every"] / 10:g} s), '
+                      'the same scenes and plans:', '',
+                  '| group | n | open loop | replanning | s per replan |', '|---|---|---|---|---|']
+        for t in report['tags']:
+            lines.append(f'| {t["tag"]} | {t["n"]} | {t["success"]:.2f} | '
+                         f'{_cell(t["success_replan"], ".2f")} | '
+                         f'{_cell(t["replan_seconds"], ".2f")} |')
+    elif report.get('perturb', 'none') != 'none':
+        lines += ['', f'Perturbation: {report["perturb"]} (open loop).']
     c = report.get('contrast')
     if c and c['pairs']:
         lines += ['', f'Plan contrast (two sentences, one first frame; {c["pairs"]} pairs): '
                       f'{c["plans"]:.4f} (demos {c["demos"]:.4f}).']
-    return '\n'.join(lines) + '\n'
+    return '\n'.join(lines + _failure_lines(report)) + '\n'
+
+
+def _failure_lines(report):
+    """Return the Markdown lines of the failure tags: counts per tag of cells, failed scenes."""
+    failed = [s for s in report['scenes'] if not s['success']]
+    if not failed:
+        return ['', 'Failures: none.']
+    groups = [t for t in report['tags'] if 'failures' in t]
+    head = '| failure | ' + ' | '.join(t['tag'] for t in groups) + ' | all |'
+    lines = ['', f'Failures ({len(failed)} of {len(report["scenes"])} scenes, '
+                 '`success.failure_tag`):', '', head, '|---' * (head.count('|') - 1) + '|']
+    for name in FAILURE_TAGS:
+        lines.append(f'| {name} | ' + ' | '.join(str(t['failures'][name]) for t in groups)
+                     + f' | {report["failures"][name]} |')
+    lines.append('')
+    lines += [f'- {s["sentence"]} seed {s["seed"]} ({s["tag"]}): **{s["failure"]}**, '
+              f'{s["failure_reason"]}' for s in failed]
+    return lines
 
 
 def _settings(report):
@@ -441,9 +590,8 @@ def _settings(report):
 def run_from_cli(args, error):
     """Run ``fep evaluate`` from parsed arguments; raise ``error`` for user errors."""
 
-    def log(text):
-        if not args.json:
-            print(text, file=sys.stderr, flush=True)
+    def log(text):      # progress on stderr, with --json too (stdout holds only the report)
+        print(text, file=sys.stderr, flush=True)
     try:
         if args.replay:
             report = evaluate_replay(args.checkpoint, cells=args.cells, grid=args.grid,
@@ -455,7 +603,9 @@ def run_from_cli(args, error):
                               iterations=args.iterations, samples=args.samples,
                               device=args.device, batch=args.batch,
                               describe=not args.no_describe, bags=args.bags, log=log,
-                              describe_method=args.describe_method,
+                              describe_method=args.describe_method, perturb=args.perturb,
+                              describe_start=args.describe_start,
+                              replan_every=args.replan_every,
                               **{k: getattr(args, k) for k in ('start', 'patience', 'lr')
                                  if getattr(args, k) is not None})
     except (CheckpointError, SentenceError, ValueError) as e:

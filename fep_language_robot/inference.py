@@ -50,6 +50,11 @@ Where the variables start (``start``):
   ``language_weight * L_S(PB) + k * |PB-tilde - PB|^2`` with PB-tilde held fixed (``PB_STEPS``
   Adam steps of the 5-word language LSTM; the best PB of each goal is kept).  A description's
   PB starts at the mean PB-tilde (the minimiser of its binding term; no sentence is known).
+- ``'compose'``: as ``'model'``, but a sentence the model was not trained on starts its PB
+  where the word-wise structure of the trained PBs puts it (``model.compose.additive_fit``:
+  ``V[verb] + N[noun]`` fitted by least squares on the trained sentences' PBs; zeros where the
+  fit does not determine the cell), then the same PB-only fit.  ``'compose-only'``: the same
+  start without the PB-only fit for such sentences (their PB stays at the prediction).
 - ``'zero'``: A = 0 (posterior mean 0), A_sigma = the checkpoint's ``a_sigma_init``, PB = 0.
 
 Stopping (``patience``): a sequence stops once its best loss has not improved by more than
@@ -74,9 +79,10 @@ from fep_language_robot.core.language import (ALL_TASKS, VOCAB, SentenceError, d
                                               parse)
 from fep_language_robot.device import pick_device
 from fep_language_robot.model import loss as L
+from fep_language_robot.model.compose import additive_fit
 from fep_language_robot.model.network import to_model_frames, to_uint8_frames
 
-__all__ = ['CheckpointError', 'Plan', 'Planner', 'Description', 'Describer',
+__all__ = ['CheckpointError', 'Plan', 'PlanCancelled', 'Planner', 'Description', 'Describer',
            'default_checkpoint', 'SentenceError']
 
 DEFAULT_ITERATIONS = 50
@@ -87,9 +93,11 @@ DEFAULT_LR = 0.1
 # Where A and PB start and when the loop stops (see the module doc); measured by the quality
 # check of ``fep bench plan --quality`` (README, "fep bench plan").
 DEFAULT_START = 'model'
-STARTS = ('model', 'zero')
+STARTS = ('model', 'zero', 'compose', 'compose-only')
 DEFAULT_PATIENCE = 3
 DEFAULT_TOL = 1e-3
+# Iterations of one replanning cycle (warm-started from the plan being executed).
+DEFAULT_REPLAN_ITERATIONS = 3
 # How a Describer infers the sentence (see the module doc); candidates listed in a ranking.
 DESCRIBE_METHODS = ('compare', 'pb')
 DEFAULT_DESCRIBE = 'compare'
@@ -103,6 +111,17 @@ PB_LR = 0.1
 DEFAULT_CPU_THREADS = 1
 CHECKPOINT_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'pretrained',
                                'checkpoint.pt')
+
+
+class PlanCancelled(Exception):
+    """``Planner.plan`` stopped early because its ``should_stop()`` said so; no plan is made.
+
+    ``iterations``: the planning iterations done before the stop (0: stopped before the first).
+    """
+
+    def __init__(self, iterations):
+        self.iterations = int(iterations)
+        super().__init__(f'planning stopped after {self.iterations} iterations')
 
 
 def default_checkpoint():
@@ -125,6 +144,9 @@ class Plan:
     seconds: float
     best_iteration: int = 0                         # 0-based iteration of the best L^g
     history: list = field(default_factory=list)     # L^g of every iteration
+    # The best (a_mu (S, z), a_sigma (S, z), pb (pb_dim,)), CPU tensors: a replan starts here.
+    latents: tuple = None
+    observed: int = 1       # leading points that were observed (1: the start; replans: k)
 
 
 @dataclass
@@ -201,6 +223,7 @@ class _Inference:
         self.sentences = tuple(sentences)       # the sentences it was trained on
         self.table = table                      # the training table (A, PB rows), if any
         self.trained_pb = _sentence_means(table, sentences, self.device)
+        self.composed = _composer(self.trained_pb)
         self.joint_names = tuple(JOINT_NAMES)
         self.T = int(self.cfg.T)
         self.image_size = int(self.cfg.image_size)
@@ -315,8 +338,16 @@ class _Inference:
         if self.start == 'zero':
             return a_mu, a_sigma, pb
         cfg = self.cfg
-        pb = torch.stack([self.trained_pb.get(t.sentence, pb[i].detach())
-                          for i, t in enumerate(tasks)])
+        composing = self.start in ('compose', 'compose-only')
+        starts = []
+        for i, t in enumerate(tasks):
+            if t.sentence in self.trained_pb:
+                starts.append(self.trained_pb[t.sentence])
+            elif composing and self.composed(t) is not None:
+                starts.append(self.composed(t))
+            else:
+                starts.append(pb[i].detach())
+        pb = torch.stack(starts)
         a_mu, a_sigma, pb_tilde = self._prior_start(
             lambda m, s: self.model.rollout(m, s, pb, x0[:, None], j0[:, None], sample=False),
             a_mu.detach(), a_sigma.detach())
@@ -333,6 +364,10 @@ class _Inference:
             opt.zero_grad(set_to_none=True)
             loss.sum().backward()
             opt.step()
+        if self.start == 'compose-only':    # an unlearned sentence keeps its composed PB
+            keep = torch.tensor([t.sentence not in self.trained_pb for t in tasks],
+                                device=self.device)
+            best_pb = torch.where(keep[:, None], torch.stack(starts), best_pb)
         return a_mu, a_sigma, best_pb.detach()
 
     def _mean_over_samples(self, per_row):
@@ -349,6 +384,32 @@ def _sentence_means(table, sentences, device):
     for i, sentence in enumerate(sentences):
         rows.setdefault(sentence, []).append(i)
     return {s: pbs[idx].mean(0).to(device) for s, idx in rows.items()}
+
+
+def _composer(trained_pb):
+    """Return ``task -> PB`` (tensor) of ``V[verb] + N[noun]`` fitted to ``trained_pb``.
+
+    None for a task whose verb and noun the trained sentences do not determine (or with fewer
+    than two trained sentences).
+    """
+    if len(trained_pb) < 2:
+        return lambda task: None
+    tasks = [parse(s) for s in trained_pb]
+    verbs = sorted({t.verb for t in tasks})
+    nouns = sorted({t.noun for t in tasks})
+    pbs = torch.stack(list(trained_pb.values()))
+    fit = additive_fit(pbs.cpu().double().numpy(), tasks, verbs, nouns)
+    cache = {}
+
+    def composed(task):
+        if task.sentence not in cache:
+            ok = (task.verb in verbs and task.noun in nouns
+                  and fit['estimable'](task.verb, task.noun))
+            cache[task.sentence] = (torch.as_tensor(fit['predict']([task])[0],
+                                                    dtype=pbs.dtype, device=pbs.device)
+                                    if ok else None)
+        return cache[task.sentence]
+    return composed
 
 
 def _load(path, device):
@@ -391,13 +452,16 @@ class Planner(_Inference):
     and ``sentences``, a training table and its sentences, then give the trained PBs).
     """
 
-    def plan(self, goals, frames0, joints0, progress=None):
+    def plan(self, goals, frames0, joints0, progress=None, should_stop=None):
         """Return one ``Plan`` per goal, planned together in one batch.
 
         ``goals``: sentences (str or Task); ``frames0``: uint8 (B, H, W, 3) RGB at the start;
         ``joints0``: (B, J) radians/metres in ``JOINT_NAMES`` order.  ``progress(iteration,
         iterations, best_losses)`` is called after every iteration.  Bad sentences raise
-        ``SentenceError`` before any work.
+        ``SentenceError`` before any work.  ``should_stop()`` (a cooperative stop, e.g. a
+        cancel request from another thread) is asked before the first iteration and after each
+        one (after ``progress``); when it returns true, planning ends there and
+        ``PlanCancelled`` is raised (no plan: the batch is abandoned).
         """
         if isinstance(goals, str):
             goals = [goals]
@@ -422,8 +486,15 @@ class Planner(_Inference):
             terms = L.goal_free_energy(cfg, out, words_k, pb, self._mean_over_samples)
             return terms.pop('total'), terms
 
+        def step(iteration, iterations, best_losses):
+            if progress is not None:
+                progress(iteration, iterations, best_losses)
+            if should_stop is not None and should_stop():
+                raise PlanCancelled(iteration)
+        if should_stop is not None and should_stop():
+            raise PlanCancelled(0)
         (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
-            self._goal_start(tasks, x0, j0, words), goal_loss, progress)
+            self._goal_start(tasks, x0, j0, words), goal_loss, step)
         with torch.no_grad():
             out = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None], sample=False)
         # Decoded joints lie inside the checkpoint's ranges; the clip to the hardware limits
@@ -438,8 +509,64 @@ class Planner(_Inference):
                      dt=self.dt, loss=float(losses[i]),
                      terms={key: float(v[i]) for key, v in terms.items()},
                      iterations=len(hist[i]), seconds=seconds,
-                     best_iteration=int(best_iter[i]), history=hist[i])
+                     best_iteration=int(best_iter[i]), history=hist[i],
+                     latents=(a_mu[i].cpu(), a_sigma[i].cpu(), pb[i].cpu()))
                 for i, t in enumerate(tasks)]
+
+    def replan(self, plan, frames, joints, iterations=DEFAULT_REPLAN_ITERATIONS, progress=None):
+        """Plan the rest of ``plan`` from what was observed while it executed; return a Plan.
+
+        ``frames``: uint8 (k, H, W, 3) and ``joints`` (k, J): the camera and the joint state at
+        the plan's instants 0..k-1 (k - 1 of its steps executed, 2 <= k <= T - 2).  Minimises the
+        replanning free energy (``loss.replan_free_energy``: the observed past's vision and
+        joint errors, the goal's language, binding and KL) over A and PB, warm-started from
+        ``plan.latents``, for ``iterations`` iterations (patience as the planner's), with the
+        rollout fed the observed past (``Model.rollout`` with K = k).  The new Plan has T
+        points: rows 0..k-1 the observations, rows k.. the new remainder, which starts one
+        ``dt`` after the last observation; ``observed`` = k.
+        """
+        if plan.latents is None:
+            raise ValueError('replan needs a Plan made by Planner.plan or replan (latents)')
+        task = parse(plan.sentence)
+        rgb, x = self._frames(frames)
+        q, j = self._joints(joints)
+        k_obs = len(rgb)
+        if (rgb.ndim != 4 or not 2 <= k_obs < self.cfg.steps
+                or q.shape != (k_obs, len(JOINT_NAMES))):
+            raise ValueError(f'replan needs 2 .. {self.cfg.steps - 1} observed frames '
+                             f'(k, H, W, 3) and joints (k, J), got {np.shape(frames)} and '
+                             f'{np.shape(joints)}')
+        started = time.perf_counter()
+        cfg, k = self.cfg, self.samples
+        words_k = torch.as_tensor(encode(task), device=self.device)[None].repeat(k, 1)
+        frames_k = x[None].repeat_interleave(k, 0)
+        joints_k = j[None].repeat_interleave(k, 0)
+        past_codes = self.model.proprio.code.encode(joints_k[:, 1:])
+
+        def replan_loss(a_mu, a_sigma, pb, eps):
+            out = self.model.rollout(a_mu, a_sigma, pb, frames_k, joints_k, eps=eps)
+            terms = L.replan_free_energy(cfg, out, words_k, pb, frames_k[:, 1:], past_codes,
+                                         self._mean_over_samples)
+            return terms.pop('total'), terms
+
+        start = tuple(v[None].to(self.device) for v in plan.latents)
+        saved, self.iterations = self.iterations, max(1, int(iterations))
+        try:
+            (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
+                start, replan_loss, progress)
+        finally:
+            self.iterations = saved
+        with torch.no_grad():
+            out = self.model.rollout(a_mu, a_sigma, pb, x[None], j[None], sample=False)
+        future = np.clip(denormalise(out.joints[0, k_obs - 1:].double().cpu().numpy(),
+                                     self.joint_ranges), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        imagined = to_uint8_frames(out.frames[0, k_obs - 1:]).movedim(-3, -1).cpu().numpy()
+        return Plan(sentence=task.sentence, joints=np.concatenate([q, future]),
+                    frames=np.concatenate([rgb, imagined]), dt=self.dt, loss=float(losses[0]),
+                    terms={key: float(v[0]) for key, v in terms.items()},
+                    iterations=len(hist[0]), seconds=time.perf_counter() - started,
+                    best_iteration=int(best_iter[0]), history=hist[0],
+                    latents=(a_mu[0].cpu(), a_sigma[0].cpu(), pb[0].cpu()), observed=k_obs)
 
 
 class Describer(_Inference):
@@ -548,7 +675,7 @@ class Describer(_Inference):
             return terms.pop('total'), terms
 
         start = self._variables(n)
-        if self.start == 'model':
+        if self.start != 'zero':
             a_mu, a_sigma, pb_tilde = self._prior_start(
                 lambda m, s: self.model.rollout(m, s, start[2], x, j, obs_ratio=self.obs_ratio,
                                                 sample=False),

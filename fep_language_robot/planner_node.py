@@ -12,8 +12,25 @@ planner (``fep_language_robot.inference.Planner``) and publishes
   stamped T0 + that point's ``time_from_start`` (frame 0 is the observed frame);
 - ``/planner/status`` (``std_msgs/String``, JSON, ``state`` one of ``accepted`` (with
   ``position``: goals ahead of it), ``progress`` (iteration, best L^g so far), ``done``
-  (planning seconds, L^g and its terms) or ``error`` (``reason``, ``stage``));
+  (planning seconds, L^g and its terms), ``error`` (``reason``, ``stage``), or for an action
+  goal ``canceled`` / ``preempted`` (``reason``, ``stage``: where it was stopped));
 - with ``execute`` true, the same trajectory on ``/arm_controller/joint_trajectory``.
+
+The same planning is served as the action ``/planner/plan_sentence``
+(``fep_interfaces/action/PlanSentence``, ``action_name``): goal = sentence and ``execute``;
+feedback ``queued``, ``observing``, one ``planning`` feedback per iteration (iteration, best
+L^g) and ``executing``; result = status (``succeeded``, ``canceled``, ``preempted``,
+``aborted``), reason, the trajectory (the message of ``/planner/joint_trajectory``), L^g,
+planning seconds and iterations.  A sentence that does not parse (or ``execute`` asked of a node
+with ``execute`` false, or a full queue) is rejected at goal time; since a rejection carries no
+reason to the client, the reason goes out as an ``error`` status (``source``: ``action``).
+Accepted goals go through the same queue and worker as ``/goal``'s and publish the same
+statuses.  Cancel is accepted: planning stops after the current iteration, a goal still queued
+leaves the queue, and a plan being executed is stopped where the arm is (a one-point trajectory
+at the current joints, as a trajectory controller's stop).  As nav2's servers, a new action goal
+preempts the running (or waiting) action goal, which ends aborted with status ``preempted``,
+and takes its place: it is planned next.  With ``execute`` the action goal ends when its plan
+has been executed (its T0 + duration); without, when it is planned.
 
 Goal policy: goals are planned one at a time, in order, by a worker thread (subscriptions keep
 flowing while it plans).  Goals that arrive meanwhile wait in a queue of ``queue_size``; a goal
@@ -36,7 +53,11 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from fep_interfaces.action import PlanSentence
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -48,7 +69,8 @@ from fep_language_robot.core.messages import (finite, joint_trajectory, rgb8_ima
                                               status_json)
 from fep_language_robot.core.node_main import (Param, declare_params, device_problem,
                                                receive_ns, run_node, topic_problem)
-from fep_language_robot.inference import DEFAULT_LR, DEFAULT_PATIENCE, Planner
+from fep_language_robot.inference import (DEFAULT_LR, DEFAULT_PATIENCE, PlanCancelled,
+                                          Planner)
 from fep_language_robot.observations import (ObservationBuffer, SilentTopicError,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
@@ -77,6 +99,8 @@ PARAMS = {
     'observation_timeout_s': Param(3.0, 'seconds to wait for a recent camera frame and joint '
                                         'state before reporting the silent topic', 0.01, 3600.0),
     'goal_topic': Param('/goal', 'goal sentences (std_msgs/String)', check=topic_problem),
+    'action_name': Param('/planner/plan_sentence', 'the planning action '
+                         '(fep_interfaces/action/PlanSentence)', check=topic_problem),
     'image_topic': Param('/camera/image_raw', 'camera (sensor_msgs/Image)', check=topic_problem),
     'joint_topic': Param('/joint_states', 'joint states (sensor_msgs/JointState)',
                          check=topic_problem),
@@ -93,16 +117,67 @@ IMAGINED_DEPTH = 100
 STATUS_DEPTH = 100
 # How often (seconds) the worker looks at its stop flag while it waits.
 POLL_S = 0.05
+# Depth of the action's feedback publisher: a feedback per iteration, in bursts on a fast model.
+FEEDBACK_DEPTH = 100
+# Seconds ``close`` waits for the action's execute callbacks to return their results.
+CLOSE_WAIT_S = 2.0
+# Result statuses and feedback phases of the action (fep_interfaces/action/PlanSentence).
+SUCCEEDED, CANCELED, PREEMPTED, ABORTED = 'succeeded', 'canceled', 'preempted', 'aborted'
+QUEUED, OBSERVING, PLANNING, EXECUTING = 'queued', 'observing', 'planning', 'executing'
+SHUTDOWN = 'shutdown'
+# Where a goal was when it was stopped: the ``stage`` of its status, in words.
+STAGE_WORDS = {'queue': 'waiting in the queue', 'observation': 'waiting for an observation',
+               'planning': 'planning', 'execution': 'executing its plan'}
 
 
-@dataclass
+@dataclass(eq=False)
 class Goal:
-    """A parsed goal: its id (order of arrival), canonical sentence and receive time."""
+    """A parsed goal: its id (order of arrival), canonical sentence and receive time.
+
+    ``execute``: the goal's own choice (an action goal's), None: the node's ``execute``;
+    ``link``: the ``ActionLink`` of an action goal, None for a ``goal_topic`` goal.
+    """
 
     goal_id: int
     sentence: str
     text: str
     received_ns: int
+    execute: bool = None
+    link: object = None
+
+
+class ActionLink:
+    """What ties an action goal to the worker: its feedback, its stop and its outcome.
+
+    ``feedback(phase, **fields)`` sends a feedback (fields: ``iteration``, ``iterations``,
+    ``best_loss``); ``cancel_requested()`` says whether the client asked to cancel.  The goal
+    stops when that is true, or when ``preempted_by`` (the newer Goal) is set.  ``finish``
+    records the outcome once (later calls are ignored) and sets ``finished``, which the
+    action's execute callback waits on.  Plain Python (no ROS).
+    """
+
+    def __init__(self, feedback=None, cancel_requested=None):
+        self.feedback = feedback or (lambda phase, **fields: None)
+        self.cancel_requested = cancel_requested or (lambda: False)
+        self.preempted_by = None
+        self.finished = threading.Event()
+        self.outcome = None
+        self._lock = threading.Lock()
+
+    def stop_reason(self):
+        """Return ``CANCELED`` or ``PREEMPTED`` when the goal must stop, else None."""
+        if self.cancel_requested():
+            return CANCELED
+        return PREEMPTED if self.preempted_by is not None else None
+
+    def finish(self, status, reason='', **result):
+        """Record the outcome (``status``, ``reason`` and result fields); False if it was."""
+        with self._lock:
+            if self.finished.is_set():
+                return False
+            self.outcome = dict(result, status=status, reason=reason)
+            self.finished.set()
+            return True
 
 
 class QueueFull(RuntimeError):
@@ -126,14 +201,52 @@ class GoalQueue:
         Raises ``QueueFull`` when ``size`` goals are already waiting.
         """
         with self._cond:
-            if len(self.pending) >= self.size and (self.active is not None or self.pending):
-                behind = f' behind "{self.active.sentence}"' if self.active else ''
-                raise QueueFull(f'{len(self.pending)} goals already wait{behind} '
-                                f'(queue_size {self.size})')
+            problem = self._full()
+            if problem:
+                raise QueueFull(problem)
             position = len(self.pending) + (self.active is not None)
             self.pending.append(goal)
             self._cond.notify_all()
             return position
+
+    def _full(self):
+        if len(self.pending) >= self.size and (self.active is not None or self.pending):
+            behind = f' behind "{self.active.sentence}"' if self.active else ''
+            return f'{len(self.pending)} goals already wait{behind} (queue_size {self.size})'
+        return None
+
+    def full(self):
+        """Return why ``put`` would raise ``QueueFull`` now, or None."""
+        with self._cond:
+            return self._full()
+
+    def put_in_place_of(self, goal, old):
+        """Queue ``goal`` in the place of ``old``; return (position, where ``old`` was).
+
+        ``old`` waiting: it leaves the queue and ``goal`` waits where it was (``'waiting'``);
+        ``old`` being planned: ``goal`` waits first in line (``'active'``).  Either way no bound
+        is checked (one goal for another).  Otherwise ``goal`` is put as by ``put`` (None).
+        """
+        with self._cond:
+            for i, g in enumerate(self.pending):
+                if g is old:
+                    self.pending[i] = goal
+                    self._cond.notify_all()
+                    return i + (self.active is not None), 'waiting'
+            if self.active is old:
+                self.pending.appendleft(goal)
+                self._cond.notify_all()
+                return 1, 'active'
+        return self.put(goal), None
+
+    def remove(self, goal):
+        """Take ``goal`` out of the waiting goals; return whether it was waiting."""
+        with self._cond:
+            for g in self.pending:
+                if g is goal:
+                    self.pending.remove(g)
+                    return True
+            return False
 
     def get(self, timeout_s):
         """Take the next goal and make it the active one; None if none came in ``timeout_s``."""
@@ -184,49 +297,108 @@ class GoalIntake:
         self.count = 0
         self._lock = threading.Lock()
 
-    def receive(self, text, received_ns=None):
-        """Parse and queue ``text``; return the Goal, or None if it was rejected.
-
-        ``received_ns``: when the goal arrived (default: the clock now).
-        """
+    def _next_id(self):
         with self._lock:
             self.count += 1
-            goal_id = self.count
+            return self.count
+
+    def reject(self, text, stage, reason, **fields):
+        """Publish the ``error`` status of a goal refused before it was queued (a new id)."""
+        self.publish_status({'state': 'error', 'goal_id': self._next_id(),
+                             'sentence': shown(text, 200), 'stage': stage, 'reason': reason,
+                             **fields})
+
+    def receive(self, text, received_ns=None, execute=None, link=None, replace=None):
+        """Parse and queue ``text``; return the Goal, or None if it was rejected.
+
+        ``received_ns``: when the goal arrived (default: the clock now).  An action goal comes
+        with its ``execute`` flag and ``ActionLink`` (finished ``aborted`` if it is rejected
+        here) and may ``replace`` the previous action goal: preemption, which takes the old
+        goal's place in the queue (``GoalQueue.put_in_place_of``); a waiting old goal ends
+        ``preempted`` here, a running one is told to stop (``ActionLink.preempted_by``).
+        """
+        fields = {'source': 'action'} if link is not None else {}
         try:
             task = parse(text)
         except SentenceError as e:
-            self.publish_status({'state': 'error', 'goal_id': goal_id,
-                                 'sentence': shown(text, 200), 'stage': 'parse',
-                                 'reason': str(e)})
+            self.reject(text, 'parse', str(e), **fields)
+            if link is not None:
+                link.finish(ABORTED, str(e))
             return None
-        goal = Goal(goal_id, task.sentence, text,
-                    self.clock_ns() if received_ns is None else int(received_ns))
+        goal = Goal(self._next_id(), task.sentence, text,
+                    self.clock_ns() if received_ns is None else int(received_ns),
+                    execute, link)
+        if link is not None:
+            link.feedback(QUEUED)
         try:
-            position = self.queue.put(goal)
+            if replace is None:
+                position, was = self.queue.put(goal), None
+            else:
+                position, was = self.queue.put_in_place_of(goal, replace)
         except QueueFull as e:
             self.publish_status(status('error', goal, stage='queue',
-                                       reason=f'goal rejected: {e}'))
+                                       reason=f'goal rejected: {e}', **fields))
+            if link is not None:
+                link.finish(ABORTED, f'goal rejected: {e}')
             return None
-        self.publish_status(status('accepted', goal, position=position))
+        if replace is not None:
+            replace.link.preempted_by = goal
+            if was == 'waiting':
+                end_stopped(replace, PREEMPTED, 'queue', self.publish_status)
+        self.publish_status(status('accepted', goal, position=position, **fields))
         return goal
+
+
+def stop_reason_text(goal, why, stage):
+    """Return the reason of a goal stopped by a cancel or a preemption at ``stage``."""
+    where = STAGE_WORDS.get(stage, stage)
+    if why == PREEMPTED:
+        new = goal.link.preempted_by
+        return f'preempted by goal {new.goal_id} ("{new.sentence}") while {where}'
+    return f'canceled by the client while {where}'
+
+
+def end_stopped(goal, why, stage, publish_status, trajectory=None, **fields):
+    """End a goal stopped at ``stage`` by ``why`` (``CANCELED``, ``PREEMPTED``, ``SHUTDOWN``).
+
+    Publishes its ``canceled`` / ``preempted`` status with ``fields`` and finishes its action
+    link with them and the ``trajectory`` message (if one was planned); at shutdown only the
+    link is finished (``aborted``): nobody listens any more.
+    """
+    if why == SHUTDOWN:
+        if goal.link is not None:
+            goal.link.finish(ABORTED, 'the planner node is shutting down',
+                             trajectory=trajectory, **fields)
+        return
+    reason = stop_reason_text(goal, why, stage)
+    publish_status(status(why, goal, stage=stage, reason=reason,
+                          **{k: finite(v) if isinstance(v, float) else v
+                             for k, v in fields.items()}))
+    if goal.link is not None:
+        goal.link.finish(why, reason, trajectory=trajectory, **fields)
 
 
 class PlanWorker(WorkerThread):
     """Plan the queued goals one at a time on a thread of its own.
 
-    ``planner``: an ``inference.Planner``.  ``publish_plan(plan, t0_ns)`` sends the messages of
-    a plan; ``publish_status(dict)`` a status; ``clock_ns()`` is the node's clock.  With
-    ``execute``, the next goal waits until the previous plan has been executed.
+    ``planner``: an ``inference.Planner``.  ``publish_plan(plan, t0_ns, execute)`` sends the
+    messages of a plan (to the arm too with ``execute``) and returns its trajectory message;
+    ``publish_status(dict)`` a status; ``clock_ns()`` is the node's clock; ``publish_hold()``
+    stops the arm where it is (a cancelled execution).  With ``execute``, the next goal waits
+    until the previous plan has been executed.  An action goal (``Goal.link``) also gets
+    feedback, stops within one iteration (or one ``POLL_S`` while waiting) when cancelled or
+    preempted, stays with its plan until its execution ends, and gets its outcome.
     """
 
     name = 'planner'
 
     def __init__(self, planner, queue, observations, publish_plan, publish_status, clock_ns,
                  execute=True, settle_s=0.3, max_age_s=1.0, observation_timeout_s=3.0,
-                 progress_every=5):
+                 progress_every=5, publish_hold=None):
         self.planner, self.queue, self.observations = planner, queue, observations
         self.publish_plan, self.publish_status, self.clock_ns = (publish_plan, publish_status,
                                                                  clock_ns)
+        self.publish_hold = publish_hold
         self.execute, self.settle_ns = bool(execute), int(settle_s * 1e9)
         self.max_age_ns = int(max_age_s * 1e9)
         self.observation_timeout_s = float(observation_timeout_s)
@@ -240,22 +412,47 @@ class PlanWorker(WorkerThread):
 
     def on_error(self, goal, e):
         """Report an unexpected failure of a goal as an ``error`` status."""
-        self.publish_status(status('error', goal, stage='internal',
-                                   reason=f'{type(e).__name__}: {e}'))
+        reason = f'{type(e).__name__}: {e}'
+        self.publish_status(status('error', goal, stage='internal', reason=reason))
+        self.fail(goal, reason)
 
     def item_done(self, goal):
-        """Free the goal's place in the queue."""
+        """Free the goal's place in the queue; an action goal gets an outcome in any case."""
         self.queue.done()
+        self.fail(goal, 'the planner ended the goal without a result')
 
-    def wait_for_execution(self):
-        """Sleep until the previous plan's execution (plus ``settle_s``) is over."""
+    @staticmethod
+    def fail(goal, reason, **fields):
+        """Finish an action goal ``aborted`` (nothing for a topic goal or a finished one)."""
+        if goal.link is not None:
+            goal.link.finish(ABORTED, reason, **fields)
+
+    def stop_reason(self, goal):
+        """Return why ``goal`` must stop (``SHUTDOWN``, ``CANCELED``, ``PREEMPTED``) or None."""
+        if self.stopped.is_set():
+            return SHUTDOWN
+        return goal.link.stop_reason() if goal.link is not None else None
+
+    def wait_for_execution(self, stop=None):
+        """Sleep until the previous plan's execution (plus ``settle_s``) is over.
+
+        ``stop()`` (true: stop waiting) is asked every ``POLL_S``.
+        """
         while (self.busy_until_ns is not None and not self.stopped.is_set()
-               and self.clock_ns() < self.busy_until_ns):
+               and self.clock_ns() < self.busy_until_ns and not (stop and stop())):
             time.sleep(min(POLL_S, (self.busy_until_ns - self.clock_ns()) / 1e9 + 1e-3))
 
     def handle(self, goal):
         """Plan one goal and publish its plan and statuses; never raises."""
-        self.wait_for_execution()
+        link = goal.link
+        execute = self.execute and goal.execute is not False
+        stop = _Flag(lambda: self.stop_reason(goal) is not None)
+        if link is not None:
+            link.feedback(OBSERVING)
+        self.wait_for_execution(stop.is_set)
+        why = self.stop_reason(goal)
+        if why is not None:
+            return end_stopped(goal, why, 'queue', self.publish_status)
         after = self.clock_ns() - self.max_age_ns
         since = f' in the last {self.max_age_ns / 1e9:g} s'
         if goal.received_ns > after:
@@ -264,44 +461,88 @@ class PlanWorker(WorkerThread):
             after, since = self.busy_until_ns, ' since the previous plan was executed'
         try:
             frame, q, _, _ = self.observations.wait_latest(after, self.observation_timeout_s,
-                                                           self.stopped, since)
+                                                           stop, since)
         except SilentTopicError as e:
-            if self.stopped.is_set():   # shutting down: nobody is listening any more
-                return
+            why = self.stop_reason(goal)
+            if why is not None:     # shutting down, cancelled or preempted while waiting
+                return end_stopped(goal, why, 'observation', self.publish_status)
             self.publish_status(status('error', goal, stage='observation', reason=str(e),
                                        silent=list(e.topics)))
-            return
+            return self.fail(goal, str(e))
 
         def progress(iteration, iterations, best_losses):
+            best = float(np.min(best_losses))
             if iteration % self.progress_every == 0 or iteration == iterations:
                 self.publish_status(status('progress', goal, iteration=int(iteration),
-                                           iterations=int(iterations),
-                                           loss=finite(np.min(best_losses))))
+                                           iterations=int(iterations), loss=finite(best)))
+            if link is not None:
+                link.feedback(PLANNING, iteration=iteration, iterations=iterations,
+                              best_loss=best)
+        started = time.perf_counter()
         try:
-            plan = self.planner.plan([goal.sentence], frame[None], q[None], progress)[0]
+            plan = self.planner.plan([goal.sentence], frame[None], q[None], progress,
+                                     should_stop=stop.is_set)[0]
+        except PlanCancelled as e:
+            return end_stopped(goal, self.stop_reason(goal) or SHUTDOWN, 'planning',
+                               self.publish_status, iterations=e.iterations,
+                               planning_seconds=time.perf_counter() - started)
         except SentenceError as e:
             self.publish_status(status('error', goal, stage='parse', reason=str(e)))
-            return
+            return self.fail(goal, str(e))
         except Exception as e:  # a planning failure must not take the node down
-            self.publish_status(status('error', goal, stage='planning',
-                                       reason=f'{type(e).__name__}: {e}'))
-            return
+            reason = f'{type(e).__name__}: {e}'
+            self.publish_status(status('error', goal, stage='planning', reason=reason))
+            return self.fail(goal, reason)
         t0 = self.clock_ns()
         duration = (len(plan.joints) - 1) * float(plan.dt)
         try:
-            self.publish_plan(plan, t0)
+            msg = self.publish_plan(plan, t0, execute)
         except Exception as e:
-            self.publish_status(status('error', goal, stage='publish',
-                                       reason=f'{type(e).__name__}: {e}'))
-            return
-        if self.execute:
+            reason = f'{type(e).__name__}: {e}'
+            self.publish_status(status('error', goal, stage='publish', reason=reason))
+            return self.fail(goal, reason)
+        if execute:
             self.busy_until_ns = t0 + seconds_ns(duration) + self.settle_ns
         self.publish_status(status(
             'done', goal, seconds=round(float(plan.seconds), 4), loss=finite(plan.loss),
             terms={k: finite(v) for k, v in plan.terms.items()},
             iterations=int(plan.iterations), points=len(plan.joints), dt=float(plan.dt),
-            duration=duration, t0_ns=t0, executed=self.execute,
+            duration=duration, t0_ns=t0, executed=execute,
             waited_s=round((t0 - goal.received_ns) / 1e9 - float(plan.seconds), 4)))
+        if link is not None:
+            self.follow_execution(goal, plan, msg, t0 + seconds_ns(duration) if execute else t0)
+
+    def follow_execution(self, goal, plan, msg, end_ns):
+        """Keep an action goal until its plan's execution ends at ``end_ns``, then finish it.
+
+        A cancel or preemption meanwhile stops the arm where it is (``publish_hold``), and the
+        next goal then waits ``settle_s`` from now instead of the rest of the plan.
+        """
+        result = dict(trajectory=msg, loss=float(plan.loss), iterations=int(plan.iterations),
+                      planning_seconds=float(plan.seconds))
+        if self.clock_ns() < end_ns:
+            goal.link.feedback(EXECUTING, iteration=plan.iterations,
+                               iterations=getattr(self.planner, 'iterations', plan.iterations),
+                               best_loss=plan.loss)
+        while self.clock_ns() < end_ns:
+            why = self.stop_reason(goal)
+            if why is not None:
+                if why != SHUTDOWN and self.publish_hold is not None:
+                    self.publish_hold()
+                    self.busy_until_ns = self.clock_ns() + self.settle_ns
+                return end_stopped(goal, why, 'execution', self.publish_status, **result)
+            time.sleep(min(POLL_S, (end_ns - self.clock_ns()) / 1e9 + 1e-3))
+        goal.link.finish(SUCCEEDED, '', **result)
+
+
+class _Flag:
+    """An object with ``is_set()`` (as a ``threading.Event``) that asks ``check()``."""
+
+    def __init__(self, check):
+        self.check = check
+
+    def is_set(self):
+        return bool(self.check())
 
 
 def load_planner(p):
@@ -312,12 +553,13 @@ def load_planner(p):
 
 
 class PlannerNode(Node):
-    """Plan the goals of ``goal_topic`` (see the module doc); ``PlanWorker`` does the work."""
+    """Plan the goals of ``goal_topic`` and ``action_name`` (module doc); ``PlanWorker`` plans."""
 
     def __init__(self):
         super().__init__(NAME)
         p = declare_params(self, PARAMS)
         self.planner = load_planner(p)
+        self.execute = bool(p['execute'])
         self.observations = ObservationBuffer(8, p['image_topic'], p['joint_topic'])
         self.queue = GoalQueue(p['queue_size'])
         self.pub_traj = self.create_publisher(JointTrajectory, p['trajectory_topic'], 10)
@@ -330,15 +572,28 @@ class PlannerNode(Node):
             self.planner, self.queue, self.observations, self.send_plan, self.send_status,
             self.now_ns, execute=p['execute'], settle_s=p['settle_s'],
             max_age_s=p['max_age_s'], observation_timeout_s=p['observation_timeout_s'],
-            progress_every=p['progress_every'])
+            progress_every=p['progress_every'], publish_hold=self.send_hold)
         self.create_subscription(String, p['goal_topic'], lambda m, info: self.intake.receive(
             m.data, receive_ns(self, info)), 10)
         subscribe_observations(self, self.observations, p['image_topic'], p['joint_topic'])
+        # The action: its execute callbacks wait for the worker (reentrant: they may overlap
+        # one another and the goal, cancel and result requests).
+        self.action_goal = None             # the newest action goal (it preempts the one before)
+        self._action_lock = threading.Lock()
+        self._waiting = set()               # ActionLinks whose execute callback still waits
+        self.closing = threading.Event()
+        self.action = ActionServer(
+            self, PlanSentence, p['action_name'], execute_callback=self.execute_action,
+            goal_callback=self.on_action_goal,
+            cancel_callback=lambda handle: CancelResponse.ACCEPT,
+            callback_group=ReentrantCallbackGroup(),
+            feedback_pub_qos_profile=QoSProfile(depth=FEEDBACK_DEPTH))
         self.worker.start()
         ckpt = p['checkpoint'] or 'the shipped checkpoint'
         self.get_logger().info(
-            f'planning goals from {p["goal_topic"]} with {ckpt} ({p["iterations"]} '
-            f'iterations x {p["samples"]} samples); execute={p["execute"]}')
+            f'planning goals from {p["goal_topic"]} and the action {p["action_name"]} with '
+            f'{ckpt} ({p["iterations"]} iterations x {p["samples"]} samples); '
+            f'execute={p["execute"]}')
 
     def now_ns(self):
         return self.get_clock().now().nanoseconds
@@ -353,19 +608,119 @@ class PlannerNode(Node):
             self.get_logger().info(text)
         self.pub_status.publish(String(data=text))
 
-    def send_plan(self, plan, t0_ns):
-        """Publish a plan's trajectory (and command) and its imagined frames, starting t0_ns."""
+    def send_plan(self, plan, t0_ns, execute=True):
+        """Publish a plan's trajectory (and command) and its imagined frames, starting t0_ns.
+
+        Return the trajectory message.
+        """
         points = plan_points(plan)
         msg = joint_trajectory(self.planner.joint_names, [t for t, _ in points],
                                [q for _, q in points], t0_ns)
-        if self.pub_cmd is not None:
+        if execute and self.pub_cmd is not None:
             self.pub_cmd.publish(msg)
         self.pub_traj.publish(msg)
         for (t, _), rgb in zip(points, plan.frames):
             self.pub_img.publish(rgb8_image(rgb, t0_ns + seconds_ns(t), 'imagined'))
+        return msg
+
+    def send_hold(self):
+        """Stop the arm where it is: one point at the latest joint state, at once."""
+        if self.pub_cmd is None:
+            return
+        try:
+            _, q, _, _ = self.observations.latest()
+        except SilentTopicError as e:
+            self.get_logger().error(f'cannot stop the arm where it is: {e}')
+            return
+        q = np.clip(q, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        self.pub_cmd.publish(joint_trajectory(self.planner.joint_names, [0.0], [q], 0))
+        self.get_logger().info('execution stopped: holding the current joints')
+
+    # -- the action ---------------------------------------------------------------------------
+
+    def action_problem(self, request):
+        """Return (stage, reason) why an action goal must be rejected at goal time, or None."""
+        try:
+            parse(request.sentence)
+        except SentenceError as e:
+            return 'parse', str(e)
+        if request.execute and not self.execute:
+            return 'execute', (f'execute requested, but {NAME} runs with execute:=false '
+                               '(it sends nothing to the arm)')
+        with self._action_lock:
+            replaces = self.action_goal is not None and not self.action_goal.link.finished.is_set()
+        full = None if replaces else self.queue.full()
+        return ('queue', f'goal rejected: {full}') if full else None
+
+    def on_action_goal(self, request):
+        """Accept or reject an action goal; a rejection's reason goes out as a status."""
+        problem = self.action_problem(request)
+        if problem is None:
+            return GoalResponse.ACCEPT
+        self.intake.reject(request.sentence, *problem, source='action')
+        return GoalResponse.REJECT
+
+    def send_feedback(self, handle, phase, iteration=0, iterations=0, best_loss=float('nan')):
+        handle.publish_feedback(PlanSentence.Feedback(
+            phase=phase, iteration=int(iteration), iterations=int(iterations),
+            best_loss=float(best_loss), replans=0))
+
+    def execute_action(self, handle):
+        """Queue an accepted action goal for the worker and wait for its outcome (no planning)."""
+        link = ActionLink(lambda phase, **f: self.send_feedback(handle, phase, **f),
+                          lambda: handle.is_cancel_requested)
+        self._waiting.add(link)
+        try:
+            try:
+                with self._action_lock:
+                    old = self.action_goal
+                    if old is not None and old.link.finished.is_set():
+                        old = None
+                    goal = self.intake.receive(handle.request.sentence, self.now_ns(),
+                                               bool(handle.request.execute), link, replace=old)
+                    if goal is not None:
+                        self.action_goal = goal
+            except Exception as e:  # never leave an accepted goal without a result
+                goal = None
+                link.finish(ABORTED, f'{type(e).__name__}: {e}')
+            while not link.finished.wait(POLL_S):
+                if self.closing.is_set():
+                    link.finish(ABORTED, 'the planner node is shutting down')
+                elif handle.is_cancel_requested and self.queue.remove(goal):
+                    end_stopped(goal, CANCELED, 'queue', self.send_status)
+            return self.finish_action(handle, goal, link.outcome)
+        finally:
+            self._waiting.discard(link)
+
+    def finish_action(self, handle, goal, outcome):
+        """Set the goal handle's final state from ``outcome`` and return the result message."""
+        result = PlanSentence.Result(
+            status=outcome['status'], reason=outcome['reason'],
+            goal_id=goal.goal_id if goal is not None else 0,
+            sentence=goal.sentence if goal is not None else handle.request.sentence,
+            loss=float(outcome.get('loss', float('nan'))),
+            planning_seconds=float(outcome.get('planning_seconds', 0.0)),
+            iterations=int(outcome.get('iterations', 0)))
+        if outcome.get('trajectory') is not None:
+            result.trajectory = outcome['trajectory']
+        try:
+            if outcome['status'] == SUCCEEDED:
+                handle.succeed()
+            elif outcome['status'] == CANCELED and handle.is_cancel_requested:
+                handle.canceled()
+            else:
+                handle.abort()
+        except Exception as e:  # the server is gone (shutting down)
+            if not self.closing.is_set():
+                self.get_logger().error(f'action goal {result.goal_id}: {e}')
+        return result
 
     def close(self):
+        self.closing.set()      # first: the context is shut down, results cannot go out
         self.worker.stop()
+        end = time.monotonic() + CLOSE_WAIT_S
+        while self._waiting and time.monotonic() < end:
+            time.sleep(POLL_S)
 
 
 def main(argv=None):

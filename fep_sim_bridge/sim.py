@@ -478,6 +478,15 @@ class ArmSim:
             IMAGE_SIZE, IMAGE_SIZE, self.view, self.proj, renderer=pybullet.ER_TINY_RENDERER)
         return np.asarray(seg, dtype=np.int64).reshape(IMAGE_SIZE, IMAGE_SIZE)
 
+    def part_masks(self, seg=None):
+        """Return {'arm', 'cubes'}: boolean (64, 64) masks of the camera's pixels of each.
+
+        From the segmentation mask ``seg`` of this scene (default: ``segmentation()`` now):
+        the arm is the robot's body (hand and fingers included), the cubes every cube's.
+        """
+        seg = self.segmentation() if seg is None else np.asarray(seg)
+        return {'arm': seg == self.robot, 'cubes': np.isin(seg, list(self.cubes.values()))}
+
     def project(self, xyz):
         """Return the image (column, row) of a world point, in pixels."""
         view = np.array(self.view).reshape(4, 4).T
@@ -513,6 +522,24 @@ class ArmSim:
                           'position': list(p), 'orientation': list(q),
                           'touching': self._touching(body)})
         return scene_dict(self.seed, self.grid, self.task, self.time, cubes)
+
+    def move_cube(self, cid, dx, dy):
+        """Move cube ``cid`` by (dx, dy) metres on the table, at rest (a perturbation)."""
+        if cid not in self.cubes:
+            raise KeyError(f'no cube "{cid}" in the scene (cubes: {", ".join(self.cubes)})')
+        body = self.cubes[cid]
+        p, q = self.client.getBasePositionAndOrientation(body)
+        self.client.resetBasePositionAndOrientation(body, [p[0] + dx, p[1] + dy, p[2]], q)
+        self.client.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0])
+
+    def push_arm(self, offsets):
+        """Push the 5 arm joints by ``offsets`` (radians) at once (a perturbation).
+
+        The position controller keeps its command, so it pulls the arm back toward its path.
+        """
+        states = self.client.getJointStates(self.robot, self.arm_idx)
+        for j, s, d in zip(self.arm_idx, states, np.asarray(offsets, dtype=np.float64)):
+            self.client.resetJointState(self.robot, j, s[0] + float(d), 0.0)
 
     def observe(self, last_scene, render=True):
         """Return what one publishing tick sends: (positions, velocities, image, scene, last).

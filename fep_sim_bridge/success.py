@@ -11,6 +11,29 @@ evaluation and the demonstrator judge a result the same way whoever moved the ar
   tilted less than ``TILT_MAX_DEG``, not touching the hand or fingers.
 - put X on Y: X within ``MOVE_TOL`` (horizontal) of Y, its centre one cube size above Y's
   (within ``REST_TOL``), tilted less than ``TILT_MAX_DEG``, released (not touching the hand).
+
+``failure_tag(goal, scene_before, scene_after)`` says how a failed attempt failed, one of
+``FAILURE_TAGS``, from the start and final scenes alone, with the judge's geometry: a cube
+*moved* if its centre is more than ``MOVE_TOL`` from where it started, the cube the arm acted
+on is the one held by both fingers, else the one that moved most, and a cube *rests on*
+another if it touches it with its centre more than half a cube above the other's.  The first
+four tags are the paper's failures "at the abstract level" (the colour of the object or the
+action confused, the motion itself well formed), the next two are failures of the motion:
+
+- ``wrong object``: the cube acted on is not the sentence's noun.
+- ``wrong verb``: the right cube did another action: grasped (held, not carried away from its
+  start) instead of moved or put; put on a cube instead of grasped or moved; left on the
+  table nearer a move target than its start (grasp) and than the base (put).
+- ``wrong direction``: move: the right cube went (or was carried) mostly along another
+  direction.
+- ``wrong base``: put: the right cube rests on another cube than the base.
+- ``short``: the right cube and the right action, but the goal's test missed: not far enough
+  (or too far), not lifted high enough, not released, dropped or pushed instead of carried,
+  off the base, tilted.
+- ``nothing moved``: no cube moved and none is held.
+- ``swapped``: ``put Y on Y``: the base ``Y2`` was put on ``Y``, what the sentence says with
+  the roles of its two cubes swapped (the task names the cube of the five-cube layout as the
+  one to move).
 """
 
 from dataclasses import dataclass
@@ -19,12 +42,16 @@ import numpy as np
 
 from fep_language_robot.core.episode import cube
 from fep_language_robot.core.language import parse
-from fep_sim_bridge.sim import CUBE_SIZE, HAND_LINKS, move_target, tilt_deg
+from fep_sim_bridge.sim import (CUBE_SIZE, DIRECTION_VECTORS, HAND_LINKS, move_target,
+                                tilt_deg)
 
 GRASP_MIN_Z = 0.10
 MOVE_TOL = 0.02
 REST_TOL = 0.005
 TILT_MAX_DEG = 10.0
+FINGERS = ('panda_leftfinger', 'panda_rightfinger')
+FAILURE_TAGS = ('wrong object', 'wrong verb', 'wrong direction', 'wrong base', 'short',
+                'nothing moved', 'swapped')
 
 
 @dataclass(frozen=True)
@@ -64,7 +91,7 @@ def judge(goal, final_scene):
     if task.action == 'grasp':
         if p[2] < GRASP_MIN_Z:
             return False, f'{goal.moved} at {p[2]:.3f} m, below {GRASP_MIN_Z} m'
-        if not {'panda_leftfinger', 'panda_rightfinger'} <= touching:
+        if not set(FINGERS) <= touching:
             return False, f'{goal.moved} not held by both fingers (touching {sorted(touching)})'
         return True, 'held'
     if touching & set(HAND_LINKS):
@@ -85,3 +112,85 @@ def judge(goal, final_scene):
     if abs(p[2] - b[2] - CUBE_SIZE) > REST_TOL:
         return False, f'{goal.moved} not resting on {goal.base} (dz {p[2] - b[2]:.3f} m)'
     return True, 'stacked'
+
+
+def _held(c):
+    """Return whether a cube dict touches both fingers (the grasp test's hold)."""
+    return set(FINGERS) <= set(c['touching'])
+
+
+def _below(c, cubes):
+    """Return the ids of the cubes that cube dict ``c`` rests on ({id: cube dict})."""
+    return [o for o in c['touching'] if o in cubes
+            and c['position'][2] - cubes[o]['position'][2] > CUBE_SIZE / 2]
+
+
+def _cm(metres):
+    return f'{metres * 100:.1f} cm'
+
+
+def failure_tag(goal, scene_before, scene_after):
+    """Return (tag, reason): how an attempt at ``goal`` failed (see the module docstring).
+
+    ``scene_before``: the scene the attempt started in (the one ``task_goal`` read),
+    ``scene_after``: its final scene.  ``tag`` is one of ``FAILURE_TAGS``, or None when
+    ``judge`` calls the attempt a success (``reason`` then is the judge's).
+    """
+    ok, why = judge(goal, scene_after)
+    if ok:
+        return None, why
+    task = parse(goal.sentence)
+    start = {c['id']: np.array(c['position']) for c in scene_before['cubes']}
+    end = {c['id']: c for c in scene_after['cubes'] if c['id'] in start}
+    shift = {cid: float(np.linalg.norm(np.array(c['position']) - start[cid]))
+             for cid, c in end.items()}
+    held = sorted((cid for cid, c in end.items() if _held(c)), key=lambda cid: -shift[cid])
+    most = max(shift, key=shift.get)
+    if held:
+        acted, how = held[0], f'{held[0]} is held'
+    elif shift[most] > MOVE_TOL:
+        acted, how = most, f'{most} moved most ({_cm(shift[most])})'
+    else:
+        return 'nothing moved', (f'no cube moved more than {_cm(MOVE_TOL)} ({most}: '
+                                 f'{_cm(shift[most])}) and none is held')
+    c = end[acted]
+    below = _below(c, end)
+    if acted != goal.moved:
+        if acted == goal.base and goal.moved in below:
+            return 'swapped', f'{acted} put on {goal.moved} instead of {goal.moved} on {acted}'
+        return 'wrong object', f'{how}, not {goal.moved}'
+    p, p0 = np.array(c['position']), start[acted]
+    d = p[:2] - p0[:2]
+    dist = float(np.hypot(*d))
+    way = max(DIRECTION_VECTORS, key=lambda k: float(np.dot(DIRECTION_VECTORS[k], d)))
+
+    def nearer_move_target(than):
+        """Whether the cube is nearer where moving it ``way`` puts it than to ``than`` (x, y)."""
+        to_target = np.hypot(*(p[:2] - np.array(move_target(p0[:2], way))))
+        return to_target < np.hypot(*(p[:2] - np.asarray(than)[:2]))
+    went = f'{acted} went {_cm(dist)} {way}'
+    asked = {'grasp': 'grasped', 'move': f'moved {task.direction}',
+             'put': f'put on {goal.base}'}[task.action]
+    if _held(c):
+        if dist <= MOVE_TOL and task.action != 'grasp':
+            return 'wrong verb', f'{acted} grasped and held in place instead of {asked}'
+        if task.action == 'move' and way != task.direction:
+            return 'wrong direction', f'{went} (still held), not {task.direction}'
+        return 'short', f'{acted} still held ({why})' if task.action != 'grasp' else why
+    if below:
+        if task.action != 'put':
+            return 'wrong verb', f'{acted} put on {below[0]} instead of {asked}'
+        if below[0] != goal.base:
+            return 'wrong base', f'{acted} put on {below[0]}, not on {goal.base}'
+        return 'short', why
+    if task.action == 'move':
+        if dist > MOVE_TOL and way != task.direction:
+            return 'wrong direction', f'{went}, not {task.direction}'
+        return 'short', f'{went}: {why}' if dist > MOVE_TOL else why
+    if task.action == 'grasp':
+        if nearer_move_target(p0):
+            return 'wrong verb', f'{went} on the table instead of grasped'
+        return 'short', f'{acted} not held at the end (left {_cm(dist)} from its start): {why}'
+    if nearer_move_target(p0) and nearer_move_target(end[goal.base]['position']):
+        return 'wrong verb', f'{went} on the table instead of put on {goal.base}'
+    return 'short', f'{acted} left on the table {_cm(dist)} from its start: {why}'

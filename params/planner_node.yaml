@@ -15,6 +15,7 @@
     max_age_s: 1.0          # older observations count as silent
     observation_timeout_s: 3.0
     goal_topic: /goal
+    action_name: /planner/plan_sentence
     image_topic: /camera/image_raw
     joint_topic: /joint_states
     trajectory_topic: /planner/joint_trajectory

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from fep_language_robot.analyse import (additive_fit, heldout_scores, kernel_pca,
+from fep_language_robot.analyse import (heldout_scores, kernel_pca,
                                         leave_one_out)
+from fep_language_robot.model.compose import additive_fit
 from fep_language_robot.checkpoint import atomic_save, make_checkpoint
 from fep_language_robot.cli import main
 from fep_language_robot.core.language import Task, encode
@@ -148,3 +149,35 @@ def test_checkpoints_that_cannot_be_analysed_are_named(tmp_path, capsys):
     (tmp_path / 'junk.pt').write_bytes(b'not a checkpoint')
     rc, _, err = run_cli(['analyse', 'pb', '--checkpoint', str(tmp_path / 'junk.pt')], capsys)
     assert rc == 2 and 'not a readable checkpoint' in err, err
+
+
+def test_planner_composes_the_pb_of_a_sentence_never_learned(tmp_path):
+    """start='compose-only' puts a held-out sentence's PB at V[verb] + N[noun] of the trained
+    PBs; 'model' starts it at zero (then only the language fit moves it).
+
+    The true parts come from the same seeded generator as the table; the fit recovers them to
+    the noise (0.05 per dimension: distance ~0.1), where the zero start is ~2.8 away (parts of
+    scale 1 in 4 dimensions); the margins are 3x and more.
+    """
+    from fep_language_robot.inference import Planner
+    from fep_language_robot.model.network import to_model_frames
+    path = checkpoint(tmp_path / 'c.pt', True)
+    rng = np.random.default_rng(0)
+    v, n = rng.normal(size=(len(SPLIT.verbs), 4)), rng.normal(size=(len(SPLIT.nouns), 4))
+    truth = np.stack([v[SPLIT.verbs.index(t.verb)] + n[SPLIT.nouns.index(t.noun)]
+                      for t in SPLIT.test])
+    g = torch.Generator().manual_seed(0)
+    x0 = to_model_frames(torch.randint(0, 256, (len(SPLIT.test), 3, 64, 64), generator=g,
+                                       dtype=torch.uint8))
+    j0 = torch.rand(len(SPLIT.test), 6, generator=g)
+    words = torch.as_tensor(np.stack([encode(t) for t in SPLIT.test]))
+    dist = {}
+    for start in ('compose-only', 'compose', 'model'):
+        planner = Planner(str(path), device='cpu', start=start)
+        _, _, pb = planner._goal_start(list(SPLIT.test), x0, j0, words)
+        dist[start] = np.linalg.norm(pb.numpy() - truth, axis=1)
+        if start == 'compose-only':    # exactly the additive prediction of the trained PBs
+            assert planner.composed(SPLIT.test[0]) is not None
+            np.testing.assert_allclose(pb[0].numpy(), planner.composed(SPLIT.test[0]).numpy())
+    assert dist['compose-only'].max() < 0.3, dist
+    assert dist['model'].min() > 1.0, dist

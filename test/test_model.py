@@ -150,6 +150,36 @@ def test_each_ablation_builds_and_trains_one_step(name):
 
 
 @pytest.mark.timeout(60)
+def test_rollout_with_an_observed_past_then_generation():
+    """K observed frames (1 < K < S): steps 2..K take them as they are, later steps generate."""
+    cfg = load_config('cpu', TINY)
+    torch.manual_seed(0)
+    model = Model(cfg)
+    model.requires_grad_(False)
+    frames, joints, a_mu, a_sigma, pb, _ = inputs(cfg)
+    k = 3
+    past = model.rollout(a_mu, a_sigma, pb, frames[:, :k], joints[:, :k], sample=False)
+    gen = model.rollout(a_mu, a_sigma, pb, frames[:, :1], joints[:, :1], sample=False)
+    full = model.rollout(a_mu, a_sigma, pb, frames, joints, obs_ratio=1.0, sample=False)
+    assert past.frames.shape == gen.frames.shape        # every step is still predicted
+    # Step 1 sees frame 0 in all three; steps 2..K see the observed frames 1..K-1 exactly as
+    # teacher forcing does (obs_ratio 1), whatever the checkpoint's obs_ratio is.
+    assert torch.equal(past.frames[:, 0], gen.frames[:, 0])
+    assert torch.allclose(past.frames[:, :k], full.frames[:, :k], atol=1e-6)
+    assert not torch.allclose(past.frames[:, 1], gen.frames[:, 1])
+    # After the past, the model feeds itself: a later observation changes nothing.
+    other = frames.clone()
+    other[:, k:] = -other[:, k:]
+    again = model.rollout(a_mu, a_sigma, pb, other[:, :k], joints[:, :k], sample=False)
+    assert torch.equal(again.frames, past.frames)
+    changed = frames[:, :k].clone()
+    changed[:, k - 1] = -changed[:, k - 1]
+    moved = model.rollout(a_mu, a_sigma, pb, changed, joints[:, :k], sample=False)
+    assert torch.equal(moved.frames[:, :k - 1], past.frames[:, :k - 1])
+    assert not torch.allclose(moved.frames[:, k:], past.frames[:, k:])
+
+
+@pytest.mark.timeout(60)
 def test_rollout_modes_teacher_forcing_generation_and_samples():
     cfg = load_config('cpu', TINY)
     torch.manual_seed(0)
@@ -181,8 +211,8 @@ def test_rollout_modes_teacher_forcing_generation_and_samples():
                          joints[:1, :1].expand(5, -1, -1),
                          generator=torch.Generator().manual_seed(0))
     assert torch.equal(out.frames, same.frames)
-    with pytest.raises(ValueError, match='frames hold 3 steps'):
-        model.rollout(a_mu, a_sigma, pb, frames[:, :3], joints[:, :3])
+    with pytest.raises(ValueError, match='frames hold 3 steps but joints 2'):
+        model.rollout(a_mu, a_sigma, pb, frames[:, :3], joints[:, :2])
 
 
 def test_separable_warp_is_grid_sample():
@@ -369,3 +399,16 @@ def test_keypoints_only_proprio_reads_two_numbers_per_visual_channel():
         assert b.split[1] == 2 * c < a.split[1]   # lateral input: the (x, y) of each channel
     with pytest.raises(ConfigError, match='keypoints_only needs keypoints'):
         load_config('cpu', dict(TINY, keypoints=False, keypoints_only=True))
+
+
+def test_auto_product_dtype_follows_the_cpu():
+    """'auto' gives bf16 step products only where the CPU has bf16 matrix units."""
+    from fep_language_robot.model.config import cpu_bf16_units, product_dtype
+    flags = next((line for line in open('/proc/cpuinfo') if line.startswith('flags')), '')
+    has = 'amx_bf16' in flags.split() or 'avx512_bf16' in flags.split()
+    assert cpu_bf16_units() == has
+    assert product_dtype(load_config('cpu', {'product_dtype': 'auto'})) == (
+        'bfloat16' if has else 'float32')
+    assert product_dtype(load_config('cpu', {'product_dtype': 'bfloat16'})) == 'bfloat16'
+    with pytest.raises(ConfigError, match='product_dtype'):
+        load_config('cpu', {'product_dtype': 'float16'})

@@ -224,7 +224,7 @@ def test_a_plan_starts_from_an_observation_received_after_its_goal():
     used = []
 
     class Recorder:       # records what the worker plans from; the planning is not under test
-        def plan(self, goals, frames0, joints0, progress=None):
+        def plan(self, goals, frames0, joints0, progress=None, should_stop=None):
             used.append((frames0[0, 0, 0, 0], joints0[0, 0]))
             return [SimpleNamespace(joints=np.zeros((3, 6)), dt=0.1, seconds=0.0, loss=1.0,
                                     terms={}, iterations=1)]
@@ -233,8 +233,8 @@ def test_a_plan_starts_from_an_observation_received_after_its_goal():
     sent = []
     buf = ObservationBuffer(8)
     worker = planner_node.PlanWorker(Recorder(), planner_node.GoalQueue(1), buf,
-                                     lambda plan, t0: None, sent.append, lambda: now[0],
-                                     execute=False, observation_timeout_s=2.0)
+                                     lambda plan, t0, execute: None, sent.append,
+                                     lambda: now[0], execute=False, observation_timeout_s=2.0)
     buf.add_frame(now[0] - 10 * MS, frame(1))           # the old scene, 10 ms before the goal
     buf.add_joint_state(now[0] - 10 * MS, JOINT_NAMES, [0.1] * 6)
 
@@ -250,6 +250,198 @@ def test_a_plan_starts_from_an_observation_received_after_its_goal():
     worker.handle(planner_node.Goal(2, 'grasp red .', 'grasp red .', now[0] + 100 * MS))
     assert sent[-1]['state'] == 'error' and 'since the goal arrived' in sent[-1]['reason']
     assert len(used) == 1
+
+
+# -- the planner's action logic (no ROS: ActionLink, the queue's preemption, the worker) -----
+
+class StepPlanner:
+    """Keeps Planner.plan's contract: progress and should_stop after each iteration."""
+
+    iterations = 50
+
+    def __init__(self, step_s=0.01, on_iteration=None):
+        self.step_s, self.on_iteration = step_s, on_iteration
+
+    def plan(self, goals, frames0, joints0, progress=None, should_stop=None):
+        from fep_language_robot.inference import PlanCancelled
+        for i in range(1, self.iterations + 1):
+            time.sleep(self.step_s)
+            if progress is not None:
+                progress(i, self.iterations, [1.0 / i])
+            if self.on_iteration is not None:
+                self.on_iteration(i)
+            if should_stop is not None and should_stop():
+                raise PlanCancelled(i)
+        return [SimpleNamespace(joints=np.zeros((3, 6)), dt=0.1, seconds=0.5, loss=0.02,
+                                terms={}, iterations=self.iterations)]
+
+
+def action_goal(i, sentence='grasp red .', execute=None, cancel=lambda: False):
+    """Return (Goal with an ActionLink, the feedback list it collects)."""
+    fb = []
+    link = planner_node.ActionLink(lambda phase, **f: fb.append(dict(f, phase=phase)), cancel)
+    return planner_node.Goal(i, sentence, sentence, 0, execute, link), fb
+
+
+def action_worker(planner, sent, now, held=None, execute=False):
+    buf = ObservationBuffer(8)
+    worker = planner_node.PlanWorker(
+        planner, planner_node.GoalQueue(2), buf,
+        lambda plan, t0, ex: SimpleNamespace(t0=t0, executed=ex),   # a message, no JSON
+        lambda d: sent.append(json.loads(messages.status_json(d))), lambda: now[0],
+        execute=execute, observation_timeout_s=1.0,
+        settle_s=0.3, publish_hold=(lambda: held.append(now[0])) if held is not None else None)
+
+    def feed():       # observations received after any goal of these tests
+        buf.add_frame(now[0] + 10 * MS, frame(1))
+        buf.add_joint_state(now[0] + 10 * MS, JOINT_NAMES, [0.1] * 6)
+    threading.Timer(0.05, feed).start()
+    return worker
+
+
+def test_action_link_finishes_once_and_names_its_stop():
+    cancel = [False]
+    link = planner_node.ActionLink(cancel_requested=lambda: cancel[0])
+    assert link.stop_reason() is None
+    link.preempted_by = goal(9)
+    assert link.stop_reason() == 'preempted'
+    cancel[0] = True
+    assert link.stop_reason() == 'canceled'            # the client's cancel comes first
+    assert link.finish('canceled', 'why', iterations=2) and link.finished.is_set()
+    assert not link.finish('succeeded')
+    assert link.outcome == {'status': 'canceled', 'reason': 'why', 'iterations': 2}
+
+
+def test_goal_queue_replaces_and_removes():
+    q = planner_node.GoalQueue(1)
+    a, b, c, d = goal(1), goal(2), goal(3), goal(4)
+    assert q.put(a) == 0 and q.get(0.01) is a
+    assert q.put(b) == 1 and 'already wait' in q.full()
+    assert q.put_in_place_of(c, b) == (1, 'waiting')     # c takes b's place: no bound
+    assert q.put_in_place_of(d, a) == (1, 'active')      # a being planned: d waits first
+    assert list(q.pending) == [d, c]
+    assert q.remove(c) and not q.remove(c) and list(q.pending) == [d]
+    with pytest.raises(planner_node.QueueFull):           # neither waiting nor active: a put
+        q.put_in_place_of(goal(5), b)
+
+
+def test_a_new_action_goal_preempts_a_waiting_one_in_its_place():
+    sent = []
+    q = planner_node.GoalQueue(1)
+    intake = planner_node.GoalIntake(q, sent.append, lambda: 42)
+    topic = intake.receive('grasp blue')                     # being planned
+    q.get(0.01)
+    old, old_fb = action_goal(0)
+    first = intake.receive('grasp red', link=old.link)
+    assert first.link is old.link and old_fb == [{'phase': 'queued'}]
+    assert sent[-1] == {'state': 'accepted', 'goal_id': 2, 'sentence': 'grasp red .',
+                        'position': 1, 'source': 'action'}
+    new, _ = action_goal(0)
+    second = intake.receive('move green left', link=new.link, replace=first)
+    assert list(q.pending) == [second] and q.active is topic
+    assert old.link.outcome['status'] == 'preempted'
+    assert 'preempted by goal 3 ("move green left .") while waiting in the queue' in (
+        old.link.outcome['reason'])
+    assert [s['state'] for s in sent[-2:]] == ['preempted', 'accepted']
+    assert sent[-2]['goal_id'] == 2 and sent[-2]['stage'] == 'queue'
+    # A bad sentence: an error status with the reason, the link aborted with it.
+    bad, _ = action_goal(0)
+    assert intake.receive('grasp pink', link=bad.link) is None
+    assert sent[-1]['state'] == 'error' and sent[-1]['source'] == 'action'
+    assert bad.link.outcome['status'] == 'aborted' and 'pink' in bad.link.outcome['reason']
+
+
+def test_action_goals_rejected_at_goal_time_say_why():
+    node = SimpleNamespace(execute=False, _action_lock=threading.Lock(), action_goal=None,
+                           queue=planner_node.GoalQueue(0))
+
+    def problem(sentence, execute=False):
+        request = SimpleNamespace(sentence=sentence, execute=execute)
+        return planner_node.PlannerNode.action_problem(node, request)
+    stage, reason = problem('grasp pink')
+    assert stage == 'parse' and 'unknown colour "pink"' in reason
+    stage, reason = problem('grasp red', execute=True)
+    assert stage == 'execute' and 'execute:=false' in reason
+    assert problem('grasp red') is None
+    node.queue.put(goal(1))
+    node.queue.get(0.01)                     # one being planned, room for none
+    stage, reason = problem('grasp red')
+    assert stage == 'queue' and reason.startswith('goal rejected: 0 goals already wait')
+    node.action_goal, _ = action_goal(2)     # a live action goal: the new one replaces it
+    assert problem('grasp red') is None
+
+
+def test_worker_feeds_back_every_iteration_and_finishes_an_action_goal():
+    sent, now = [], [10**9]
+    worker = action_worker(StepPlanner(), sent, now)
+    g, fb = action_goal(1)
+    worker.handle(g)
+    assert [f['phase'] for f in fb[:2]] == ['observing', 'planning']
+    planning = [f for f in fb if f['phase'] == 'planning']
+    assert [f['iteration'] for f in planning] == list(range(1, 51))
+    assert planning[-1]['best_loss'] == pytest.approx(1 / 50)
+    out = g.link.outcome
+    assert out['status'] == 'succeeded'
+    assert out['trajectory'] == SimpleNamespace(t0=now[0], executed=False)
+    assert out['loss'] == 0.02 and out['iterations'] == 50
+    assert sent[-1]['state'] == 'done' and sent[-1]['executed'] is False
+
+
+def test_worker_stops_a_cancelled_plan_within_one_iteration():
+    sent, now = [], [10**9]
+    cancel = [False]
+    planner = StepPlanner(on_iteration=lambda i: cancel.__setitem__(0, i >= 4))
+    worker = action_worker(planner, sent, now)
+    g, fb = action_goal(1, cancel=lambda: cancel[0])
+    worker.handle(g)
+    assert [f['iteration'] for f in fb if f['phase'] == 'planning'] == [1, 2, 3, 4]
+    out = g.link.outcome
+    assert out['status'] == 'canceled' and out['iterations'] == 4
+    assert out['reason'] == 'canceled by the client while planning'
+    assert sent[-1]['state'] == 'canceled' and sent[-1]['stage'] == 'planning'
+    assert not any(s['state'] == 'done' for s in sent)
+    # Preempted by a newer goal: the same stop, its own status and reason.
+    newer = goal(2, 'grasp blue .')
+    planner.on_iteration = lambda i: setattr(g2.link, 'preempted_by', newer if i >= 2 else None)
+    g2, _ = action_goal(3)
+    worker.observations.add_frame(now[0] + 20 * MS, frame(1))
+    worker.observations.add_joint_state(now[0] + 20 * MS, JOINT_NAMES, [0.1] * 6)
+    worker.handle(g2)
+    assert g2.link.outcome['status'] == 'preempted' and g2.link.outcome['iterations'] == 2
+    assert 'preempted by goal 2 ("grasp blue .") while planning' in g2.link.outcome['reason']
+
+
+def test_a_cancel_during_execution_holds_the_arm_where_it_is():
+    sent, now, held = [], [10**9], []
+    cancel = [False]
+    worker = action_worker(StepPlanner(step_s=0.0), sent, now, held, execute=True)
+    g, fb = action_goal(1, execute=True, cancel=lambda: cancel[0])
+    threading.Timer(0.4, lambda: cancel.__setitem__(0, True)).start()
+    t = time.monotonic()
+    worker.handle(g)                    # the plan's 0.2 s from t0, on a clock that stands still
+    assert time.monotonic() - t > 0.3
+    assert fb[-1]['phase'] == 'executing' and len(held) == 1
+    out = g.link.outcome
+    assert out['status'] == 'canceled'
+    assert out['reason'] == 'canceled by the client while executing its plan'
+    assert out['trajectory'].executed is True and sent[-1]['stage'] == 'execution'
+    assert worker.busy_until_ns == held[0] + 300 * MS       # settle from the stop, not the plan
+    # Not cancelled: the goal ends when the execution does (no hold).
+    g2, fb2 = action_goal(2, execute=True)
+    worker.busy_until_ns = None
+    worker.observations.add_frame(now[0] + 20 * MS, frame(1))
+    worker.observations.add_joint_state(now[0] + 20 * MS, JOINT_NAMES, [0.1] * 6)
+    threading.Timer(0.3, lambda: now.__setitem__(0, now[0] + 1000 * MS)).start()
+    worker.handle(g2)
+    assert g2.link.outcome['status'] == 'succeeded' and len(held) == 1
+    # execute false for one goal of an executing node: planned, not sent, ends at once.
+    g3, fb3 = action_goal(3, execute=False)
+    worker.busy_until_ns = None
+    worker.observations.add_frame(now[0] + 20 * MS, frame(1))
+    worker.observations.add_joint_state(now[0] + 20 * MS, JOINT_NAMES, [0.1] * 6)
+    worker.handle(g3)
+    assert g3.link.outcome['trajectory'].executed is False and worker.busy_until_ns is None
+    assert 'executing' not in [f['phase'] for f in fb3]
 
 
 # -- describer logic -----------------------------------------------------------------------

@@ -295,3 +295,247 @@ def test_a_goal_sent_right_after_a_reset_is_planned_from_the_new_scene(checkpoin
         outs = [stop(p) for p in (planner, sim)]
         ros.close()
     assert 'Traceback' not in ''.join(outs), outs
+
+
+# -- the planning action (fep_interfaces/action/PlanSentence on /planner/plan_sentence) ---------
+
+ACTION = '/planner/plan_sentence'
+
+
+class ActionProbe(Listener):
+    """A Listener with an action client of the planner; feedback kept with its arrival time."""
+
+    def __init__(self, topics):
+        from fep_interfaces.action import PlanSentence
+        from rclpy.action import ActionClient
+        from rclpy.qos import QoSProfile
+        super().__init__(topics)
+        self.client = ActionClient(self.node, PlanSentence, ACTION,
+                                   feedback_sub_qos_profile=QoSProfile(depth=100))
+
+    def wait_ready(self, procs):
+        self.spin_until(lambda: self.client.server_is_ready()
+                        and len(self.got['/joint_states']) > 10, 60,
+                        'the planner and the simulator', procs)
+
+    def send(self, sentence, execute=False, procs=()):
+        """Send a goal; return (goal handle, feedback list of (monotonic s, Feedback))."""
+        import time
+        from fep_interfaces.action import PlanSentence
+        feedback = []
+        future = self.client.send_goal_async(
+            PlanSentence.Goal(sentence=sentence, execute=execute),
+            feedback_callback=lambda m: feedback.append((time.monotonic(), m.feedback)))
+        self.spin_until(future.done, 20, f'the goal response to "{sentence}"', procs)
+        return future.result(), feedback
+
+    def result(self, handle, timeout, procs=()):
+        """Wait for a goal's result; return (GetResult response, monotonic s of its arrival)."""
+        import time
+        future = handle.get_result_async()
+        self.spin_until(future.done, timeout, 'the result', procs)
+        return future.result(), time.monotonic()
+
+
+def planning(feedback):
+    return [f for _, f in feedback if f.phase == 'planning']
+
+
+def action_nodes(path, *params):
+    """Start planner_node (with ``params``) and sim_node; return both processes."""
+    planner = start_node('fep_language_robot.planner_node', f'checkpoint:={path}', 'samples:=2',
+                         'patience:=0', *params)
+    return planner, start_node('fep_sim_bridge.sim_node', 'seed:=3')
+
+
+@pytest.mark.timeout(90)
+def test_action_round_trip_with_feedback_then_a_cancelled_execution(checkpoint):
+    """A goal planned with a feedback per iteration and executed; a cancel then stops the arm."""
+    from action_msgs.msg import GoalStatus
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    from trajectory_msgs.msg import JointTrajectory
+    path, T, _ = checkpoint
+    ros = ActionProbe({'/planner/status': String, '/planner/joint_trajectory': JointTrajectory,
+                       '/arm_controller/joint_trajectory': JointTrajectory,
+                       '/joint_states': JointState})
+    procs = action_nodes(path, 'iterations:=5')
+    try:
+        ros.wait_ready(procs)
+        handle, feedback = ros.send('put red on green', execute=True, procs=procs)
+        assert handle.accepted
+        response, _ = ros.result(handle, 60, procs)
+        done_ns = ros.now_ns()
+        r = response.result
+        assert response.status == GoalStatus.STATUS_SUCCEEDED, r
+        assert (r.status, r.reason, r.sentence) == ('succeeded', '', 'put red on green .')
+        assert r.iterations == 5 and np.isfinite(r.loss) and r.planning_seconds > 0
+        # Feedback: queued, observing, one per iteration with its best L^g, executing.
+        phases = [f.phase for _, f in feedback]
+        assert phases == ['queued', 'observing'] + ['planning'] * 5 + ['executing'], phases
+        steps = planning(feedback)
+        assert [f.iteration for f in steps] == list(range(1, r.iterations + 1))
+        assert all(f.iterations == 5 and f.replans == 0 for f in steps)
+        assert steps[-1].best_loss == pytest.approx(r.loss, rel=1e-6)
+        assert all(a.best_loss >= b.best_loss for a, b in zip(steps, steps[1:]))
+        # The result's trajectory is the plan published and executed; it came once executed.
+        assert list(r.trajectory.joint_names) == list(JOINT_NAMES)
+        assert len(r.trajectory.points) == T
+        ros.spin_until(lambda: ros.got['/planner/joint_trajectory'], 10, 'the trajectory')
+        sent = ros.got['/planner/joint_trajectory'][0][1]
+        assert sent.header.stamp == r.trajectory.header.stamp
+        positions = [list(p.positions) for p in r.trajectory.points]
+        assert [list(p.positions) for p in sent.points] == positions
+        t0 = r.trajectory.header.stamp.sec * 10**9 + r.trajectory.header.stamp.nanosec
+        assert done_ns >= t0 + (T - 1) * 0.1e9
+        done = [s for s in ros.statuses('/planner/status') if s['state'] == 'done']
+        assert done[0]['goal_id'] == r.goal_id and done[0]['t0_ns'] == t0
+
+        # A second goal, cancelled while the arm executes it: the arm holds where it is.
+        handle, feedback = ros.send('grasp blue', execute=True, procs=procs)
+        ros.spin_until(lambda: feedback and feedback[-1][1].phase == 'executing', 60,
+                       'the execution', procs)
+        ros.spin(min(1.0, (T - 1) * 0.1 / 3))
+        cancel = handle.cancel_goal_async()
+        ros.spin_until(cancel.done, 10, 'the cancel response', procs)
+        assert len(cancel.result().goals_canceling) == 1
+        response, _ = ros.result(handle, 10, procs)
+        r = response.result
+        assert response.status == GoalStatus.STATUS_CANCELED, r
+        assert r.status == 'canceled' and 'while executing' in r.reason
+        assert len(r.trajectory.points) == T
+        hold = ros.got['/arm_controller/joint_trajectory'][-1][1]
+        assert len(hold.points) == 1 and list(hold.joint_names) == list(JOINT_NAMES)
+        ros.spin(0.5)
+        since = ros.now_ns()
+        ros.spin(0.6)
+        q = np.array([m.position for t, m in ros.got['/joint_states'] if t > since])
+        assert len(q) > 5 and np.max(np.abs(q - hold.points[0].positions)[:, :5]) < 0.02, q
+        stopped = ros.statuses('/planner/status')[-1]
+        assert stopped['state'] == 'canceled' and stopped['stage'] == 'execution'
+    finally:
+        outs = [stop(p) for p in procs]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs
+
+
+@pytest.mark.timeout(60)
+def test_action_cancel_stops_planning_within_an_iteration(checkpoint):
+    import time
+    from action_msgs.msg import GoalStatus
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    path, T, _ = checkpoint
+    ros = ActionProbe({'/planner/status': String, '/joint_states': JointState})
+    procs = action_nodes(path, 'iterations:=500', 'execute:=false')
+    try:
+        ros.wait_ready(procs)
+        handle, feedback = ros.send('move blue left', procs=procs)
+        assert handle.accepted
+        ros.spin_until(lambda: len(planning(feedback)) >= 2, 40, 'two iterations', procs)
+        times = [t for t, f in feedback if f.phase == 'planning']
+        iteration_s = times[1] - times[0]
+        sent = time.monotonic()
+        cancel = handle.cancel_goal_async()
+        response, arrived = ros.result(handle, 20, procs)
+        r = response.result
+        print(f'one iteration {iteration_s:.3f} s; cancel to result {arrived - sent:.3f} s')
+        assert response.status == GoalStatus.STATUS_CANCELED, r
+        assert r.status == 'canceled' and r.reason == 'canceled by the client while planning'
+        assert arrived - sent < 2 * iteration_s + 1.0, (arrived - sent, iteration_s)
+        assert r.iterations == len(planning(feedback)) < 500 and len(r.trajectory.points) == 0
+        assert cancel.done() and len(cancel.result().goals_canceling) == 1
+        ros.spin_until(lambda: ros.statuses('/planner/status')[-1]['state'] == 'canceled', 5,
+                       'the canceled status')
+        s = ros.statuses('/planner/status')[-1]
+        assert s['stage'] == 'planning' and s['goal_id'] == r.goal_id
+        assert not any(x['state'] == 'done' for x in ros.statuses('/planner/status'))
+    finally:
+        outs = [stop(p) for p in procs]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs
+
+
+@pytest.mark.timeout(75)
+def test_a_new_action_goal_preempts_the_running_one(checkpoint):
+    from action_msgs.msg import GoalStatus
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    path, T, _ = checkpoint
+    ros = ActionProbe({'/planner/status': String, '/joint_states': JointState})
+    procs = action_nodes(path, 'iterations:=6', 'execute:=false')
+    try:
+        ros.wait_ready(procs)
+        first, first_fb = ros.send('grasp red', procs=procs)
+        ros.spin_until(lambda: planning(first_fb), 40, 'the first goal planning', procs)
+        second, second_fb = ros.send('grasp green', procs=procs)
+        assert first.accepted and second.accepted
+        response, first_end = ros.result(first, 20, procs)
+        r1 = response.result
+        assert response.status == GoalStatus.STATUS_ABORTED, r1
+        assert r1.status == 'preempted' and r1.iterations < 6
+        assert f'preempted by goal {r1.goal_id + 1} ("grasp green .") while planning' in r1.reason
+        response, _ = ros.result(second, 50, procs)
+        r2 = response.result
+        assert response.status == GoalStatus.STATUS_SUCCEEDED, r2
+        assert r2.status == 'succeeded' and r2.iterations == 6 and len(r2.trajectory.points) == T
+        assert r2.goal_id == r1.goal_id + 1 and r2.sentence == 'grasp green .'
+        # Planned next, after the first had stopped: its iterations all came after that.
+        assert [f.iteration for f in planning(second_fb)] == list(range(1, 7))
+        assert min(t for t, f in second_fb if f.phase == 'planning') > first_end - 0.5
+        by_id = {}
+        for s in ros.statuses('/planner/status'):
+            by_id.setdefault(s['goal_id'], []).append(s['state'])
+        assert by_id[r1.goal_id][-1] == 'preempted' and by_id[r2.goal_id][-1] == 'done', by_id
+    finally:
+        outs = [stop(p) for p in procs]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs
+
+
+@pytest.mark.timeout(90)
+def test_a_bad_action_goal_is_rejected_with_its_reason_and_the_docs_client_is_served(
+        checkpoint):
+    """A sentence that does not parse is rejected, with its reason on /planner/status.
+
+    Then the client snippet of docs/planning.md plans and executes the next goal on that node.
+    """
+    import re
+    import subprocess
+    import sys
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    from ros_helpers import ROOT
+    path, T, _ = checkpoint
+    ros = ActionProbe({'/planner/status': String, '/joint_states': JointState})
+    procs = action_nodes(path, 'iterations:=3')
+    client = None
+    try:
+        ros.wait_ready(procs)
+        handle, _ = ros.send('grasp pink .', procs=procs)
+        assert not handle.accepted
+        ros.spin_until(lambda: ros.statuses('/planner/status'), 10, 'the error status', procs)
+        err = ros.statuses('/planner/status')[-1]
+        assert (err['state'], err['stage'], err['source']) == ('error', 'parse', 'action')
+        assert 'unknown colour "pink"' in err['reason'] and err['sentence'] == 'grasp pink .'
+        # The node is up and serves the next goal: the documented client, as a user runs it.
+        docs = (ROOT / 'docs' / 'planning.md').read_text()
+        code = re.search(r'```python\n(# plan_client\.py.*?)```', docs, re.S).group(1)
+        env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+        client = subprocess.Popen([sys.executable, '-c', code], cwd=ROOT, env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        ros.spin_until(lambda: client.poll() is not None, 60, 'the docs client', procs)
+        out = client.stdout.read()
+        assert client.returncode == 0, out
+        lines = out.strip().splitlines()
+        assert [x.split()[0] for x in lines[:-1]] == (['queued', 'observing'] + ['planning'] * 3
+                                                      + ['executing']), out
+        status_, *rest = lines[-1].split()
+        assert status_ == 'succeeded' and rest[-2:] == ['3', str(T)], out
+        assert procs[0].poll() is None
+    finally:
+        if client is not None and client.poll() is None:
+            client.kill()
+        outs = [stop(p) for p in procs]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs

@@ -19,7 +19,7 @@ _SHARE_PARAMS = os.path.join('share', 'fep_language_robot', 'params')
 
 
 CONV_MODES = ('paper', 'fused')
-PRODUCT_DTYPES = ('float32', 'bfloat16')
+PRODUCT_DTYPES = ('float32', 'bfloat16', 'auto')
 
 
 class ConfigError(ValueError):
@@ -108,7 +108,9 @@ class Config:
     # dtype of the rollout's per-step matrix products while training (model/shared.py):
     # 'bfloat16' halves the weight traffic of the large maps on CPUs with bf16 matrix units;
     # the weight gradients stay float32 (planning and description are always float32; under
-    # compile, whose steps are plain products, the setting has no effect).
+    # compile, whose steps are plain products, the setting has no effect).  'auto': bfloat16
+    # on a CPU with bf16 matrix units (AMX-BF16 or AVX512-BF16, read from /proc/cpuinfo),
+    # float32 elsewhere (emulated bf16 products are slower than float32 on AVX2 CPUs).
     product_dtype: str = 'float32'
 
     @property
@@ -263,3 +265,21 @@ def load_config(preset='paper', overrides=None):
         overrides = parse_overrides(overrides)
     values.update(overrides or {})
     return from_dict(values, where=f'{path} + --set overrides')
+
+
+def cpu_bf16_units():
+    """Return whether this CPU has bf16 matrix units (AMX-BF16 or AVX512-BF16 flags)."""
+    try:
+        with open('/proc/cpuinfo') as f:
+            flags = next((line.split(':', 1)[1].split() for line in f
+                          if line.startswith('flags')), [])
+    except OSError:
+        return False
+    return 'amx_bf16' in flags or 'avx512_bf16' in flags
+
+
+def product_dtype(cfg):
+    """Return the torch dtype name of ``cfg.product_dtype`` on this machine ('auto' resolved)."""
+    if cfg.product_dtype != 'auto':
+        return cfg.product_dtype
+    return 'bfloat16' if cpu_bf16_units() else 'float32'

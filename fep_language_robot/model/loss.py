@@ -3,7 +3,9 @@
 - ``free_energy``: training, equation 31 (every modality, the network's weights learn);
 - ``goal_free_energy``: planning, equation 29 (the goal sentence, binding and complexity);
 - ``observation_free_energy``: description, equation 30 (the observed frames and joints,
-  binding and complexity).
+  binding and complexity);
+- ``replan_free_energy``: replanning during execution, eq. 30's accuracy terms over the observed
+  past plus eq. 29's goal terms (the past explained, the goal for the future).
 
 Reductions (the paper writes sums without saying over what; these are the choices, all summed over
 the rollout steps and averaged over the batch):
@@ -156,5 +158,28 @@ def observation_free_energy(cfg, out, frames, codes, pb, reduce=None):
     """
     return _total({'vision': cfg.vision_weight * vision_error(out.frames, frames),
                    'joints': cfg.joint_weight * joint_error(out.joint_logp, codes),
+                   'binding': cfg.k * binding_error(out.pb_tilde, pb),
+                   'kl': kl_term(out, cfg.w, cfg.w_first)}, reduce)
+
+
+def replan_free_energy(cfg, out, words, pb, past_frames, past_codes, reduce=None):
+    """Return the replanner's free energy per sequence: its weighted terms and ``total``.
+
+    While a plan executes, k - 1 of its steps have been observed (frames and joints 1..k-1,
+    ``past_frames`` (B, k-1, 3, N, N), ``past_codes`` (B, k-1, J, R)); the rest is the future.
+    The free energy of the whole sequence is eq. 30's accuracy terms on the observed past, where
+    there are observations, and eq. 29's terms on what only the goal speaks of, the sentence
+    (language) and binding, with the complexity (KL) over every step:
+
+        vision_weight * L_v(past) + joint_weight * L_m(past) + language_weight * L_S
+        + k * binding + w-weighted KL
+
+    ``out``: a rollout fed the observed past (``Model.rollout`` with K = k frames).
+    """
+    past = past_frames.shape[1]
+    return _total({'vision': cfg.vision_weight * vision_error(out.frames[:, :past], past_frames),
+                   'joints': cfg.joint_weight * joint_error(out.joint_logp[:, :past],
+                                                            past_codes),
+                   'language': cfg.language_weight * language_error(out.word_logits, words),
                    'binding': cfg.k * binding_error(out.pb_tilde, pb),
                    'kl': kl_term(out, cfg.w, cfg.w_first)}, reduce)

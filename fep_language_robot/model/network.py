@@ -20,6 +20,9 @@ API (stable; the planner and the training loop build on it)::
   (planning: nothing observed after t = 0).  K >= S: observations for the inputs of steps 2..S,
   mixed as ``obs_ratio * observation + (1 - obs_ratio) * own prediction`` from step
   ``cfg.closed_loop_from`` on (``obs_ratio`` defaults to ``cfg.obs_ratio``; 1 = teacher forcing).
+  1 < K < S: an observed past (replanning during execution): steps 2..K take the observed
+  frames 1..K-1 as they are (the world as it was seen, whatever ``obs_ratio``), the steps after
+  generate from their own predictions.
 - ``eps``: (B, S, z) posterior noise; drawn from ``generator`` when None and ``sample`` is True;
   ``sample=False`` uses the posterior means.
 
@@ -43,6 +46,7 @@ import torch.nn.functional as F
 
 from fep_language_robot.model.associative import Associative
 from fep_language_robot.model.attention import Attention, FixedWindow, VWM2Transform, fuse, n_masks
+from fep_language_robot.model.config import product_dtype
 from fep_language_robot.model.keypoints import Keypoints
 from fep_language_robot.model.linguistic import Linguistic
 from fep_language_robot.model.proprio import ProprioPathway
@@ -174,7 +178,7 @@ class Model(nn.Module):
         (``model/shared.py``), except under ``cfg.compile``.
         """
         defer = self.defer_weight_grads and not self.cfg.compile
-        low = getattr(torch, self.cfg.product_dtype)
+        low = getattr(torch, product_dtype(self.cfg))
         low = None if low == torch.float32 else low
         for m in self.step_linears():
             m.begin(defer, low)
@@ -190,9 +194,7 @@ class Model(nn.Module):
         cfg = self.cfg
         b, steps = a_mu.shape[:2]
         k_obs = frames.shape[1]
-        if k_obs != 1 and k_obs < steps:
-            raise ValueError(f'frames hold {k_obs} steps: need 1 (generation) or at least '
-                             f'{steps} (one per rollout step)')
+        past = 1 < k_obs < steps        # an observed past, then generation (module doc)
         if joints.shape[1] != k_obs:
             raise ValueError(f'frames hold {k_obs} steps but joints {joints.shape[1]}')
         ratio = cfg.obs_ratio if obs_ratio is None else float(obs_ratio)
@@ -228,7 +230,10 @@ class Model(nn.Module):
                 break
             # Inputs of step t + 2.
             x_img, code_in = v_pred, logp.exp().flatten(1)
-            if k_obs > 1 and t + 2 < cfg.closed_loop_from:
+            if past:
+                if t + 1 < k_obs:
+                    x_img, code_in = frames[:, t + 1], codes[:, t + 1]
+            elif k_obs > 1 and t + 2 < cfg.closed_loop_from:
                 x_img, code_in = frames[:, t + 1], codes[:, t + 1]
             elif k_obs > 1 and ratio > 0.0:
                 x_img = torch.lerp(x_img, frames[:, t + 1], ratio)

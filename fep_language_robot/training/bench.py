@@ -7,6 +7,7 @@ import torch
 
 from fep_language_robot.core.language import T_WORDS
 from fep_language_robot.device import pick_device
+from fep_language_robot.model.config import cpu_bf16_units, product_dtype
 from fep_language_robot.model.network import Model
 from fep_language_robot.training.step import TrainState, train_step
 from fep_language_robot.training.table import RowAdam, init_table
@@ -55,7 +56,8 @@ def bench_train(cfg, batch, steps=3, seed=0):
             'peak_memory_mb': round(peak_memory_mb(device), 1), 'device': str(device),
             'threads': torch.get_num_threads(), 'torch': torch.__version__,
             'params': sum(p.numel() for p in model.parameters()), 'T': cfg.T,
-            'product_dtype': cfg.product_dtype, 'compile': cfg.compile}
+            'product_dtype': product_dtype(cfg), 'compile': cfg.compile,
+            'cpu_bf16_units': cpu_bf16_units()}
 
 
 def format_bench(r):

@@ -16,6 +16,14 @@ planner (``fep_language_robot.inference.Planner``) and publishes
   goal ``canceled`` / ``preempted`` (``reason``, ``stage``: where it was stopped));
 - with ``execute`` true, the same trajectory on ``/arm_controller/joint_trajectory``.
 
+Replanning (``replan_hz`` > 0, with ``execute``): while a plan executes, every ``1 / replan_hz``
+seconds (or as fast as a cycle goes) the planner resamples the camera and joint states received
+since T0 to the plan's instants 0..k-1 and plans the rest from that observed past
+(``Planner.replan``, ``replan_iterations`` iterations warm-started from the running plan); the
+remainder, from instant k - 1 on and stamped T0 + (k - 1) dt, goes out on the trajectory,
+imagined and command topics and replaces the running trajectory, with a ``replanned`` status
+(``replan``: its number, ``observed``: k, ``seconds``, ``loss``).
+
 The same planning is served as the action ``/planner/plan_sentence``
 (``fep_interfaces/action/PlanSentence``, ``action_name``): goal = sentence and ``execute``;
 feedback ``queued``, ``observing``, one ``planning`` feedback per iteration (iteration, best
@@ -50,7 +58,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from fep_interfaces.action import PlanSentence
@@ -69,9 +77,9 @@ from fep_language_robot.core.messages import (finite, joint_trajectory, rgb8_ima
                                               status_json)
 from fep_language_robot.core.node_main import (Param, declare_params, device_problem,
                                                receive_ns, run_node, topic_problem)
-from fep_language_robot.inference import (DEFAULT_LR, DEFAULT_PATIENCE, PlanCancelled,
-                                          Planner)
-from fep_language_robot.observations import (ObservationBuffer, SilentTopicError,
+from fep_language_robot.inference import (DEFAULT_LR, DEFAULT_PATIENCE,
+                                          DEFAULT_REPLAN_ITERATIONS, PlanCancelled, Planner)
+from fep_language_robot.observations import (ObservationBuffer, SilentTopicError, WindowError,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
 
@@ -82,7 +90,7 @@ PARAMS = {
     'iterations': Param(50, 'planning iterations per goal', 1, 100000),
     'samples': Param(5, 'stochastic samples per iteration (one batch)', 1, 10000),
     'lr': Param(DEFAULT_LR, 'Adam step size of A and PB (0.03: a lower L^g in 4x the '
-                            'iterations, no better joints; README, issue 9)', 1e-6, 10.0),
+                            'iterations, no better joints; docs/experiments.md)', 1e-6, 10.0),
     'patience': Param(DEFAULT_PATIENCE, 'a goal stops after this many iterations without '
                                         'improvement; 0: run all iterations', 0, 100000),
     'device': Param('auto', 'torch device: auto, cpu, cuda, cuda:N', check=device_problem),
@@ -90,6 +98,11 @@ PARAMS = {
                   2**31 - 1),
     'queue_size': Param(4, 'goals that may wait while one is planned; more are rejected', 0,
                         10000),
+    'replan_hz': Param(0.0, 'while a plan executes, replan from the observed past this often '
+                            '(Hz; each cycle as fast as it goes); 0: execute the first plan blind',
+                       0.0, 10.0),
+    'replan_iterations': Param(DEFAULT_REPLAN_ITERATIONS, 'iterations of one replanning cycle '
+                               '(warm-started from the plan being executed)', 1, 1000),
     'progress_every': Param(5, 'publish a progress status every this many iterations', 1,
                             100000),
     'settle_s': Param(0.3, 'seconds after a plan\'s execution ends before the next goal\'s '
@@ -117,6 +130,8 @@ IMAGINED_DEPTH = 100
 STATUS_DEPTH = 100
 # How often (seconds) the worker looks at its stop flag while it waits.
 POLL_S = 0.05
+# Messages per topic the observation buffer keeps with replanning: 10 s at 20 Hz.
+REPLAN_BUFFER = 200
 # Depth of the action's feedback publisher: a feedback per iteration, in bursts on a fast model.
 FEEDBACK_DEPTH = 100
 # Seconds ``close`` waits for the action's execute callbacks to return their results.
@@ -394,7 +409,8 @@ class PlanWorker(WorkerThread):
 
     def __init__(self, planner, queue, observations, publish_plan, publish_status, clock_ns,
                  execute=True, settle_s=0.3, max_age_s=1.0, observation_timeout_s=3.0,
-                 progress_every=5, publish_hold=None):
+                 progress_every=5, publish_hold=None, replan_hz=0.0,
+                 replan_iterations=DEFAULT_REPLAN_ITERATIONS):
         self.planner, self.queue, self.observations = planner, queue, observations
         self.publish_plan, self.publish_status, self.clock_ns = (publish_plan, publish_status,
                                                                  clock_ns)
@@ -403,6 +419,7 @@ class PlanWorker(WorkerThread):
         self.max_age_ns = int(max_age_s * 1e9)
         self.observation_timeout_s = float(observation_timeout_s)
         self.progress_every = max(1, int(progress_every))
+        self.replan_hz, self.replan_iterations = float(replan_hz), int(replan_iterations)
         self.busy_until_ns = None
         super().__init__()
 
@@ -509,10 +526,62 @@ class PlanWorker(WorkerThread):
             iterations=int(plan.iterations), points=len(plan.joints), dt=float(plan.dt),
             duration=duration, t0_ns=t0, executed=execute,
             waited_s=round((t0 - goal.received_ns) / 1e9 - float(plan.seconds), 4)))
+        replans = 0
+        if execute and self.replan_hz > 0:
+            plan, msg, replans = self.replan_during_execution(goal, plan, msg, t0,
+                                                              t0 + seconds_ns(duration))
         if link is not None:
-            self.follow_execution(goal, plan, msg, t0 + seconds_ns(duration) if execute else t0)
+            self.follow_execution(goal, plan, msg, t0 + seconds_ns(duration) if execute else t0,
+                                  replans)
 
-    def follow_execution(self, goal, plan, msg, end_ns):
+    def replan_during_execution(self, goal, plan, msg, t0, end_ns):
+        """Replan from the observed past every ``1 / replan_hz`` s while ``plan`` executes.
+
+        At each cycle the camera frames and joint states received since ``t0`` are resampled
+        to the plan's instants 0..k-1 (the loader's rule, ``ObservationBuffer.window``),
+        ``Planner.replan`` plans the rest, and the remainder (from instant k - 1, stamped at
+        ``t0 + (k - 1) dt``) replaces the running trajectory on the arm, with its imagined
+        frames; a ``replanned`` status says so.  Return the last plan, its message and the
+        number of replans.  Stops when the goal is cancelled or preempted (the caller holds
+        the arm), or when fewer than two points are left to plan.
+        """
+        dt_ns = seconds_ns(plan.dt)
+        period_ns = seconds_ns(1.0 / self.replan_hz)
+        next_ns, replans = t0 + period_ns, 0
+        steps = int(self.planner.cfg.steps)
+        while self.stop_reason(goal) is None:
+            while self.clock_ns() < next_ns and self.stop_reason(goal) is None:
+                time.sleep(POLL_S)
+            now = self.clock_ns()
+            k = int((now - t0) // dt_ns) + 1          # instants 0..k-1 have been observed
+            if self.stop_reason(goal) is not None or k + 1 >= steps or now >= end_ns:
+                break
+            next_ns = now + period_ns
+            if k < 2:
+                continue
+            try:
+                frames, joints = self.observations.window(t0, t0 + (k - 1) * dt_ns, k)
+                new = self.planner.replan(plan, frames, joints, self.replan_iterations)
+            except (WindowError, ValueError) as e:
+                self.publish_status(status('error', goal, stage='replan', reason=str(e)))
+                continue
+            start_ns = t0 + (k - 1) * dt_ns
+            rest = replace(new, joints=new.joints[k - 1:], frames=new.frames[k - 1:])
+            if self.stop_reason(goal) is not None:
+                break
+            msg = self.publish_plan(rest, start_ns, True)
+            plan, replans = new, replans + 1
+            self.publish_status(status('replanned', goal, replan=replans, observed=k,
+                                       seconds=round(float(new.seconds), 4),
+                                       loss=finite(new.loss), t0_ns=start_ns,
+                                       points=len(rest.joints)))
+            if goal.link is not None:
+                goal.link.feedback(EXECUTING, iteration=new.iterations,
+                                   iterations=self.replan_iterations, best_loss=new.loss,
+                                   replans=replans)
+        return plan, msg, replans
+
+    def follow_execution(self, goal, plan, msg, end_ns, replans=0):
         """Keep an action goal until its plan's execution ends at ``end_ns``, then finish it.
 
         A cancel or preemption meanwhile stops the arm where it is (``publish_hold``), and the
@@ -523,7 +592,7 @@ class PlanWorker(WorkerThread):
         if self.clock_ns() < end_ns:
             goal.link.feedback(EXECUTING, iteration=plan.iterations,
                                iterations=getattr(self.planner, 'iterations', plan.iterations),
-                               best_loss=plan.loss)
+                               best_loss=plan.loss, replans=replans)
         while self.clock_ns() < end_ns:
             why = self.stop_reason(goal)
             if why is not None:
@@ -560,7 +629,9 @@ class PlannerNode(Node):
         p = declare_params(self, PARAMS)
         self.planner = load_planner(p)
         self.execute = bool(p['execute'])
-        self.observations = ObservationBuffer(8, p['image_topic'], p['joint_topic'])
+        # Replanning cuts windows of the whole execution (5 s of 20 Hz camera and joints).
+        self.observations = ObservationBuffer(REPLAN_BUFFER if p['replan_hz'] > 0 else 8,
+                                              p['image_topic'], p['joint_topic'])
         self.queue = GoalQueue(p['queue_size'])
         self.pub_traj = self.create_publisher(JointTrajectory, p['trajectory_topic'], 10)
         self.pub_img = self.create_publisher(Image, p['imagined_topic'], IMAGINED_DEPTH)
@@ -572,7 +643,8 @@ class PlannerNode(Node):
             self.planner, self.queue, self.observations, self.send_plan, self.send_status,
             self.now_ns, execute=p['execute'], settle_s=p['settle_s'],
             max_age_s=p['max_age_s'], observation_timeout_s=p['observation_timeout_s'],
-            progress_every=p['progress_every'], publish_hold=self.send_hold)
+            progress_every=p['progress_every'], publish_hold=self.send_hold,
+            replan_hz=p['replan_hz'], replan_iterations=p['replan_iterations'])
         self.create_subscription(String, p['goal_topic'], lambda m, info: self.intake.receive(
             m.data, receive_ns(self, info)), 10)
         subscribe_observations(self, self.observations, p['image_topic'], p['joint_topic'])
@@ -660,10 +732,11 @@ class PlannerNode(Node):
         self.intake.reject(request.sentence, *problem, source='action')
         return GoalResponse.REJECT
 
-    def send_feedback(self, handle, phase, iteration=0, iterations=0, best_loss=float('nan')):
+    def send_feedback(self, handle, phase, iteration=0, iterations=0, best_loss=float('nan'),
+                      replans=0):
         handle.publish_feedback(PlanSentence.Feedback(
             phase=phase, iteration=int(iteration), iterations=int(iterations),
-            best_loss=float(best_loss), replans=0))
+            best_loss=float(best_loss), replans=int(replans)))
 
     def execute_action(self, handle):
         """Queue an accepted action goal for the worker and wait for its outcome (no planning)."""

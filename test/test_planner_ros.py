@@ -539,3 +539,46 @@ def test_a_bad_action_goal_is_rejected_with_its_reason_and_the_docs_client_is_se
         outs = [stop(p) for p in procs]
         ros.close()
     assert 'Traceback' not in ''.join(outs), outs
+
+
+@pytest.mark.timeout(150)
+def test_planner_replans_during_execution(checkpoint):
+    """replan_hz: while the plan executes, remainders planned from the observed past replace it."""
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+    from trajectory_msgs.msg import JointTrajectory
+    path, T, _ = checkpoint
+    ros = Listener({'/planner/status': String, '/arm_controller/joint_trajectory': JointTrajectory,
+                    '/planner/imagined/image_raw': Image})
+    planner = start_node('fep_language_robot.planner_node', f'checkpoint:={path}', *FAST,
+                         'replan_hz:=2.0', 'replan_iterations:=1')
+    sim = start_node('fep_sim_bridge.sim_node', 'seed:=3')
+    try:
+        pub = ros.node.create_publisher(String, '/goal', 10)
+        ros.spin_until(lambda: pub.get_subscription_count() > 0, 60, 'the planner', [planner])
+        ros.spin(2.0)                                  # the simulator's first messages
+        pub.publish(String(data='grasp red .'))
+        done = lambda: [s for s in ros.statuses('/planner/status') if s['state'] == 'done']
+        ros.spin_until(done, 60, 'the plan', [planner, sim])
+        t0 = done()[0]['t0_ns']
+        ros.spin_until(lambda: ros.now_ns() > t0 + int((T - 1) * 0.1e9) + 10**9, 30,
+                       'the end of the execution', [planner, sim])
+        replans = [s for s in ros.statuses('/planner/status') if s['state'] == 'replanned']
+        assert replans, ros.statuses('/planner/status')
+        assert [s['replan'] for s in replans] == list(range(1, len(replans) + 1))
+        cmds = [m for _, m in ros.got['/arm_controller/joint_trajectory']]
+        assert len(cmds) == 1 + len(replans)
+        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in cmds]
+        for s, m, stamp in zip(replans, cmds[1:], stamps[1:]):
+            # The remainder starts at the last observed instant and runs to the plan's end.
+            assert stamp == s['t0_ns'] == t0 + (s['observed'] - 1) * 10**8
+            assert len(m.points) == s['points'] == T - s['observed'] + 1
+        assert stamps == sorted(stamps)
+        # Its imagined frames follow the plan's: one per point of each remainder.
+        n = T + sum(s['points'] for s in replans)
+        ros.spin_until(lambda: len(ros.got['/planner/imagined/image_raw']) >= n, 10,
+                       'the imagined frames')
+    finally:
+        outs = [stop(p) for p in (planner, sim)]
+        ros.close()
+    assert 'Traceback' not in ''.join(outs), outs

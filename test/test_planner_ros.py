@@ -558,7 +558,9 @@ def test_planner_replans_during_execution(checkpoint):
         ros.spin_until(lambda: pub.get_subscription_count() > 0, 60, 'the planner', [planner])
         ros.spin(2.0)                                  # the simulator's first messages
         pub.publish(String(data='grasp red .'))
-        done = lambda: [s for s in ros.statuses('/planner/status') if s['state'] == 'done']
+
+        def done():
+            return [s for s in ros.statuses('/planner/status') if s['state'] == 'done']
         ros.spin_until(done, 60, 'the plan', [planner, sim])
         t0 = done()[0]['t0_ns']
         ros.spin_until(lambda: ros.now_ns() > t0 + int((T - 1) * 0.1e9) + 10**9, 30,

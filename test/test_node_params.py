@@ -142,3 +142,29 @@ def test_observations_are_timed_by_arrival_not_by_a_late_callback(probe):
     assert receive_ns(probe.node, {'received_timestamp': 123}) == 123
     probe.node.set_parameters([Parameter('use_sim_time', value=True)])
     assert receive_ns(probe.node, {'received_timestamp': 123}) == 0    # no /clock yet
+
+
+@pytest.mark.timeout(240)
+def test_readme_quick_start_plans_executes_and_describes(tmp_path):
+    """The README's quick start, as a newcomer runs it: the three nodes with their YAML files,
+    then its goal script: statuses printed, imagined.png written, the describer's answer."""
+    import re
+    from ros_helpers import start_node
+    text = (ROOT / 'README.md').read_text()
+    code = re.search(r"python - <<'GOAL'[^\n]*\n(.*?)\nGOAL\n", text, re.S).group(1)
+    # The nodes' defaults are their YAML files' (test_node_logic checks it); fewer iterations.
+    nodes = [start_node(m, *p) for m, p in (
+        ('fep_sim_bridge.sim_node', []),
+        ('fep_language_robot.planner_node', ['iterations:=5', 'samples:=2']),
+        ('fep_language_robot.describer_node', []))]
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    try:
+        proc = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=200)
+    finally:
+        outs = [stop(n) for n in nodes]
+    assert proc.returncode == 0, proc.stdout + proc.stderr + ''.join(outs)
+    assert '"state": "done"' in proc.stdout and 'describer:' in proc.stdout, proc.stdout
+    import cv2
+    img = cv2.imread(str(tmp_path / 'imagined.png'))
+    assert img is not None and img.shape[0] == 64 and img.shape[1] >= 64 * 7, proc.stdout

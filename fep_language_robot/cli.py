@@ -542,6 +542,9 @@ def build_parser():
                    help='also execute each plan replanning every K instants of 0.1 s from the '
                         'observed past (5: 2 Hz), beside the open-loop execution (default 0: '
                         'open loop only)')
+    p.add_argument('--montage', metavar='DIR',
+                   help='write a PNG per scene here: the imagined frames above the '
+                        'demonstrator\'s, every 5th instant')
     p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
     p.add_argument('--json', action='store_true', help='print the report as one JSON object')
     p.set_defaults(func=cmd_evaluate)

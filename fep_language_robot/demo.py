@@ -22,7 +22,6 @@ it started.
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -31,7 +30,6 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import rclpy
 from rcl_interfaces.srv import SetParameters
@@ -44,21 +42,18 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from fep_language_robot.checkpoint import read_checkpoint
-from fep_language_robot.core.atomic import write_bytes, write_text
+from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.language import parse
 from fep_language_robot.core.node_main import receive_ns
 from fep_language_robot.data import image_to_rgb
 from fep_language_robot.inference import default_checkpoint
+from fep_language_robot.montage import montage, png_name, write_png
 from fep_language_robot.observations import ObservationBuffer, WindowError
 from fep_language_robot.splits import make_split
 from fep_sim_bridge.sim_client import SceneWatcher, lay_out
 from fep_sim_bridge.success import judge, task_goal
 
 DEFAULT_OUT = 'runs/demo'
-# Every FRAME_EVERY-th instant goes into the PNG, each frame upscaled UPSCALE times.
-FRAME_EVERY = 5
-UPSCALE = 3
-GAP_PX = 4
 # Default goals: this many training cells and held-out cells of the checkpoint's split.
 N_TRAIN_GOALS = 2
 N_HELD_OUT_GOALS = 2
@@ -133,41 +128,6 @@ def cell_kind(sentence, split):
     if sentence in split.get('train', []):
         return 'train'
     return 'held out' if sentence in split.get('test', []) else 'not in split'
-
-
-def montage(imagined, observed, every=FRAME_EVERY, scale=UPSCALE, gap=GAP_PX):
-    """Return one RGB image: imagined frames (T, H, W, 3) in a row above the observed ones.
-
-    Every ``every``-th instant (and the last) is shown, each frame upscaled ``scale`` times;
-    ``observed`` None: the imagined row alone.
-    """
-    imagined = np.asarray(imagined)
-    idx = sorted(set(range(0, len(imagined), every)) | {len(imagined) - 1})
-
-    def row(frames):
-        tiles = [np.kron(frames[i], np.ones((scale, scale, 1), np.uint8)) for i in idx]
-        h = tiles[0].shape[0]
-        sep = np.full((h, gap, 3), 255, np.uint8)
-        return np.concatenate(sum(([t, sep] for t in tiles), [])[:-1], axis=1)
-    top = row(imagined)
-    if observed is None:
-        return top
-    bottom = row(np.asarray(observed))
-    sep = np.full((gap, top.shape[1], 3), 255, np.uint8)
-    return np.concatenate([top, sep, bottom], axis=0)
-
-
-def write_png(path, rgb):
-    """Write an RGB uint8 image as PNG atomically (temporary file, then rename)."""
-    ok, data = cv2.imencode('.png', np.ascontiguousarray(rgb[:, :, ::-1]))
-    if not ok:
-        raise DemoError(f'could not encode {path}')
-    write_bytes(path, data.tobytes())
-
-
-def png_name(i, sentence):
-    """Return the PNG file name of goal ``i``: ``01_put_red_on_green.png``."""
-    return f'{i + 1:02d}_' + '_'.join(re.findall(r'[a-z]+', sentence.lower())) + '.png'
 
 
 def format_table(results):

@@ -67,6 +67,7 @@ from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bag
 from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_LR,
                                           DEFAULT_PATIENCE, DEFAULT_SAMPLES, DEFAULT_START,
                                           Describer, Planner, default_checkpoint)
+from fep_language_robot.montage import montage, png_name, write_png
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
 from fep_sim_bridge.success import FAILURE_TAGS, failure_tag, judge, task_goal
@@ -355,12 +356,14 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
              samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
              describe_method=DEFAULT_DESCRIBE, start=DEFAULT_START, patience=DEFAULT_PATIENCE,
              lr=DEFAULT_LR, log=None, perturb='none', replan_every=0,
-             describe_start=DEFAULT_START):
+             describe_start=DEFAULT_START, montage_dir=None):
     """Run the evaluation (see the module docstring); return the report as a dict.
 
     ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
     ``start``, ``patience``, ``lr``: the planner's settings (``inference.Planner``);
     ``describe_start``: where the describer's candidate plans start (its ``start``).
+    ``montage_dir``: write one PNG per scene there, the imagined frames above the
+    demonstrator's (``NN_<sentence>_seed<S>.png``, every 5th instant).
     ``perturb`` (``closed_loop.PERTURBATIONS``): a perturbation during each execution;
     ``replan_every`` k > 0: each plan is executed a second time, from the same start with the
     same perturbation, replanning every k instants (``closed_loop.execute_closed_loop``);
@@ -432,6 +435,10 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
         runner.close()
     ranges = planner.joint_ranges
     rows = []
+    for i, c in enumerate(scenes if montage_dir else ()):
+        name = png_name(i, c['sentence']).replace('.png', f'_seed{c["seed"]}.png')
+        os.makedirs(montage_dir, exist_ok=True)
+        write_png(os.path.join(montage_dir, name), montage(c['plan'].frames, c['frames']))
     for c in scenes:
         plan, d = c['plan'], c.get('description')
         vis = visual_error(plan.frames, c['frames'])
@@ -604,7 +611,7 @@ def run_from_cli(args, error):
                               device=args.device, batch=args.batch,
                               describe=not args.no_describe, bags=args.bags, log=log,
                               describe_method=args.describe_method, perturb=args.perturb,
-                              describe_start=args.describe_start,
+                              describe_start=args.describe_start, montage_dir=args.montage,
                               replan_every=args.replan_every,
                               **{k: getattr(args, k) for k in ('start', 'patience', 'lr')
                                  if getattr(args, k) is not None})

@@ -327,12 +327,18 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
     proc = subprocess.run(
         [sys.executable, '-m', 'fep_language_robot.cli', 'evaluate', '--checkpoint', path,
          '--cells', 'grasp red', 'put blue on green', '--iterations', '2', '--samples', '2',
-         '--device', 'cpu', '--json', '--markdown', str(md)],
+         '--device', 'cpu', '--json', '--markdown', str(md), '--montage', str(tmp_path / 'm')],
         cwd=ROOT, capture_output=True, text=True, timeout=170)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     # Progress goes to stderr with --json too (stdout is the report alone).
     assert 'planning 2/2' in proc.stderr and 'describing 2/2' in proc.stderr, proc.stderr
+    # One picture per scene: the imagined row above the demonstrator's, which shows a scene.
+    import cv2
+    pngs = sorted((tmp_path / 'm').glob('*.png'))
+    assert [p.name for p in pngs] == ['01_grasp_red_seed0.png', '02_put_blue_on_green_seed0.png']
+    img = cv2.imread(str(pngs[0]))
+    assert img.shape[0] == 2 * 64 * 3 + 4 and img[64 * 3 + 4:].std() > 10
     cells = {c['sentence']: c for c in report['cells']}
     assert set(cells) == {'grasp red .', 'put blue on green .'}
     assert cells['grasp red .']['tag'] == 'U-P' and cells['put blue on green .']['tag'] == 'U-C'

@@ -618,18 +618,18 @@ def test_demo_default_goals_mix_training_and_held_out_cells():
 
 
 def test_demo_montage_and_table(tmp_path):
-    from fep_language_robot import demo
+    from fep_language_robot import demo, montage
     imagined = np.stack([frame(i) for i in range(12)])
     observed = np.stack([frame(100 + i) for i in range(12)])
-    img = demo.montage(imagined, observed, every=5, scale=2, gap=1)
+    img = montage.montage(imagined, observed, every=5, scale=2, gap=1)
     # Instants 0, 5, 10 and the last (11), 8x8 frames upscaled to 16x16.
     assert img.shape == (2 * 16 + 1, 4 * 16 + 3, 3)
     assert img[0, 0, 0] == 0 and img[0, 17, 0] == 5 and img[0, -1, 0] == 11
     assert img[17, 0, 0] == 100 and img[-1, -1, 0] == 111
-    demo.write_png(tmp_path / 'x.png', img)
+    montage.write_png(tmp_path / 'x.png', img)
     import cv2
     np.testing.assert_array_equal(cv2.imread(str(tmp_path / 'x.png'))[:, :, ::-1], img)
-    assert demo.png_name(0, 'put red on green .') == '01_put_red_on_green.png'
+    assert montage.png_name(0, 'put red on green .') == '01_put_red_on_green.png'
     results = [demo.GoalResult('grasp red .', 'train', 0, 1.234, 2.0, True, 'held',
                                'grasp red .', 0.9),
                demo.GoalResult('grasp blue .', 'held out', 1, error='no message on /goal')]
@@ -645,7 +645,7 @@ def test_demo_montage_and_table(tmp_path):
     results[0].frame0_diff = 0.05
     assert 'another scene (' not in demo.format_table(results)
     # No camera frames: the imagined row alone, never a black row.
-    assert demo.montage(imagined, None, every=5, scale=2, gap=1).shape == (16, 4 * 16 + 3, 3)
+    assert montage.montage(imagined, None, every=5, scale=2, gap=1).shape == (16, 4 * 16 + 3, 3)
 
 
 @pytest.mark.timeout(60)

@@ -734,7 +734,10 @@ def test_sim_loop_catches_up_a_trajectory_and_skips_ahead_only_when_idle():
         while clock() < start + 0.4:
             time.sleep(0.01)
         jump[0] = 1.0              # a 1 s stall, 0.4 s into the trajectory
-        while clock() < start + 1.6:
+        # Until the loop has published the trajectory's end (it catches up as fast as it
+        # can; a loaded machine takes longer than a fixed wait, so wait for the fact, <= 20 s).
+        deadline = time.monotonic() + 20.0
+        while not (ticks and ticks[-1] >= start + 1.05) and time.monotonic() < deadline:
             time.sleep(0.01)
         assert any('catching up' in x for x in logs) and not any('skipping' in x for x in logs)
         jump[0] = 2.0              # a stall with no trajectory running

@@ -11,7 +11,8 @@ The points:
   the binding term of a rollout from the first observation).  The first observation is that of
   a simulator scene laid out as ``fep evaluate`` does (``evaluate.observe_start``); the point is
   the mean over ``scenes`` scenes (seeds ``seed``, ``seed + 1``, ...).  The PB after the full
-  plan is not used: a ``Plan`` does not carry it.
+  plan (``Plan.latents``) is not used: the start is what the planner makes of the sentence
+  before any rollout is optimised.
 
 The grid (rows = verbs, columns = nouns) is the split's group (``splits.GROUPS``): a verb is
 the verb with its direction or base (``grasp``, ``move left``, ``put on green``, ...), a noun

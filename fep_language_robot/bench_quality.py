@@ -21,6 +21,8 @@ import os
 import sys
 import time
 
+import torch
+
 from fep_language_robot.checkpoint import LAST
 from fep_language_robot.core.atomic import atomic_path, write_text
 from fep_language_robot.core.language import parse
@@ -109,7 +111,7 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
     data, split_info = select_split(data, split, split_seed)
     data_minutes = (time.perf_counter() - t) / 60
     chosen = spread([parse(s).sentence for s in data.sentences], cells)
-    rows = [r for r in read_rows(out) if not resume or r['epoch'] <= resume.epoch]
+    rows = [r for r in read_rows(out) if r['epoch'] <= resume.epoch] if resume else []
     offset = rows[-1]['train_minutes'] if rows else 0.0
     log(f'time to quality: {len(data)} training sequences; every {every} epochs, '
         f'{len(chosen)} learned sentences x {per_cell} new scene(s) on each grid'
@@ -118,6 +120,7 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
 
     def on_checkpoint(epoch, path):
         t = time.perf_counter()
+        threads = torch.get_num_threads()    # the planner sets its own; training keeps its
         success = {}
         for tag, grid in (('U-P', 'test'), ('T', 'train')):
             report = evaluate(path, cells=chosen, grid=grid, per_cell=per_cell, seed=EVAL_SEED,
@@ -125,6 +128,7 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
                               describe=False)
             success[tag] = float(sum(r['success'] for r in report['scenes'])
                                  / len(report['scenes']))
+        torch.set_num_threads(threads)
         clock['eval'] += time.perf_counter() - t
         train_s = time.perf_counter() - clock['start'] - clock['eval']
         row = {'epoch': epoch, 'train_minutes': round(offset + train_s / 60, 2),
@@ -151,7 +155,6 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
 
 def machine():
     """Return the CPU model, its vector extensions torch uses, and the load average."""
-    import torch
     model = ''
     try:
         with open('/proc/cpuinfo') as f:

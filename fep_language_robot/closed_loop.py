@@ -63,18 +63,20 @@ def execute_closed_loop(sim, planner, plan, perturb='none', replan_every=0, seed
     """Execute ``plan`` from the current state with a perturbation and replanning.
 
     The scene must be at the plan's first observation (``evaluate.observe_start``).  Return a
-    dict: success, reason, the goal's sentence, what the perturbation did, the number of
-    replans and the seconds of each replanning cycle.
+    dict: success, reason, what the perturbation did, the number of replans, the seconds of
+    each replanning cycle, the ``goal`` judged (taken after the perturbation) and
+    ``scene_start``, the scene it was taken from (for ``success.failure_tag``).
     """
     if perturb not in PERTURBATIONS:
         raise ValueError(f'unknown perturbation "{perturb}", expected one of '
                          f'{", ".join(PERTURBATIONS)}')
+    start = sim.scene()
+    goal = task_goal(plan.sentence, start)
     try:
         _follow(sim, plan.joints, plan.dt)
     except TrajectoryError as e:
         return {'success': False, 'reason': f'not executable: {e}', 'perturbation': None,
-                'replans': 0, 'cycle_seconds': []}
-    goal = task_goal(plan.sentence, sim.scene())
+                'replans': 0, 'cycle_seconds': [], 'goal': goal, 'scene_start': start}
     frames, joints = [sim.render()], [sim.joint_state()[0]]
     steps = int(round(plan.dt * PHYSICS_HZ))
     first = at if perturb != 'none' else 1
@@ -83,7 +85,8 @@ def execute_closed_loop(sim, planner, plan, perturb='none', replan_every=0, seed
         sim.step(steps)
         if k == at and perturb != 'none':
             done = perturb_scene(sim, plan.sentence, perturb, seed)
-            goal = task_goal(plan.sentence, sim.scene())
+            start = sim.scene()
+            goal = task_goal(plan.sentence, start)
         frames.append(sim.render())
         joints.append(sim.joint_state()[0])
         # Replan while at least two points are left to plan (the model's last steps).
@@ -97,8 +100,9 @@ def execute_closed_loop(sim, planner, plan, perturb='none', replan_every=0, seed
             except TrajectoryError as e:
                 return {'success': False, 'reason': f'replan not executable: {e}',
                         'perturbation': done, 'replans': len(cycles),
-                        'cycle_seconds': cycles}
+                        'cycle_seconds': cycles, 'goal': goal, 'scene_start': start}
     sim.step(int(round(SETTLE_S * PHYSICS_HZ)))
     ok, reason = judge(goal, sim.scene())
     return {'success': bool(ok), 'reason': reason, 'perturbation': done,
-            'replans': len(cycles), 'cycle_seconds': cycles}
+            'replans': len(cycles), 'cycle_seconds': cycles, 'goal': goal,
+            'scene_start': start}

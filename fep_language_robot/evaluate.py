@@ -405,14 +405,15 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                                  np.stack([c['q0'] for c in chunk]))
             for c, plan in zip(chunk, plans):
                 observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
-                before = runner.sim.scene()
-                if perturb == 'none':
-                    ok, reason = execute(runner.sim, plan, c['goal'])
-                else:
+                before, goal = runner.sim.scene(), c['goal']
+                if perturb == 'none' and not replan_every:
+                    ok, reason = execute(runner.sim, plan, goal)
+                else:   # judged as the replanned run is: after the perturbation, settled
                     r = execute_closed_loop(runner.sim, planner, plan, perturb, 0, c['seed'])
-                    ok, reason = r['success'], r['reason']
+                    ok, reason, before, goal = (r['success'], r['reason'], r['scene_start'],
+                                                r['goal'])
                     c['perturbation'] = r['perturbation']
-                tag, why = failure_tag(c['goal'], before, runner.sim.scene())
+                tag, why = failure_tag(goal, before, runner.sim.scene())
                 if replan_every:
                     observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
                     r = execute_closed_loop(runner.sim, planner, plan, perturb,
@@ -599,6 +600,10 @@ def run_from_cli(args, error):
 
     def log(text):      # progress on stderr, with --json too (stdout holds only the report)
         print(text, file=sys.stderr, flush=True)
+    if args.replay and (args.perturb != 'none' or args.replan_every or args.montage
+                        or args.describe_start != DEFAULT_START):
+        raise error('--replay executes the recorded demos: --perturb, --replan-every, '
+                    '--montage and --describe-start are for plans')
     try:
         if args.replay:
             report = evaluate_replay(args.checkpoint, cells=args.cells, grid=args.grid,

@@ -365,7 +365,8 @@ class _Inference:
             loss.sum().backward()
             opt.step()
         if self.start == 'compose-only':    # an unlearned sentence keeps its composed PB
-            keep = torch.tensor([t.sentence not in self.trained_pb for t in tasks],
+            keep = torch.tensor([t.sentence not in self.trained_pb
+                                 and self.composed(t) is not None for t in tasks],
                                 device=self.device)
             best_pb = torch.where(keep[:, None], torch.stack(starts), best_pb)
         return a_mu, a_sigma, best_pb.detach()

@@ -20,9 +20,11 @@ Replanning (``replan_hz`` > 0, with ``execute``): while a plan executes, every `
 seconds (or as fast as a cycle goes) the planner resamples the camera and joint states received
 since T0 to the plan's instants 0..k-1 and plans the rest from that observed past
 (``Planner.replan``, ``replan_iterations`` iterations warm-started from the running plan); the
-remainder, from instant k - 1 on and stamped T0 + (k - 1) dt, goes out on the trajectory,
-imagined and command topics and replaces the running trajectory, with a ``replanned`` status
-(``replan``: its number, ``observed``: k, ``seconds``, ``loss``).
+remainder, from the first instant still ahead once it is published (``first``, stamped T0 +
+first * dt, the plan's own timeline), goes out on the trajectory, imagined and command topics
+and replaces the running trajectory from then on, with a ``replanned`` status (``replan``: its
+number, ``observed``: k, ``first``, ``seconds``, ``loss``).  The action's result keeps the first
+plan's trajectory, L^g and figures; its feedback counts the replans.
 
 The same planning is served as the action ``/planner/plan_sentence``
 (``fep_interfaces/action/PlanSentence``, ``action_name``): goal = sentence and ``execute``;
@@ -132,6 +134,8 @@ STATUS_DEPTH = 100
 POLL_S = 0.05
 # Messages per topic the observation buffer keeps with replanning: 10 s at 20 Hz.
 REPLAN_BUFFER = 200
+# A replanned remainder starts at least this long after it is published (its stamp ahead).
+REPLAN_LEAD_S = 0.05
 # Depth of the action's feedback publisher: a feedback per iteration, in bursts on a fast model.
 FEEDBACK_DEPTH = 100
 # Seconds ``close`` waits for the action's execute callbacks to return their results.
@@ -527,23 +531,23 @@ class PlanWorker(WorkerThread):
             duration=duration, t0_ns=t0, executed=execute,
             waited_s=round((t0 - goal.received_ns) / 1e9 - float(plan.seconds), 4)))
         replans = 0
-        if execute and self.replan_hz > 0:
-            plan, msg, replans = self.replan_during_execution(goal, plan, msg, t0,
-                                                              t0 + seconds_ns(duration))
+        if execute and self.replan_hz > 0:    # the result keeps the first plan's figures
+            replans = self.replan_during_execution(goal, plan, t0, t0 + seconds_ns(duration))
         if link is not None:
             self.follow_execution(goal, plan, msg, t0 + seconds_ns(duration) if execute else t0,
                                   replans)
 
-    def replan_during_execution(self, goal, plan, msg, t0, end_ns):
+    def replan_during_execution(self, goal, plan, t0, end_ns):
         """Replan from the observed past every ``1 / replan_hz`` s while ``plan`` executes.
 
         At each cycle the camera frames and joint states received since ``t0`` are resampled
         to the plan's instants 0..k-1 (the loader's rule, ``ObservationBuffer.window``),
-        ``Planner.replan`` plans the rest, and the remainder (from instant k - 1, stamped at
-        ``t0 + (k - 1) dt``) replaces the running trajectory on the arm, with its imagined
-        frames; a ``replanned`` status says so.  Return the last plan, its message and the
-        number of replans.  Stops when the goal is cancelled or preempted (the caller holds
-        the arm), or when fewer than two points are left to plan.
+        ``Planner.replan`` plans the rest, and its points from the first instant still ahead
+        (``first``: at least ``REPLAN_LEAD_S`` after the replan is done, stamped at
+        ``t0 + first * dt``, on the plan's own timeline) replace the running trajectory on the
+        arm from then on, with their imagined frames; a ``replanned`` status says so.  Return
+        the number of replans.  Stops when the goal is cancelled or preempted (the caller
+        holds the arm), or when fewer than two points are left to plan.
         """
         dt_ns = seconds_ns(plan.dt)
         period_ns = seconds_ns(1.0 / self.replan_hz)
@@ -565,21 +569,25 @@ class PlanWorker(WorkerThread):
             except (WindowError, ValueError) as e:
                 self.publish_status(status('error', goal, stage='replan', reason=str(e)))
                 continue
-            start_ns = t0 + (k - 1) * dt_ns
-            rest = replace(new, joints=new.joints[k - 1:], frames=new.frames[k - 1:])
-            if self.stop_reason(goal) is not None:
+            # The first instant still ahead once published: a stamp in the past would start
+            # the remainder late (a controller starts a past trajectory at once).
+            ahead_ns = self.clock_ns() + seconds_ns(REPLAN_LEAD_S)
+            first = max(k, -(-(ahead_ns - t0) // dt_ns))
+            if first >= len(new.joints) - 1 or self.stop_reason(goal) is not None:
                 break
-            msg = self.publish_plan(rest, start_ns, True)
+            start_ns = t0 + first * dt_ns
+            rest = replace(new, joints=new.joints[first:], frames=new.frames[first:])
+            self.publish_plan(rest, start_ns, True)
             plan, replans = new, replans + 1
             self.publish_status(status('replanned', goal, replan=replans, observed=k,
-                                       seconds=round(float(new.seconds), 4),
+                                       first=int(first), seconds=round(float(new.seconds), 4),
                                        loss=finite(new.loss), t0_ns=start_ns,
                                        points=len(rest.joints)))
             if goal.link is not None:
                 goal.link.feedback(EXECUTING, iteration=new.iterations,
                                    iterations=self.replan_iterations, best_loss=new.loss,
                                    replans=replans)
-        return plan, msg, replans
+        return replans
 
     def follow_execution(self, goal, plan, msg, end_ns, replans=0):
         """Keep an action goal until its plan's execution ends at ``end_ns``, then finish it.

@@ -572,9 +572,11 @@ def test_planner_replans_during_execution(checkpoint):
         assert len(cmds) == 1 + len(replans)
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in cmds]
         for s, m, stamp in zip(replans, cmds[1:], stamps[1:]):
-            # The remainder starts at the last observed instant and runs to the plan's end.
-            assert stamp == s['t0_ns'] == t0 + (s['observed'] - 1) * 10**8
-            assert len(m.points) == s['points'] == T - s['observed'] + 1
+            # The remainder starts at an instant still ahead of the observed past, on the
+            # plan's own timeline, and runs to the plan's end.
+            assert s['first'] >= s['observed']
+            assert stamp == s['t0_ns'] == t0 + s['first'] * 10**8
+            assert len(m.points) == s['points'] == T - s['first']
         assert stamps == sorted(stamps)
         # Its imagined frames follow the plan's: one per point of each remainder.
         n = T + sum(s['points'] for s in replans)

@@ -36,7 +36,8 @@ import torch
 from fep_language_robot.core.joints import JOINT_LIMITS
 from fep_language_robot.device import pick_device
 from fep_language_robot.evaluate import bag_scenes, execute, observe_start, proprio_error
-from fep_language_robot.inference import DEFAULT_ITERATIONS, DEFAULT_SAMPLES, Describer, Planner
+from fep_language_robot.inference import (DEFAULT_ITERATIONS, DEFAULT_REPLAN_ITERATIONS,
+                                          DEFAULT_SAMPLES, Describer, Planner)
 from fep_language_robot.model.config import load_config
 from fep_language_robot.model.network import Model
 from fep_sim_bridge.dataset import DemoRunner
@@ -57,8 +58,12 @@ def _opts(device, samples, threads, seed=BENCH_SEED):
 
 
 def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1, threads=None,
-          overrides=None, compare=False, checkpoint=None):
-    """Time whole plans of a model of ``preset`` (or ``checkpoint``); return a dict of figures."""
+          overrides=None, compare=False, checkpoint=None, replan=False):
+    """Time whole plans of a model of ``preset`` (or ``checkpoint``); return a dict of figures.
+
+    ``replan``: also time replanning cycles (``Planner.replan``) of the new settings' plan, from
+    its own first quarter taken as the observed past, with the default iterations and with one.
+    """
     dev = pick_device(device)
     iterations = iterations or DEFAULT_ITERATIONS
     opts = _opts(str(dev), samples, threads)
@@ -122,7 +127,26 @@ def bench(preset='cpu', device='auto', iterations=None, samples=None, repeats=1,
     if compare:
         r['old'] = figures('old')
         r['speedup'] = round(r['old']['seconds_per_plan'] / r['seconds_per_plan'], 2)
+    if replan:
+        r['replan'] = replan_figures(planners['new'], plans['new'], repeats, dev)
     return r
+
+
+def replan_figures(planner, plan, repeats, dev):
+    """Median seconds of a replanning cycle from ``plan``'s first quarter as the past."""
+    k = max(2, planner.T // 4)
+    out = {'observed': k}
+    for name, iterations in (('default', DEFAULT_REPLAN_ITERATIONS), ('one_iteration', 1)):
+        times = []
+        for _ in range(int(repeats)):
+            t = time.perf_counter()
+            planner.replan(plan, plan.frames[:k], plan.joints[:k], iterations=iterations)
+            if dev.type == 'cuda':
+                torch.cuda.synchronize(dev)
+            times.append(time.perf_counter() - t)
+        out[name] = {'iterations': iterations,
+                     'seconds_per_cycle': round(float(np.median(times)), 3)}
+    return out
 
 
 def quality(checkpoint=None, bags=QUALITY_BAGS, stride=QUALITY_STRIDE, device='auto',
@@ -234,6 +258,12 @@ def format_result(r):
                  f'per plan ({o["iterations_run"]} iterations); speed-up {r["speedup"]}x')
     line += f'\nprocess CPU time per plan: {r["cpu_seconds_per_plan"]:.2f} s' + (
         f' (old settings {r["old"]["cpu_seconds_per_plan"]:.2f} s)' if 'old' in r else '')
+    if 'replan' in r:
+        p = r['replan']
+        line += (f'\nreplanning from {p["observed"]} observed instants: '
+                 f'{p["default"]["seconds_per_cycle"]:.2f} s a cycle of '
+                 f'{p["default"]["iterations"]} iterations, '
+                 f'{p["one_iteration"]["seconds_per_cycle"]:.2f} s of one')
     return line
 
 

@@ -149,7 +149,8 @@ def cmd_bench_plan(args):
     try:
         r = bench(args.preset, device=args.device, iterations=args.iterations,
                   samples=args.samples, repeats=args.repeats, threads=args.threads,
-                  overrides=args.set or [], compare=args.compare, checkpoint=args.checkpoint)
+                  overrides=args.set or [], compare=args.compare, checkpoint=args.checkpoint,
+                  replan=args.replan)
         if args.quality:
             r['quality'] = quality(args.quality_checkpoint, bags=args.bags, stride=args.stride,
                                    device=args.device, iterations=args.iterations,
@@ -412,6 +413,9 @@ def build_parser():
     p.add_argument('--compare', action='store_true',
                    help='also time the old settings (A = 0, PB = 0, every iteration), '
                         'interleaved with the new')
+    p.add_argument('--replan', action='store_true',
+                   help='also time replanning cycles from the plan\'s first quarter as the '
+                        'observed past (the default iterations and one)')
     p.add_argument('--quality', action='store_true',
                    help='also plan fixed scenes of --bags with old and new settings and '
                         'report L^g and proprioceptive error side by side')

@@ -371,7 +371,7 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
 def test_fep_bench_plan_json():
     proc = subprocess.run(
         [sys.executable, '-m', 'fep_language_robot.cli', 'bench', 'plan', '--preset', 'cpu',
-         '--set', 'T=5', '--device', 'cpu', '--compare', '--json'],
+         '--set', 'T=5', '--device', 'cpu', '--compare', '--replan', '--json'],
         cwd=ROOT, capture_output=True, text=True, timeout=110)
     assert proc.returncode == 0, proc.stderr
     r = json.loads(proc.stdout)
@@ -380,6 +380,9 @@ def test_fep_bench_plan_json():
     assert 1 <= r['iterations_run'] <= 50 and r['old']['iterations_run'] == 50
     assert r['speedup'] == pytest.approx(r['old']['seconds_per_plan'] / r['seconds_per_plan'],
                                          rel=0.01)
+    p = r['replan']
+    assert p['observed'] == 2 and p['default']['iterations'] == 3
+    assert p['default']['seconds_per_cycle'] > 0 and p['one_iteration']['seconds_per_cycle'] > 0
 
 
 @pytest.mark.timeout(120)

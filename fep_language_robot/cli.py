@@ -549,6 +549,9 @@ def build_parser():
     p.add_argument('--montage', metavar='DIR',
                    help='write a PNG per scene here: the imagined frames above the '
                         'demonstrator\'s, every 5th instant')
+    p.add_argument('--replan-past', default='errors', choices=('errors', 'inputs'),
+                   help='how the observed past enters a replan: errors (default; only through '
+                        'its prediction errors) or inputs (also fed to the rollout)')
     p.add_argument('--markdown', metavar='FILE', help='also write the Markdown table here')
     p.add_argument('--json', action='store_true', help='print the report as one JSON object')
     p.set_defaults(func=cmd_evaluate)

@@ -13,7 +13,8 @@ before the gripper descends at 1.1 s and closes at 1.6-2.0 s):
 With ``replan_every`` k > 0, from the perturbation on (or from the start without one), every k
 instants the planner replans from everything observed so far (``Planner.replan``, warm-started
 from the plan being executed) and the arm follows the new remainder from now, as a trajectory
-controller replaces a running trajectory.  The simulation waits while the planner works (the
+controller replaces a running trajectory (``past``: how the observations enter the replan,
+``Planner.replan``).  The simulation waits while the planner works (the
 time a cycle takes is measured and returned, not simulated).  The success test's goal is taken
 from the scene after the perturbation: "move red left" means left of where red is now.
 """
@@ -24,6 +25,7 @@ import numpy as np
 
 from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.language import parse
+from fep_language_robot.inference import DEFAULT_REPLAN_PAST
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError
 from fep_sim_bridge.success import judge, task_goal
 
@@ -59,7 +61,7 @@ def perturb_scene(sim, sentence, kind, seed):
 
 
 def execute_closed_loop(sim, planner, plan, perturb='none', replan_every=0, seed=0,
-                        at=PERTURB_STEP):
+                        at=PERTURB_STEP, past=DEFAULT_REPLAN_PAST):
     """Execute ``plan`` from the current state with a perturbation and replanning.
 
     The scene must be at the plan's first observation (``evaluate.observe_start``).  Return a
@@ -93,7 +95,7 @@ def execute_closed_loop(sim, planner, plan, perturb='none', replan_every=0, seed
         if replan_every and k >= first and (k - first) % replan_every == 0 \
                 and k + 1 < planner.cfg.steps:
             t = time.perf_counter()
-            plan = planner.replan(plan, np.stack(frames), np.stack(joints))
+            plan = planner.replan(plan, np.stack(frames), np.stack(joints), past=past)
             cycles.append(round(time.perf_counter() - t, 3))
             try:
                 _follow(sim, plan.joints[k:], plan.dt)

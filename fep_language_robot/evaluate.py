@@ -65,7 +65,8 @@ from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
 from fep_language_robot.core.language import SentenceError
 from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bags, resample
 from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_LR,
-                                          DEFAULT_PATIENCE, DEFAULT_SAMPLES, DEFAULT_START,
+                                          DEFAULT_PATIENCE, DEFAULT_REPLAN_PAST, DEFAULT_SAMPLES,
+                                          DEFAULT_START,
                                           Describer, Planner, default_checkpoint)
 from fep_language_robot.montage import montage, png_name, write_png
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
@@ -356,7 +357,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
              samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
              describe_method=DEFAULT_DESCRIBE, start=DEFAULT_START, patience=DEFAULT_PATIENCE,
              lr=DEFAULT_LR, log=None, perturb='none', replan_every=0,
-             describe_start=DEFAULT_START, montage_dir=None):
+             describe_start=DEFAULT_START, montage_dir=None, replan_past=DEFAULT_REPLAN_PAST):
     """Run the evaluation (see the module docstring); return the report as a dict.
 
     ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
@@ -366,7 +367,8 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     demonstrator's (``NN_<sentence>_seed<S>.png``, every 5th instant).
     ``perturb`` (``closed_loop.PERTURBATIONS``): a perturbation during each execution;
     ``replan_every`` k > 0: each plan is executed a second time, from the same start with the
-    same perturbation, replanning every k instants (``closed_loop.execute_closed_loop``);
+    same perturbation, replanning every k instants (``closed_loop.execute_closed_loop``; the
+    observed past entering as ``replan_past`` says, ``Planner.replan``);
     ``success`` stays the open-loop execution's, ``success_replan`` is the second's.
     """
     if grid not in GRIDS:
@@ -417,7 +419,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                 if replan_every:
                     observe_start(runner.sim, c['sentence'], c['seed'], c['grid'])
                     r = execute_closed_loop(runner.sim, planner, plan, perturb,
-                                            int(replan_every), c['seed'])
+                                            int(replan_every), c['seed'], past=replan_past)
                     c.update(success_replan=r['success'], reason_replan=r['reason'],
                              replans=r['replans'], replan_seconds=(
                                  float(np.mean(r['cycle_seconds'])) if r['cycle_seconds']
@@ -472,6 +474,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
             'cells': summarise(rows, key='sentence'), 'tags': summarise(rows, key='tag'),
             'failures': count_failures(rows), 'contrast': contrast(scenes, ranges),
             'scenes': rows, 'perturb': perturb, 'replan_every': int(replan_every),
+            'replan_past': replan_past if replan_every else None,
             'seconds': round(time.perf_counter() - started, 2)}
 
 
@@ -552,8 +555,9 @@ def markdown(report):
                      f'| {r["plan_seconds"]:.1f} |')
     if report.get('replan_every'):
         lines += ['', f'Perturbation: {report["perturb"]}; open loop against replanning every '
-                      f'{report["replan_every"]} instants ({report["replan_every"] / 10:g} s), '
-                      'the same scenes and plans:', '',
+                      f'{report["replan_every"]} instants ({report["replan_every"] / 10:g} s; '
+                      f'the past as {report.get("replan_past")}), the same scenes and plans:',
+                  '',
                   '| group | n | open loop | replanning | s per replan |', '|---|---|---|---|---|']
         for t in report['tags']:
             lines.append(f'| {t["tag"]} | {t["n"]} | {t["success"]:.2f} | '
@@ -617,6 +621,7 @@ def run_from_cli(args, error):
                               describe=not args.no_describe, bags=args.bags, log=log,
                               describe_method=args.describe_method, perturb=args.perturb,
                               describe_start=args.describe_start, montage_dir=args.montage,
+                              replan_past=args.replan_past,
                               replan_every=args.replan_every,
                               **{k: getattr(args, k) for k in ('start', 'patience', 'lr')
                                  if getattr(args, k) is not None})

@@ -96,8 +96,11 @@ DEFAULT_START = 'model'
 STARTS = ('model', 'zero', 'compose', 'compose-only')
 DEFAULT_PATIENCE = 3
 DEFAULT_TOL = 1e-3
-# Iterations of one replanning cycle (warm-started from the plan being executed).
+# Iterations of one replanning cycle (warm-started from the plan being executed), and how the
+# observed past enters it (``Planner.replan``).
 DEFAULT_REPLAN_ITERATIONS = 3
+REPLAN_PASTS = ('inputs', 'errors')
+DEFAULT_REPLAN_PAST = 'errors'
 # How a Describer infers the sentence (see the module doc); candidates listed in a ranking.
 DESCRIBE_METHODS = ('compare', 'pb')
 DEFAULT_DESCRIBE = 'compare'
@@ -514,15 +517,21 @@ class Planner(_Inference):
                      latents=(a_mu[i].cpu(), a_sigma[i].cpu(), pb[i].cpu()))
                 for i, t in enumerate(tasks)]
 
-    def replan(self, plan, frames, joints, iterations=DEFAULT_REPLAN_ITERATIONS, progress=None):
+    def replan(self, plan, frames, joints, iterations=DEFAULT_REPLAN_ITERATIONS, progress=None,
+               past=DEFAULT_REPLAN_PAST):
         """Plan the rest of ``plan`` from what was observed while it executed; return a Plan.
 
         ``frames``: uint8 (k, H, W, 3) and ``joints`` (k, J): the camera and the joint state at
         the plan's instants 0..k-1 (k - 1 of its steps executed, 2 <= k <= T - 2).  Minimises the
         replanning free energy (``loss.replan_free_energy``: the observed past's vision and
         joint errors, the goal's language, binding and KL) over A and PB, warm-started from
-        ``plan.latents``, for ``iterations`` iterations (patience as the planner's), with the
-        rollout fed the observed past (``Model.rollout`` with K = k).  The new Plan has T
+        ``plan.latents``, for ``iterations`` iterations (patience as the planner's).  ``past``:
+        how the observations enter: ``'errors'`` (default; error regression as in PV-RNN: the
+        rollout generates from frame 0 and the past enters only through its prediction errors)
+        or ``'inputs'`` (the rollout is also fed the observed past, ``Model.rollout`` with
+        K = k).  Measured (docs/experiments.md): ``'inputs'`` recovers a few moved cubes but
+        costs success on unperturbed scenes (a model trained on its own predictions as inputs
+        is fed real frames); ``'errors'`` costs nothing and recovers none.  The new Plan has T
         points: rows 0..k-1 the observations, rows k.. the new remainder, which starts one
         ``dt`` after the last observation; ``observed`` = k.
         """
@@ -544,8 +553,14 @@ class Planner(_Inference):
         joints_k = j[None].repeat_interleave(k, 0)
         past_codes = self.model.proprio.code.encode(joints_k[:, 1:])
 
+        if past not in REPLAN_PASTS:
+            raise ValueError(f'past must be one of {", ".join(REPLAN_PASTS)}, got {past!r}')
+        # 'inputs': the rollout is fed the observed past; 'errors': it generates from frame 0
+        # and the past enters only through its prediction errors (error regression).
+        fed = (frames_k, joints_k) if past == 'inputs' else (frames_k[:, :1], joints_k[:, :1])
+
         def replan_loss(a_mu, a_sigma, pb, eps):
-            out = self.model.rollout(a_mu, a_sigma, pb, frames_k, joints_k, eps=eps)
+            out = self.model.rollout(a_mu, a_sigma, pb, *fed, eps=eps)
             terms = L.replan_free_energy(cfg, out, words_k, pb, frames_k[:, 1:], past_codes,
                                          self._mean_over_samples)
             return terms.pop('total'), terms
@@ -558,7 +573,7 @@ class Planner(_Inference):
         finally:
             self.iterations = saved
         with torch.no_grad():
-            out = self.model.rollout(a_mu, a_sigma, pb, x[None], j[None], sample=False)
+            out = self.model.rollout(a_mu, a_sigma, pb, *(v[:1] for v in fed), sample=False)
         future = np.clip(denormalise(out.joints[0, k_obs - 1:].double().cpu().numpy(),
                                      self.joint_ranges), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
         imagined = to_uint8_frames(out.frames[0, k_obs - 1:]).movedim(-3, -1).cpu().numpy()

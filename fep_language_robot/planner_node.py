@@ -80,7 +80,8 @@ from fep_language_robot.core.messages import (finite, joint_trajectory, rgb8_ima
 from fep_language_robot.core.node_main import (Param, declare_params, device_problem,
                                                receive_ns, run_node, topic_problem)
 from fep_language_robot.inference import (DEFAULT_LR, DEFAULT_PATIENCE,
-                                          DEFAULT_REPLAN_ITERATIONS, PlanCancelled, Planner)
+                                          DEFAULT_REPLAN_ITERATIONS, DEFAULT_REPLAN_PAST,
+                                          REPLAN_PASTS, PlanCancelled, Planner)
 from fep_language_robot.observations import (ObservationBuffer, SilentTopicError, WindowError,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
@@ -105,6 +106,9 @@ PARAMS = {
                        0.0, 10.0),
     'replan_iterations': Param(DEFAULT_REPLAN_ITERATIONS, 'iterations of one replanning cycle '
                                '(warm-started from the plan being executed)', 1, 1000),
+    'replan_past': Param(DEFAULT_REPLAN_PAST, 'how the observed past enters a replan: errors '
+                         '(its prediction errors only) or inputs (also fed to the rollout)',
+                         choices=REPLAN_PASTS),
     'progress_every': Param(5, 'publish a progress status every this many iterations', 1,
                             100000),
     'settle_s': Param(0.3, 'seconds after a plan\'s execution ends before the next goal\'s '
@@ -414,7 +418,7 @@ class PlanWorker(WorkerThread):
     def __init__(self, planner, queue, observations, publish_plan, publish_status, clock_ns,
                  execute=True, settle_s=0.3, max_age_s=1.0, observation_timeout_s=3.0,
                  progress_every=5, publish_hold=None, replan_hz=0.0,
-                 replan_iterations=DEFAULT_REPLAN_ITERATIONS):
+                 replan_iterations=DEFAULT_REPLAN_ITERATIONS, replan_past=DEFAULT_REPLAN_PAST):
         self.planner, self.queue, self.observations = planner, queue, observations
         self.publish_plan, self.publish_status, self.clock_ns = (publish_plan, publish_status,
                                                                  clock_ns)
@@ -424,6 +428,7 @@ class PlanWorker(WorkerThread):
         self.observation_timeout_s = float(observation_timeout_s)
         self.progress_every = max(1, int(progress_every))
         self.replan_hz, self.replan_iterations = float(replan_hz), int(replan_iterations)
+        self.replan_past = replan_past
         self.busy_until_ns = None
         super().__init__()
 
@@ -565,7 +570,8 @@ class PlanWorker(WorkerThread):
                 continue
             try:
                 frames, joints = self.observations.window(t0, t0 + (k - 1) * dt_ns, k)
-                new = self.planner.replan(plan, frames, joints, self.replan_iterations)
+                new = self.planner.replan(plan, frames, joints, self.replan_iterations,
+                                          past=self.replan_past)
             except (WindowError, ValueError) as e:
                 self.publish_status(status('error', goal, stage='replan', reason=str(e)))
                 continue
@@ -652,7 +658,8 @@ class PlannerNode(Node):
             self.now_ns, execute=p['execute'], settle_s=p['settle_s'],
             max_age_s=p['max_age_s'], observation_timeout_s=p['observation_timeout_s'],
             progress_every=p['progress_every'], publish_hold=self.send_hold,
-            replan_hz=p['replan_hz'], replan_iterations=p['replan_iterations'])
+            replan_hz=p['replan_hz'], replan_iterations=p['replan_iterations'],
+            replan_past=p['replan_past'])
         self.create_subscription(String, p['goal_topic'], lambda m, info: self.intake.receive(
             m.data, receive_ns(self, info)), 10)
         subscribe_observations(self, self.observations, p['image_topic'], p['joint_topic'])

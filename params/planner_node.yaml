@@ -12,6 +12,7 @@
     queue_size: 4           # goals waiting while one is planned; more are rejected
     replan_hz: 0.0          # replan from the observed past while executing (Hz); 0: blind
     replan_iterations: 3    # iterations of one replanning cycle
+    replan_past: errors     # the observed past enters as prediction errors (or: inputs)
     progress_every: 5       # a progress status every N iterations
     settle_s: 0.3           # after a plan's execution, before the next observation
     max_age_s: 1.0          # older observations count as silent

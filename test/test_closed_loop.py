@@ -40,14 +40,20 @@ def test_replan_keeps_the_observed_past_and_plans_the_rest(loop):
     assert np.abs(new.joints[7, :5] - new.joints[6, :5]).max() < 0.2
     with pytest.raises(ValueError, match='observed frames'):
         planner.replan(plan, np.stack(frames[:1]), np.stack(joints[:1]))
+    with pytest.raises(ValueError, match='past must be one of'):
+        planner.replan(plan, np.stack(frames), np.stack(joints), past='dreams')
+    # Fed to the rollout as well (not only through its errors), the past changes the future.
+    fed = planner.replan(plan, np.stack(frames), np.stack(joints), iterations=1, past='inputs')
+    assert fed.observed == 7 and np.abs(fed.joints[7:] - new.joints[7:]).max() > 1e-4
 
 
 @pytest.mark.timeout(600)
 def test_replanning_recovers_a_cube_moved_before_the_grasp(loop):
     """The sentence's cube moved 4.2 cm during the reach: the open-loop plan closes the gripper
-    where the cube was; replanning every 0.5 s from the observed past follows it and grasps it.
-    Unperturbed, replanning keeps the plan's success.  (Measured on this scene with the shipped
-    checkpoint on an AMD EPYC; a regression of the replanner fails the second assertion.)
+    where the cube was; replanning every 0.5 s with the observed past fed to the rollout
+    (``past='inputs'``) follows it and grasps it.  Unperturbed, replanning keeps this plan's
+    success.  (Measured on this scene with the shipped checkpoint on an AMD EPYC; over 20
+    scenes it recovers only 3 and costs unperturbed ones: docs/experiments.md.)
     """
     planner, sim = loop
     sentence, seed = 'grasp red .', 1
@@ -57,7 +63,7 @@ def test_replanning_recovers_a_cube_moved_before_the_grasp(loop):
     for perturb, every in (('cube', 0), ('cube', 5), ('none', 5)):
         observe_start(sim, sentence, seed, 'test')
         results[perturb, every] = r = execute_closed_loop(sim, planner, plan, perturb, every,
-                                                          seed)
+                                                          seed, past='inputs')
         assert r['replans'] == (0 if not every else r['replans']) and len(r['cycle_seconds']) \
             == r['replans']
     assert not results['cube', 0]['success'], results

@@ -303,10 +303,11 @@ def _planner_options(p):
     They set the planner only: the describer keeps its defaults, and ``--replay`` plans nothing.
     """
     p.add_argument('--start', choices=('model', 'zero', 'compose', 'compose-only'),
-                   help='where A and PB start: model (default; the prior and the trained PBs), '
-                        'zero (A = 0, PB = 0, the earlier planner), compose (an unlearned '
-                        'sentence\'s PB from the verb + noun structure of the trained PBs, then '
-                        'fitted) or compose-only (that PB, not fitted)')
+                   help='where A and PB start: compose (default; the prior and the trained PBs, '
+                        'an unlearned sentence\'s PB from the verb + noun structure of the '
+                        'trained PBs, then fitted), model (the same but an unlearned sentence\'s '
+                        'PB from zero), compose-only (the composed PB, not fitted) or zero '
+                        '(A = 0, PB = 0, the earlier planner)')
     p.add_argument('--patience', type=int, metavar='N',
                    help='stop a plan after N iterations without improvement (default 3; 0: '
                         'run every iteration)')
@@ -535,10 +536,10 @@ def build_parser():
     p.add_argument('--bags', nargs='+', metavar='BAG',
                    help='evaluate on the scenes of these recorded demos instead of new ones '
                         '(with --replay: replay these demos)')
-    p.add_argument('--describe-start', default='model',
+    p.add_argument('--describe-start', default='compose',
                    choices=('model', 'zero', 'compose', 'compose-only'),
                    help='where the describer\'s candidate plans start (as --start; default '
-                        'model)')
+                        'compose)')
     p.add_argument('--perturb', default='none', choices=('none', 'cube', 'arm'),
                    help='0.8 s into each execution, before the grasp: move the sentence\'s cube '
                         '3-5 cm (cube) or push the arm joints 0.15 rad (arm); default none')

@@ -41,7 +41,7 @@ and joints, ``vision_weight * L_v + joint_weight * L_m + k * binding + KL`` (pap
 
 Where the variables start (``start``):
 
-- ``'model'`` (the default): from what the model knows.  PB starts at the mean of the trained PBs
+- ``'model'``: from what the model knows.  PB starts at the mean of the trained PBs
   of the goal sentence in the checkpoint's table (zeros for a sentence it was not trained on).
   A rollout with the posterior means (no gradient) gives the prior of every step, and A is set
   to it: ``a_mu = atanh(mu_p)``, ``a_sigma = log(sigma_p)``; twice, since the prior depends on
@@ -50,11 +50,12 @@ Where the variables start (``start``):
   ``language_weight * L_S(PB) + k * |PB-tilde - PB|^2`` with PB-tilde held fixed (``PB_STEPS``
   Adam steps of the 5-word language LSTM; the best PB of each goal is kept).  A description's
   PB starts at the mean PB-tilde (the minimiser of its binding term; no sentence is known).
-- ``'compose'``: as ``'model'``, but a sentence the model was not trained on starts its PB
-  where the word-wise structure of the trained PBs puts it (``model.compose.additive_fit``:
-  ``V[verb] + N[noun]`` fitted by least squares on the trained sentences' PBs; zeros where the
-  fit does not determine the cell), then the same PB-only fit.  ``'compose-only'``: the same
-  start without the PB-only fit for such sentences (their PB stays at the prediction).
+- ``'compose'`` (the default): as ``'model'``, but a sentence the model was not trained on
+  starts its PB where the word-wise structure of the trained PBs puts it
+  (``model.compose.additive_fit``: ``V[verb] + N[noun]`` fitted by least squares on the trained
+  sentences' PBs; zeros where the fit does not determine the cell), then the same PB-only fit.
+  ``'compose-only'``: the same start without the PB-only fit for such sentences (their PB
+  stays at the prediction).
 - ``'zero'``: A = 0 (posterior mean 0), A_sigma = the checkpoint's ``a_sigma_init``, PB = 0.
 
 Stopping (``patience``): a sequence stops once its best loss has not improved by more than
@@ -90,9 +91,12 @@ DEFAULT_SAMPLES = 5
 # Adam step size for A and PB (the authors' planner uses 0.15; on the test model of
 # test/test_inference.py 0.02 .. 0.15 reach the same best L^g in 50 iterations, 0.3 a worse one).
 DEFAULT_LR = 0.1
-# Where A and PB start and when the loop stops (see the module doc); measured by the quality
-# check of ``fep bench plan --quality`` (README, "fep bench plan").
-DEFAULT_START = 'model'
+# Where A and PB start and when the loop stops (see the module doc); the informed start and the
+# early stop measured by ``fep bench plan --quality`` (docs/benchmarks.md), the composed PB of
+# unlearned sentences chosen on ``fep bench compose`` (lower vp error and more descriptions of
+# its held-out sentences than 'model'; learned sentences start as with 'model';
+# docs/experiments.md).
+DEFAULT_START = 'compose'
 STARTS = ('model', 'zero', 'compose', 'compose-only')
 DEFAULT_PATIENCE = 3
 DEFAULT_TOL = 1e-3

@@ -3,7 +3,8 @@
 Group ``C1`` of Experiment I (``splits``): 5 nouns x 3 verbs (grasp, move left, put on green),
 12 cells trained and 3 held out, each held-out verb and noun learned in other compositions.  The
 12 training cells are demonstrated in scenes shared by up to 3 sentences (``fep dataset
---share 3``) and trained in the planning regime (the ``cpu`` preset) for 40 epochs.  The held-out
+--share 3``) and trained in the planning regime (the ``cpu`` preset) for 80 epochs (measured
+too few to rank recipes by task success: docs/experiments.md).  The held-out
 sentences never reach training in any form: not their demos, not their sentences.
 
 Then the user's regime: scenes the model never saw, on both grids.  Each held-out sentence is
@@ -35,7 +36,7 @@ GROUP = 'C1'
 SPLIT_SEED = 0
 PER_CELL = 20
 SHARE = 3
-EPOCHS = 40
+EPOCHS = 80
 SCENES = 3
 STARTS = ('model', 'compose', 'compose-only')
 GRIDS = ('train', 'test')

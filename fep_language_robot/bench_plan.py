@@ -4,7 +4,7 @@ Timing (``bench``): a randomly initialised model of a preset (or a checkpoint's 
 ``checkpoint``) plans one goal from a synthetic first observation, 5 samples per iteration in one
 batch, with the planner's defaults (``inference``: start from the model's prior and the trained
 PBs, stop when L^g has stopped improving, at most 50 iterations).  ``compare`` also times the
-settings of the planner before issue 9 (``OLD``: A = 0, PB = 0, all 50 iterations), each
+settings of the planner before the speed work (``OLD``: A = 0, PB = 0, all 50 iterations), each
 timed plan of one alternating with one of the other in the same process, so that both see the
 same load.  One short warm-up plan (1 iteration) runs first, so that one-off allocations and
 kernel selection are not counted.  Besides wall time the process's CPU time is reported
@@ -44,7 +44,7 @@ from fep_sim_bridge.dataset import DemoRunner
 
 BENCH_GOAL = 'put red on green .'
 BENCH_SEED = 0
-# The planner's settings before issue 9: zeros to start, every iteration run.
+# The planner's settings before the speed work: zeros to start, every iteration run.
 OLD = {'start': 'zero', 'patience': 0}
 SETTINGS = {'new': {}, 'old': OLD}
 # What a Describer adds to SETTINGS: the old one read the sentence off the fitted PB.

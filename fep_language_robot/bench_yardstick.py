@@ -7,7 +7,7 @@ the observations mixed in after frame 0) for 40 epochs (1,280 updates at batch 1
 Then the test that matters to a user: scenes the model never saw.  The four sentences are
 demonstrated in ``heldout`` new scenes of the training grid (``OUT/heldout``, scene seeds from
 ``HELDOUT_SEED``); ``fep evaluate`` plans them from each first frame, executes the plans in the
-simulator and judges them.  A recipe passes (issue 8) when at least ``SUCCESS_GOAL`` of those
+simulator and judges them.  A recipe passes when at least ``SUCCESS_GOAL`` of those
 plans succeed and plans of two sentences from one new scene differ by at least
 ``CONTRAST_GOAL`` (mean absolute difference of normalised joints).  The report also gives the
 new scenes' joint error beside two plans that need no model (``probe.baselines``: the

@@ -433,9 +433,10 @@ def build_parser():
     p.set_defaults(func=cmd_bench_plan)
 
     p = bench.add_parser('yardstick', help='does a recipe learn plans that carry the sentence?',
-                         description='The small problem of issue 8: the four grasp sentences '
-                                     'x 80 scenes shared by all four, trained in the planning '
-                                     'regime for 40 epochs, then planned, executed and judged in '
+                         description='The small problem of the path from sentence to arm: '
+                                     'the four grasp sentences x 80 scenes shared by all four, '
+                                     'trained in the planning regime for 40 epochs, then '
+                                     'planned, executed and judged in '
                                      '5 new scenes; passes when 80% of those plans succeed and '
                                      'the plans of two sentences from one scene differ by >= '
                                      '0.05. Resumes OUT/run if it exists.')
@@ -494,7 +495,8 @@ def build_parser():
     p.add_argument('--out', default='runs/compose', help='folder of data, run and report')
     p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
-    p.add_argument('--epochs', type=int, default=40, help='epochs (default 40)')
+    p.add_argument('--epochs', type=int, default=80,
+                   help='epochs (default 80; measured too few: docs/experiments.md)')
     p.add_argument('--seed', type=int, default=0, help='data and run seed (default 0)')
     p.add_argument('--per-cell', type=int, default=20,
                    help='demos per training cell (default 20; read when OUT/data is made)')

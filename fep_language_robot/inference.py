@@ -31,7 +31,7 @@ and joints, ``vision_weight * L_v + joint_weight * L_m + k * binding + KL`` (pap
   free energy under that rollout scores it, and the least names the sentence.  ``softmax(-F)``
   over the candidates is the posterior: ``confidence`` is the named sentence's probability,
   ``word_probs`` the mass of the candidates that share each word, ``ranking`` the best five.
-  No optimisation: one batch of 4 rollouts per sequence.  Measured (README, issue 8) it names
+  No optimisation: one batch of 4 rollouts per sequence.  Measured (docs/planning.md) it names
   far more behaviours right than the PB fit on this project's models.
 - ``'pb'``: the paper's Algorithm 3.  Minimise eq. 30 over A and PB with the rollout fed the
   observed frames and joints as in training (``obs_ratio``, default the checkpoint's); the best

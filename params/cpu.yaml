@@ -20,7 +20,7 @@
 #   200 epochs, vision and joint errors alike);
 #   tau 10 (the authors' 50 barely moves d within a 49-step sequence at this size);
 #   lr 2e-3 and batch 20 (fewer, larger steps per epoch are cheaper per sequence).
-# The path from the sentence to the arm (issue 8), each part measured on `fep bench yardstick`
+# The path from the sentence to the arm, each part measured on `fep bench yardstick`
 # (four grasp sentences x 20 scenes shared by all four, 80 demos):
 #   obs_ratio 0: train in the planning regime (frame 0 and the latents only after step 1);
 #   pb_drive, pb_per_sentence, pb_init_std 1: one PB per sentence that biases every layer's

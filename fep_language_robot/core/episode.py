@@ -40,7 +40,7 @@ from fep_language_robot.core.language import parse
 
 # The scene grids: cube centres on the cells of a 10x10 (train) or 8x8 (test) grid.
 GRIDS = {'train': 10, 'test': 8}
-# The data rate of datasets and the default number of frames per demo (issue conventions).
+# The data rate of datasets and the default number of frames per demo (the project's conventions).
 DATA_RATE_HZ = 10.0
 DEFAULT_T = 50
 # The rate of the live topics (/joint_states, /camera/image_raw).

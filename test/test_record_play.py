@@ -155,13 +155,17 @@ def test_player_offers_recorded_qos_and_loses_nothing_at_rate_4(probe, tmp_path)
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)   # as demonstrator_node
     probe.listen(String, '/sim/scene', latched)
-    probe.listen(JointState, '/joint_states')
+    # Depth for all 40: a probe that spins late on a loaded machine must not drop what the
+    # player delivered (that would be the probe's loss, not the player's).
+    probe.listen(JointState, '/joint_states', 100)
     player = start_node('fep_sim_bridge.player_node', f'bag:={src}', 'rate:=4.0',
                         'delay_s:=0.0', "topics:=['/sim/scene', '/joint_states']")
     try:
         got = probe.got
+        # The player ends once its subscribers acknowledged everything, which can be before
+        # this probe's executor has taken it all: its exit is not a failure here (checked after).
         probe.spin_until(lambda: len(got['/joint_states']) == 40 and got['/sim/scene'], 30,
-                         'every replayed message', [player])
+                         'every replayed message')
         assert got['/sim/scene'][0][1].data == '{"cubes": []}'
         assert [m.position[0] for _, m in got['/joint_states']] == [i / 40 for i in range(40)]
         player.wait(10)

@@ -159,6 +159,10 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
         for epoch in range(start, epochs):
             t0 = time.time()
             model.train()
+            scale = cfg.lr_scale(epoch)
+            for group in optimizer.param_groups:
+                group['lr'] = cfg.lr * scale
+            table_opt.lr = cfg.lr_table * scale
             sums, n = {}, 0
             focal = cfg.focal_epochs < 0 or epoch < cfg.focal_epochs
             for step, batch in enumerate(epoch_batches(len(data), cfg.batch_size, seed, epoch,
@@ -169,6 +173,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
                 n += len(batch)
             last = {'epoch': epoch + 1, **{k: v / n for k, v in sums.items()},
                     'free_joint_mae': free_error(model, table, state.frames, joints),
+                    'lr': cfg.lr * scale, 'obs_ratio': cfg.obs_ratio_at(epoch),
                     'seconds': round(time.time() - t0, 3)}
             if not all(math.isfinite(last[k]) for k in TERMS):
                 raise TrainError(f'the loss became non-finite at epoch {epoch + 1}: {last}')

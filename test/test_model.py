@@ -412,3 +412,39 @@ def test_auto_product_dtype_follows_the_cpu():
     assert product_dtype(load_config('cpu', {'product_dtype': 'bfloat16'})) == 'bfloat16'
     with pytest.raises(ConfigError, match='product_dtype'):
         load_config('cpu', {'product_dtype': 'float16'})
+
+
+def test_forget_bias_shifts_only_the_forget_gates_and_the_curriculum_moves_to_obs_ratio():
+    torch.manual_seed(0)
+    plain = Model(load_config('cpu', TINY))
+    torch.manual_seed(0)
+    shifted = Model(load_config('cpu', dict(TINY, forget_bias=1.5)))
+    pairs = ([(a.gates.bias, b.gates.bias) for a, b in zip(plain.proprio.layers,
+                                                          shifted.proprio.layers)]
+             + [(a.norm.bias, b.norm.bias) for a, b in zip(plain.vision.layers,
+                                                          shifted.vision.layers)])
+    for a, b in pairs:
+        n = a.shape[0] // 4     # gates: input, forget, output, candidate
+        delta = (b - a).detach()
+        assert torch.allclose(delta[n:2 * n], torch.full((n,), 1.5))
+        assert torch.equal(delta[:n], torch.zeros(n)) and torch.equal(delta[2 * n:],
+                                                                      torch.zeros(2 * n))
+    cfg = load_config('cpu', dict(TINY, obs_ratio=0.0, obs_ratio_start=1.0, obs_ratio_epochs=4))
+    assert [cfg.obs_ratio_at(e) for e in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+    assert load_config('cpu', TINY).obs_ratio_at(0) == TINY['obs_ratio']   # no curriculum
+    with pytest.raises(ConfigError, match='obs_ratio_start must be in'):
+        load_config('cpu', dict(TINY, obs_ratio_start=1.5))
+    with pytest.raises(ConfigError, match='forget_bias must be in'):
+        load_config('cpu', dict(TINY, forget_bias=50.0))
+
+
+def test_lr_schedule_warms_up_then_decays_to_its_floor():
+    cfg = load_config('cpu', dict(TINY, lr_schedule='cosine', lr_warmup_epochs=2,
+                                  lr_min_ratio=0.1, epochs=7))
+    scales = [cfg.lr_scale(e) for e in range(7)]
+    assert scales[:3] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    assert scales[-1] == pytest.approx(0.1) and scales[4] == pytest.approx(0.55)
+    assert all(a > b for a, b in zip(scales[2:], scales[3:]))
+    assert load_config('cpu', TINY).lr_scale(100) == 1.0
+    with pytest.raises(ConfigError, match='lr_schedule must be one of constant, cosine'):
+        load_config('cpu', dict(TINY, lr_schedule='step'))

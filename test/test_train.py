@@ -57,10 +57,13 @@ def test_cpu_preset_overfits_four_sequences_and_separates_pbs(tmp_path):
 @pytest.mark.timeout(120)
 def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     data = make_data(6, 5, seed=1)
-    cfg = load_config('cpu', dict(TINY, checkpoint_every=2))
-    train(data, cfg, str(tmp_path / 'full'), seed=3, epochs=4, progress=False)
-    cfg = load_config('cpu', dict(TINY, checkpoint_every=2))
-    train(data, cfg, str(tmp_path / 'cut'), seed=3, epochs=2, progress=False)
+    # with a warm-up and a teacher-forcing curriculum, which follow the epoch on resume
+    sched = dict(TINY, checkpoint_every=2, lr_warmup_epochs=2, obs_ratio_start=1.0,
+                 obs_ratio_epochs=3)
+    train(data, load_config('cpu', sched), str(tmp_path / 'full'), seed=3, epochs=4,
+          progress=False)
+    train(data, load_config('cpu', sched), str(tmp_path / 'cut'), seed=3, epochs=2,
+          progress=False)
     # A run killed after epoch 3 leaves a metrics line beyond its last checkpoint (epoch 2).
     with open(tmp_path / 'cut' / 'metrics.jsonl', 'a') as f:
         f.write('{"epoch": 3, "vision": 1.0}\n{"epo')
@@ -76,6 +79,8 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     ra, rb = metrics(tmp_path / 'full'), metrics(tmp_path / 'cut')
     assert [r['epoch'] for r in rb] == [1, 2, 3, 4]
     assert [r['total'] for r in ra] == [r['total'] for r in rb]
+    assert [r['lr'] for r in ra] == pytest.approx([1e-3, 2e-3, 3e-3, 3e-3])
+    assert [r['obs_ratio'] for r in ra] == pytest.approx([1.0, 2 / 3, 1 / 3, 0.0])
     assert (tmp_path / 'cut' / 'loss_curves.png').stat().st_size > 1000
 
 

@@ -7,6 +7,7 @@ comment says so.
 """
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -20,6 +21,7 @@ _SHARE_PARAMS = os.path.join('share', 'fep_language_robot', 'params')
 
 CONV_MODES = ('paper', 'fused')
 PRODUCT_DTYPES = ('float32', 'bfloat16', 'auto')
+LR_SCHEDULES = ('constant', 'cosine')
 
 
 class ConfigError(ValueError):
@@ -93,14 +95,28 @@ class Config:
     # --- rollout ---
     obs_ratio: float = 0.1           # closed-loop inputs: obs_ratio * obs + (1 - ratio) * pred
     closed_loop_from: int = 2        # first step (1-based) that mixes in the own prediction
+    # A teacher-forcing curriculum (beyond the paper; -1: off): training starts with obs_ratio
+    # obs_ratio_start and moves linearly to obs_ratio over the first obs_ratio_epochs epochs,
+    # so that the real frames and joints carry the scene to every step before the model has to.
+    obs_ratio_start: float = -1.0
+    obs_ratio_epochs: int = 0
     # --- training ---
     epochs: int = 5000
     batch_size: int = 5
     lr: float = 5.0e-4               # Adam, weights
     lr_table: float = 1.5e-2         # Adam, per-sequence A and PB (authors: 30 x lr)
+    # step-size schedule of both (beyond the paper, whose lr is constant): a linear warm-up over
+    # lr_warmup_epochs, then 'constant', or 'cosine' down to lr_min_ratio x lr at the last epoch
+    lr_schedule: str = 'constant'
+    lr_warmup_epochs: int = 0
+    lr_min_ratio: float = 0.1
     weight_decay: float = 1.0e-5     # weights only (authors' code)
     grad_clip: float = 0.2           # l2 norm clip, weights and table clipped separately
     a_sigma_init: float = 0.0        # initial A_sigma (log std of the posterior)
+    # added to the forget-gate biases of the visual and proprioceptive LSTMs at initialisation
+    # (beyond the paper, which is silent: 0 leaves the forget gates at sigmoid(0) = 0.5, so a
+    # step-1 input fades by half every step; Jozefowicz et al. 2015 start them at 1)
+    forget_bias: float = 0.0
     pb_init_std: float = 0.1         # PB rows start as N(0, std): distinct per sequence
     checkpoint_every: int = 50       # epochs between checkpoints
     num_threads: int = 0             # torch threads (0: leave torch's default)
@@ -112,6 +128,23 @@ class Config:
     # on a CPU with bf16 matrix units (AMX-BF16 or AVX512-BF16, read from /proc/cpuinfo),
     # float32 elsewhere (emulated bf16 products are slower than float32 on AVX2 CPUs).
     product_dtype: str = 'float32'
+
+    def lr_scale(self, epoch):
+        """Return the factor of lr and lr_table in 0-based ``epoch`` (the schedule)."""
+        if epoch < self.lr_warmup_epochs:
+            return (epoch + 1) / (self.lr_warmup_epochs + 1)
+        if self.lr_schedule == 'constant':
+            return 1.0
+        span = max(self.epochs - 1 - self.lr_warmup_epochs, 1)
+        done = min((epoch - self.lr_warmup_epochs) / span, 1.0)
+        return self.lr_min_ratio + (1.0 - self.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * done))
+
+    def obs_ratio_at(self, epoch):
+        """Return the training obs_ratio of 0-based ``epoch`` (the curriculum, if any)."""
+        if self.obs_ratio_start < 0.0 or epoch >= self.obs_ratio_epochs:
+            return self.obs_ratio
+        return self.obs_ratio_start + (self.obs_ratio - self.obs_ratio_start) * (
+            epoch / self.obs_ratio_epochs)
 
     @property
     def steps(self):
@@ -139,12 +172,22 @@ class Config:
         if self.product_dtype not in PRODUCT_DTYPES:
             raise ConfigError(f'product_dtype must be one of {", ".join(PRODUCT_DTYPES)}, '
                               f'got {self.product_dtype!r}')
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f'lr_schedule must be one of {", ".join(LR_SCHEDULES)}, '
+                              f'got {self.lr_schedule!r}')
+        if not 0.0 <= self.lr_min_ratio <= 1.0:
+            raise ConfigError(f'lr_min_ratio must be in [0, 1], got {self.lr_min_ratio}')
         if self.keypoints_only and not self.keypoints:
             raise ConfigError('keypoints_only needs keypoints: true')
         if self.T < 2:
             raise ConfigError(f'T must be at least 2, got {self.T}')
         if not 0.0 <= self.obs_ratio <= 1.0:
             raise ConfigError(f'obs_ratio must be in [0, 1], got {self.obs_ratio}')
+        if self.obs_ratio_start != -1.0 and not 0.0 <= self.obs_ratio_start <= 1.0:
+            raise ConfigError('obs_ratio_start must be in [0, 1] (or -1: no curriculum), '
+                              f'got {self.obs_ratio_start}')
+        if self.forget_bias != self.forget_bias or abs(self.forget_bias) > 10.0:
+            raise ConfigError(f'forget_bias must be in [-10, 10], got {self.forget_bias}')
         for key, low, strict in RANGES:
             value = getattr(self, key)
             values = value if isinstance(value, list) else [value]
@@ -166,7 +209,8 @@ RANGES = [(k, 0, True) for k in (
     'checkpoint_every')] + [(k, 0, False) for k in (
         'vwm2_scale_range', 'vwm2_shift_range', 'w', 'w_first',
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
-        'weight_decay', 'pb_init_std', 'num_threads')] + [
+        'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs',
+        'lr_warmup_epochs')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False)]
 
 

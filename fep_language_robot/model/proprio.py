@@ -17,7 +17,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from fep_language_robot.model.shared import StepLinear, StepProduct
-from fep_language_robot.model.vision import lstm_update
+from fep_language_robot.model.vision import add_forget_bias, lstm_update
 
 
 class JointCode(nn.Module):
@@ -40,10 +40,11 @@ class JointCode(nn.Module):
 class LSTMLayer(nn.Module):
     """One LSTM layer whose gates are one linear map of [bottom-up, lateral, top-down, h]."""
 
-    def __init__(self, in_dim, lateral_dim, topdown_dim, units):
+    def __init__(self, in_dim, lateral_dim, topdown_dim, units, forget_bias=0.0):
         super().__init__()
         self.units = units
         self.gates = StepLinear(in_dim + lateral_dim + topdown_dim + units, 4 * units)
+        add_forget_bias(self.gates.bias, forget_bias)
         self.split = (in_dim, lateral_dim, topdown_dim, units)
 
     def forward(self, inputs, c, bias=None):
@@ -86,7 +87,7 @@ class ProprioPathway(nn.Module):
         for i, u in enumerate(units):
             in_dim = cfg.n_joints * cfg.n_ref if i == 0 else units[i - 1]
             top = units[i + 1] if i + 1 < len(units) else cfg.d_dim
-            layers.append(LSTMLayer(in_dim, vision_flat[i], top, u))
+            layers.append(LSTMLayer(in_dim, vision_flat[i], top, u, cfg.forget_bias))
         self.layers = nn.ModuleList(layers)
         self.joints = Readout(units[0], cfg.readout_hidden, cfg.n_joints * cfg.n_ref)
         self.attention = (Readout(units[0], cfg.readout_hidden, 3, True, att_bias)

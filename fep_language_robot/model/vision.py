@@ -30,6 +30,13 @@ def lstm_update(pre, c, units_dim=1):
     return o * torch.tanh(c), c
 
 
+def add_forget_bias(bias, value):
+    """Add ``value`` to the forget-gate part of a gate bias vector (gate order of lstm_update)."""
+    n = bias.shape[0] // N_GATES
+    with torch.no_grad():
+        bias[n:2 * n] += value
+
+
 def deconv_padding(kernel):
     """Return the padding that makes a stride-2 transposed conv exactly double the size."""
     return (kernel - 2) // 2
@@ -45,13 +52,14 @@ class ConvLSTMLayer(nn.Module):
     """
 
     def __init__(self, in_channels, channels, size, kernel, deconv_kernel, topdown_channels,
-                 vec_dim, fused=False):
+                 vec_dim, fused=False, forget_bias=0.0):
         super().__init__()
         self.channels, self.size, self.fused = channels, size, fused
         gates = N_GATES * channels
         self.vec = StepLinear(vec_dim, gates * size * size, bias=False)
         # Layer normalisation of each gate's pre-activation over (channels, height, width).
         self.norm = nn.GroupNorm(N_GATES, gates)
+        add_forget_bias(self.norm.bias, forget_bias)
         if fused:  # one conv over [space-to-depth(x), h, upsampled top-down]
             self.conv = nn.Conv2d(4 * in_channels + channels + topdown_channels, gates, kernel,
                                   padding=kernel // 2)
@@ -101,7 +109,7 @@ class VisionPathway(nn.Module):
             layers.append(ConvLSTMLayer(3 if i == 0 else chans[i - 1], ch, self.sizes[i],
                                         cfg.kernel, cfg.deconv_kernel,
                                         0 if top else chans[i + 1], vec_dim,
-                                        cfg.conv_mode == 'fused'))
+                                        cfg.conv_mode == 'fused', cfg.forget_bias))
         self.layers = nn.ModuleList(layers)
         self.n_masks = n_masks
         self.fused = cfg.conv_mode == 'fused'

@@ -44,7 +44,8 @@ def train_step(s, batch, epoch, step, focal):
     rows = {k: s.table[k][local].clone().requires_grad_(True) for k in s.table}
     x = to_model_frames(s.frames[local])
     j = s.joints[local]
-    out = s.ddp_model(rows['a_mu'], rows['a_sigma'], rows['pb'], x, j, eps=eps)
+    out = s.ddp_model(rows['a_mu'], rows['a_sigma'], rows['pb'], x, j, eps=eps,
+                      obs_ratio=cfg.obs_ratio_at(epoch))
     terms = free_energy(cfg, out, x[:, 1:], s.codes[local][:, 1:], s.words[local], rows['pb'],
                         focal=focal, batch_total=len(batch) / world)
     s.optimizer.zero_grad(set_to_none=True)

@@ -419,10 +419,10 @@ def test_forget_bias_shifts_only_the_forget_gates_and_the_curriculum_moves_to_ob
     plain = Model(load_config('cpu', TINY))
     torch.manual_seed(0)
     shifted = Model(load_config('cpu', dict(TINY, forget_bias=1.5)))
-    pairs = ([(a.gates.bias, b.gates.bias) for a, b in zip(plain.proprio.layers,
-                                                          shifted.proprio.layers)]
-             + [(a.norm.bias, b.norm.bias) for a, b in zip(plain.vision.layers,
-                                                          shifted.vision.layers)])
+    pairs = ([(a.gates.bias, b.gates.bias)
+              for a, b in zip(plain.proprio.layers, shifted.proprio.layers)]
+             + [(a.norm.bias, b.norm.bias)
+                for a, b in zip(plain.vision.layers, shifted.vision.layers)])
     for a, b in pairs:
         n = a.shape[0] // 4     # gates: input, forget, output, candidate
         delta = (b - a).detach()

@@ -137,7 +137,8 @@ class Config:
             return 1.0
         span = max(self.epochs - 1 - self.lr_warmup_epochs, 1)
         done = min((epoch - self.lr_warmup_epochs) / span, 1.0)
-        return self.lr_min_ratio + (1.0 - self.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * done))
+        cosine = 0.5 * (1.0 + math.cos(math.pi * done))
+        return self.lr_min_ratio + (1.0 - self.lr_min_ratio) * cosine
 
     def obs_ratio_at(self, epoch):
         """Return the training obs_ratio of 0-based ``epoch`` (the curriculum, if any)."""

@@ -380,6 +380,9 @@ def test_config_presets_overrides_and_errors():
     cfg = load_config('cpu', ['w=0.1', 'vision_channels=[2, 4, 4]', 'use_vwm1=false', 'tau=5'])
     assert cfg.w == 0.1 and cfg.vision_channels == [2, 4, 4] and cfg.use_vwm1 is False
     assert isinstance(cfg.tau, float)
+    assert load_config('cpu', ['lr=3e-3']).lr == 3e-3     # YAML would read 3e-3 as a string
+    with pytest.raises(ConfigError, match='lr must be of type float'):
+        load_config('cpu', ['lr=fast'])
     with pytest.raises(ConfigError, match=r'unknown key bogus .*valid keys: T, image_size'):
         load_config('cpu', ['bogus=1'])
     with pytest.raises(ConfigError, match='unknown preset "nope"'):

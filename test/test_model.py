@@ -400,6 +400,15 @@ def test_keypoints_only_proprio_reads_two_numbers_per_visual_channel():
     only = Model(load_config('cpu', dict(TINY, keypoints=True, keypoints_only=True)))
     for c, a, b in zip(TINY['vision_channels'], both.proprio.layers, only.proprio.layers):
         assert b.split[1] == 2 * c < a.split[1]   # lateral input: the (x, y) of each channel
+    sharp = Model(load_config('cpu', dict(TINY, keypoints=True, keypoint_temp=0.02)))
+    n = sharp.vision.state_shapes()[0][1]
+    h = torch.full((1, 2, n, n), -0.5)
+    h[0, :, n - 2, 1] = 0.5             # one bright pixel near the bottom-left corner
+    spot = torch.tensor([-1 + 2 / (n - 1), 1 - 2 / (n - 1)] * 2)
+    err = [(m.keypoints(0, h) - spot).abs().max() for m in (only, sharp)]
+    assert err[1] < 0.01 < err[0]       # a sharper start finds the pixel; 0.1 averages the map
+    with pytest.raises(ConfigError, match='keypoint_temp must be > 0'):
+        load_config('cpu', dict(TINY, keypoint_temp=0.0))
     with pytest.raises(ConfigError, match='keypoints_only needs keypoints'):
         load_config('cpu', dict(TINY, keypoints=False, keypoints_only=True))
 

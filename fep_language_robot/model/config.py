@@ -82,6 +82,9 @@ class Config:
     # keypoints_only: the proprioceptive layers read vision through the keypoints alone (not the
     # flattened maps), so that the arm can depend on the scene only through where things are.
     keypoints_only: bool = False
+    # keypoint_temp: the soft-argmax temperature each channel starts at (learned from there);
+    # the maps lie in (-1, 1), and a cube covers a few of a map's pixels
+    keypoint_temp: float = 0.1
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -207,7 +210,7 @@ RANGES = [(k, 0, True) for k in (
     'image_size', 'n_joints', 'n_words', 'n_vocab', 'glimpse_size', 'vision_channels', 'kernel',
     'deconv_kernel', 'proprio_units', 'n_ref', 'ref_var', 'readout_hidden', 'd_dim', 'z_dim',
     'lang_units', 'pb_dim', 'epochs', 'batch_size', 'lr', 'lr_table', 'grad_clip',
-    'checkpoint_every')] + [(k, 0, False) for k in (
+    'checkpoint_every', 'keypoint_temp')] + [(k, 0, False) for k in (
         'vwm2_scale_range', 'vwm2_shift_range', 'w', 'w_first',
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs',

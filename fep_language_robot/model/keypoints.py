@@ -10,6 +10,8 @@ position, which is what the joint angles of a reach are a function of.  With the
 is where the gripper must go.
 """
 
+import math
+
 import torch
 from torch import nn
 
@@ -19,8 +21,9 @@ class Keypoints(nn.Module):
 
     def __init__(self, cfg, shapes):
         super().__init__()
-        # Softmax over h / temperature; h lies in (-1, 1), so start sharp (temperature 0.1).
-        self.log_temp = nn.ParameterList(nn.Parameter(torch.full((c,), -2.3026))
+        # Softmax over h / temperature; h lies in (-1, 1), so start sharp (cfg.keypoint_temp).
+        start = math.log(cfg.keypoint_temp)
+        self.log_temp = nn.ParameterList(nn.Parameter(torch.full((c,), start))
                                          for c, _, _ in shapes)
         for i, (_, h, w) in enumerate(shapes):
             ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w),

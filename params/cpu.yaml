@@ -34,6 +34,9 @@
 #   model memorises its scenes (README, "New scenes: memorised or generalised");
 #   batch 10, lr 3e-3: more updates per epoch (the joint loss stays at the mean trajectory for
 #   about 500 updates before the scene and the sentence start to shape it).
+#   forget_bias 1: the LSTMs' forget gates start at sigmoid(1); on the compose yardstick's data
+#   the joint loss left the mean trajectory 4 epochs sooner (below the per-sentence mean at
+#   epoch 28 instead of 32; docs/experiments.md, "Leaving the mean trajectory sooner").
 base: paper
 obs_ratio: 0.0
 pb_drive: true
@@ -58,3 +61,4 @@ lr: 3.0e-3
 lr_table: 3.0e-2
 checkpoint_every: 5
 num_threads: 1
+forget_bias: 1.0

@@ -49,8 +49,8 @@ from fep_language_robot.training.distributed import dist_env, init_distributed, 
 from fep_language_robot.training.metrics import (CURVES, METRICS, free_error, plot_curves,
                                                  read_metrics)
 from fep_language_robot.training.seeds import epoch_batches
-from fep_language_robot.training.step import TrainState, train_step
-from fep_language_robot.training.table import RowAdam, init_table, sentence_groups
+from fep_language_robot.training.step import TrainState, make_optimizers, train_step
+from fep_language_robot.training.table import init_table, sentence_groups
 
 
 @dataclass
@@ -118,8 +118,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
     model = Model(cfg).to(device)
     groups = sentence_groups(data.sentences).to(device)
     table = {k: v.to(device) for k, v in init_table(cfg, len(data), seed, groups).items()}
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    table_opt = RowAdam(table, cfg.lr_table)
+    optimizer, table_opt = make_optimizers(cfg, model, table)
     if ckpt is not None:
         model.load_state_dict(ckpt['model'])
         for k in table:

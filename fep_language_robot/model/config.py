@@ -114,6 +114,7 @@ class Config:
     lr_warmup_epochs: int = 0
     lr_min_ratio: float = 0.1
     weight_decay: float = 1.0e-5     # weights only (authors' code)
+    adam_beta2: float = 0.999        # Adam's second-moment decay, weights and table (torch's)
     grad_clip: float = 0.2           # l2 norm clip, weights and table clipped separately
     a_sigma_init: float = 0.0        # initial A_sigma (log std of the posterior)
     # added to the forget-gate biases of the visual and proprioceptive LSTMs at initialisation
@@ -179,6 +180,8 @@ class Config:
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f'lr_schedule must be one of {", ".join(LR_SCHEDULES)}, '
                               f'got {self.lr_schedule!r}')
+        if not 0.0 < self.adam_beta2 < 1.0:
+            raise ConfigError(f'adam_beta2 must be in (0, 1), got {self.adam_beta2}')
         if not 0.0 <= self.lr_min_ratio <= 1.0:
             raise ConfigError(f'lr_min_ratio must be in [0, 1], got {self.lr_min_ratio}')
         if self.keypoints_only and not self.keypoints:

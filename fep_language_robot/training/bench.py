@@ -9,8 +9,8 @@ from fep_language_robot.core.language import T_WORDS
 from fep_language_robot.device import pick_device
 from fep_language_robot.model.config import cpu_bf16_units, product_dtype
 from fep_language_robot.model.network import Model
-from fep_language_robot.training.step import TrainState, train_step
-from fep_language_robot.training.table import RowAdam, init_table
+from fep_language_robot.training.step import TrainState, make_optimizers, train_step
+from fep_language_robot.training.table import init_table
 
 
 def peak_memory_mb(device):
@@ -36,9 +36,9 @@ def bench_train(cfg, batch, steps=3, seed=0):
     words = torch.randint(0, 14, (batch, T_WORDS), generator=g).to(device)
     codes = model.proprio.code.encode(joints)
     table = {k: v.to(device) for k, v in init_table(cfg, batch, seed).items()}
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer, table_opt = make_optimizers(cfg, model, table)
     state = TrainState(cfg=cfg, model=model, ddp_model=model, optimizer=optimizer,
-                       table_opt=RowAdam(table, cfg.lr_table), table=table, frames=frames,
+                       table_opt=table_opt, table=table, frames=frames,
                        joints=joints, codes=codes, words=words, seed=seed)
     rows = torch.arange(batch)
     times = []

@@ -35,6 +35,14 @@ class TrainState:
     world: int = 1
 
 
+def make_optimizers(cfg, model, table):
+    """Return (Adam of the weights, RowAdam of the table) with the configuration's settings."""
+    betas = (0.9, cfg.adam_beta2)
+    return (torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=betas,
+                             weight_decay=cfg.weight_decay),
+            RowAdam(table, cfg.lr_table, betas=betas))
+
+
 def train_step(s, batch, epoch, step, focal):
     """Run one optimisation step of ``TrainState`` ``s`` on a global batch; return its terms."""
     cfg, rank, world = s.cfg, s.rank, s.world

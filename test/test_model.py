@@ -428,7 +428,7 @@ def test_auto_product_dtype_follows_the_cpu():
 
 def test_forget_bias_shifts_only_the_forget_gates_and_the_curriculum_moves_to_obs_ratio():
     torch.manual_seed(0)
-    plain = Model(load_config('cpu', TINY))
+    plain = Model(load_config('cpu', dict(TINY, forget_bias=0.0)))
     torch.manual_seed(0)
     shifted = Model(load_config('cpu', dict(TINY, forget_bias=1.5)))
     pairs = ([(a.gates.bias, b.gates.bias)

@@ -36,7 +36,8 @@
 #   about 500 updates before the scene and the sentence start to shape it).
 #   forget_bias 1: the LSTMs' forget gates start at sigmoid(1); on the compose yardstick's data
 #   the joint loss left the mean trajectory 4 epochs sooner (below the per-sentence mean at
-#   epoch 28 instead of 32; docs/experiments.md, "Leaving the mean trajectory sooner").
+#   epoch 28 instead of 32; docs/experiments.md, "Leaving the mean trajectory sooner"); on the
+#   shipped run's data it left it at epoch 21 instead of 27-29 (docs/benchmarks.md).
 base: paper
 obs_ratio: 0.0
 pb_drive: true

@@ -22,7 +22,8 @@ ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2':
              'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False},
              'paper_convs': {'conv_mode': 'paper'},
              'keypoints': {'keypoints': True, 'keypoints_only': False},
-             'keypoints_only': {'keypoints': True, 'keypoints_only': True}}
+             'keypoints_only': {'keypoints': True, 'keypoints_only': True},
+             'scene_keypoints': {'keypoints': True, 'keypoints_only': True, 'scene_keypoints': 3}}
 
 
 def inputs(cfg, b=2, k=None, seed=0):
@@ -411,6 +412,24 @@ def test_keypoints_only_proprio_reads_two_numbers_per_visual_channel():
         load_config('cpu', dict(TINY, keypoint_temp=0.0))
     with pytest.raises(ConfigError, match='keypoints_only needs keypoints'):
         load_config('cpu', dict(TINY, keypoints=False, keypoints_only=True))
+
+
+def test_scene_keypoints_give_the_first_step_the_first_frame():
+    """Step 1 sees frame 0 only through the scene keypoints (its visual states are zero)."""
+    frames, joints, a_mu, a_sigma, pb, _ = inputs(load_config('cpu', TINY), b=1)
+    moved = frames.clone()
+    moved[:, 0] = frames[:, 0].roll(20, -1)     # the same first frame, shifted 20 pixels
+    for c in (0, 4):
+        torch.manual_seed(0)
+        model = Model(load_config('cpu', dict(TINY, scene_keypoints=c)))
+        step1 = [model.rollout(a_mu, a_sigma, pb, x[:, :1], joints[:, :1],
+                               sample=False).joints[0, 0] for x in (frames, moved)]
+        assert ((step1[0] - step1[1]).abs().max() > 1e-4) == (c > 0)
+    assert model.proprio.layers[0].split[1] == 2 * TINY['vision_channels'][0] + 2 * 4
+    kp = model.scene(frames[:, 0])
+    assert kp.shape == (1, 8) and kp.abs().max() <= 1.0
+    with pytest.raises(ConfigError, match='scene_keypoints must be >= 0'):
+        load_config('cpu', dict(TINY, scene_keypoints=-1))
 
 
 def test_auto_product_dtype_follows_the_cpu():

@@ -85,6 +85,10 @@ class Config:
     # keypoint_temp: the soft-argmax temperature each channel starts at (learned from there);
     # the maps lie in (-1, 1), and a cube covers a few of a map's pixels
     keypoint_temp: float = 0.1
+    # scene_keypoints: C > 0 adds C soft-argmax keypoints of a small convolutional net on the
+    # first observed frame, read by every proprioceptive layer at every step (model/keypoints.py,
+    # SceneKeypoints): where the cubes are, by a path that only the joints train (0: off)
+    scene_keypoints: int = 0
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -217,7 +221,7 @@ RANGES = [(k, 0, True) for k in (
         'vwm2_scale_range', 'vwm2_shift_range', 'w', 'w_first',
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs',
-        'lr_warmup_epochs')] + [
+        'lr_warmup_epochs', 'scene_keypoints')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False)]
 
 

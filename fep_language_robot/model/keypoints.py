@@ -14,6 +14,19 @@ import math
 
 import torch
 from torch import nn
+import torch.nn.functional as F
+
+
+def pixel_grid(h, w):
+    """Return the (x, y) in [-1, 1] of every pixel of an h x w map, (h * w, 2) row-major."""
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing='ij')
+    return torch.stack([xs.flatten(), ys.flatten()], 1)
+
+
+def soft_argmax(h, log_temp, grid):
+    """Return the expected (x, y) of each channel of h (B, C, H, W) as (B, 2C)."""
+    logits = h.flatten(2) / log_temp.exp().view(1, -1, 1)   # (B, C, HW)
+    return (torch.softmax(logits, -1) @ grid).flatten(1)
 
 
 class Keypoints(nn.Module):
@@ -26,10 +39,7 @@ class Keypoints(nn.Module):
         self.log_temp = nn.ParameterList(nn.Parameter(torch.full((c,), start))
                                          for c, _, _ in shapes)
         for i, (_, h, w) in enumerate(shapes):
-            ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w),
-                                    indexing='ij')
-            self.register_buffer(f'grid{i}', torch.stack([xs.flatten(), ys.flatten()], 1),
-                                 persistent=False)
+            self.register_buffer(f'grid{i}', pixel_grid(h, w), persistent=False)
 
     def dims(self):
         """Return the number of keypoint values of each layer (2 per channel)."""
@@ -37,5 +47,33 @@ class Keypoints(nn.Module):
 
     def forward(self, i, h):
         """Return the keypoints (B, 2C) of layer ``i``'s maps h (B, C, H, W)."""
-        logits = h.flatten(2) / self.log_temp[i].exp().view(1, -1, 1)   # (B, C, HW)
-        return (torch.softmax(logits, -1) @ getattr(self, f'grid{i}')).flatten(1)
+        return soft_argmax(h, self.log_temp[i], getattr(self, f'grid{i}'))
+
+
+class SceneKeypoints(nn.Module):
+    """Keypoints of the first observed frame, through two convolutions of their own.
+
+    Beyond the paper (``cfg.scene_keypoints``).  The visual layers' maps are trained by the
+    frame prediction, in which VWM-1 carries the still cubes, so their keypoints follow the arm
+    and only the weak joint gradient can turn them to the cubes (docs/experiments.md, "Leaving
+    the mean trajectory sooner").  These maps serve the joints alone: the frame a plan starts
+    from says where every cube is, and the proprioceptive layers read it at every step.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        c = cfg.scene_keypoints
+        self.conv1 = nn.Conv2d(3, 2 * c, 5, padding=2)
+        self.conv2 = nn.Conv2d(2 * c, c, 3, padding=1)
+        self.log_temp = nn.Parameter(torch.full((c,), math.log(cfg.keypoint_temp)))
+        self.register_buffer('grid', pixel_grid(cfg.image_size, cfg.image_size),
+                             persistent=False)
+
+    def dims(self):
+        """Return the number of keypoint values (2 per channel)."""
+        return 2 * self.log_temp.shape[0]
+
+    def forward(self, frame):
+        """Return the keypoints (B, 2C) of model frames (B, 3, N, N) in [-1, 1]."""
+        h = torch.tanh(self.conv2(F.relu(self.conv1(frame))))   # (B, C, N, N) in (-1, 1)
+        return soft_argmax(h, self.log_temp, self.grid)

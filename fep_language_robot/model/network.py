@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from fep_language_robot.model.associative import Associative
 from fep_language_robot.model.attention import Attention, FixedWindow, VWM2Transform, fuse, n_masks
 from fep_language_robot.model.config import product_dtype
-from fep_language_robot.model.keypoints import Keypoints
+from fep_language_robot.model.keypoints import Keypoints, SceneKeypoints
 from fep_language_robot.model.linguistic import Linguistic
 from fep_language_robot.model.proprio import ProprioPathway
 from fep_language_robot.model.shared import StepLinear
@@ -97,6 +97,9 @@ class Model(nn.Module):
         if cfg.keypoints:
             lateral = [k + (0 if cfg.keypoints_only else f)
                        for f, k in zip(vision_flat, self.keypoints.dims())]
+        self.scene = SceneKeypoints(cfg) if cfg.scene_keypoints else None
+        if self.scene is not None:
+            lateral = [n + self.scene.dims() for n in lateral]
         self.att = Attention(cfg) if cfg.use_attention else FixedWindow(cfg)
         self.proprio = ProprioPathway(cfg, lateral,
                                       self.att.init_bias if cfg.use_attention else None)
@@ -115,10 +118,12 @@ class Model(nn.Module):
         """Run ``rollout`` (the module call, so that DDP can wrap the model)."""
         return self.rollout(*args, **kwargs)
 
-    def _step(self, fused, x_img, code_in, z, drive, vh, vc, mh, mc, d, a, att_p, vwm1, vwm2):
+    def _step(self, fused, x_img, code_in, z, drive, scene, vh, vc, mh, mc, d, a, att_p, vwm1,
+              vwm2):
         """Advance every pathway by one step; return the new state and this step's outputs.
 
-        ``drive``: the task drive's gate biases per layer (``model.task``), or None.
+        ``drive``: the task drive's gate biases per layer (``model.task``), or None; ``scene``:
+        the first frame's keypoints (``cfg.scene_keypoints``), or None.
         """
         cfg, n_layers = self.cfg, len(vh)
         v_bias, m_bias = drive if drive is not None else ([None] * n_layers, [None] * n_layers)
@@ -137,7 +142,8 @@ class Model(nn.Module):
         for i, layer in enumerate(self.proprio.layers):
             td = mh[i + 1] if i + 1 < n_layers else a
             lat = (([] if cfg.keypoints_only else [flat(vh[i])])
-                   + ([self.keypoints(i, vh[i])] if cfg.keypoints else []))
+                   + ([self.keypoints(i, vh[i])] if cfg.keypoints else [])
+                   + ([scene] if scene is not None else []))
             h, c = layer(torch.cat([inp] + lat + [td, mh[i]], 1), mc[i], m_bias[i])
             new_mh.append(h)
             new_mc.append(c)
@@ -219,9 +225,11 @@ class Model(nn.Module):
         preds, logps, ds, atts = [], [], [], []
         zs = z.unbind(1)
         drive = self.task(pb) if cfg.pb_drive else None
+        scene = self.scene(frames[:, 0]) if self.scene is not None else None   # (B, 2C)
         for t in range(steps):  # step t + 1 predicts frame t + 1
             vh, vc, mh, mc, d, a, att_p, vwm1, vwm2, v_pred, logp = self._step_fn(
-                fused, x_img, code_in, zs[t], drive, vh, vc, mh, mc, d, a, att_p, vwm1, vwm2)
+                fused, x_img, code_in, zs[t], drive, scene, vh, vc, mh, mc, d, a, att_p, vwm1,
+                vwm2)
             preds.append(v_pred)
             logps.append(logp)
             ds.append(d)

@@ -50,7 +50,8 @@ from fep_language_robot.training.metrics import (CURVES, METRICS, free_error, pl
                                                  read_metrics)
 from fep_language_robot.training.seeds import epoch_batches
 from fep_language_robot.training.step import TrainState, make_optimizers, train_step
-from fep_language_robot.training.table import init_table, sentence_groups
+from fep_language_robot.training.table import (additive_basis, init_table, project_pb,
+                                                 sentence_groups)
 
 
 @dataclass
@@ -118,6 +119,9 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
     model = Model(cfg).to(device)
     groups = sentence_groups(data.sentences).to(device)
     table = {k: v.to(device) for k, v in init_table(cfg, len(data), seed, groups).items()}
+    basis = additive_basis(data.sentences, device) if cfg.pb_additive else None
+    if basis is not None:
+        project_pb(table, basis)
     optimizer, table_opt = make_optimizers(cfg, model, table)
     if ckpt is not None:
         model.load_state_dict(ckpt['model'])
@@ -133,7 +137,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
                        optimizer=optimizer, table_opt=table_opt, table=table,
                        frames=data.frames.to(device), joints=joints,
                        codes=model.proprio.code.encode(joints), words=data.words.to(device),
-                       seed=seed, groups=groups, rank=rank, world=world)
+                       seed=seed, groups=groups, pb_basis=basis, rank=rank, world=world)
     writer = rank == 0
     if writer:
         os.makedirs(out, exist_ok=True)

@@ -279,6 +279,24 @@ def test_one_pb_per_sentence_stays_tied_and_apart(tmp_path):
     assert got == {0: 3.0, 2: 3.0, 4: 3.0, 1: 5.0}
 
 
+@pytest.mark.timeout(120)
+def test_additive_pbs_stay_a_verb_part_plus_a_noun_part(tmp_path):
+    """pb_additive: the trained PBs stay V[verb] + N[noun] (a constraint on a 2 x 2 grid)."""
+    big = make_data(8, 5, seed=4, sentences=('grasp red .', 'grasp blue .', 'move red left .',
+                                             'move blue left .'))
+    cfg = load_config('cpu', dict(TINY, pb_additive=True, pb_init_std=1.0, batch_size=2))
+    train(big, cfg, str(tmp_path / 'four'), epochs=2, progress=False)
+    pb = read_checkpoint(str(tmp_path / 'four'))['table']['pb'][:4]
+    # with four cells the additive structure is a constraint: PB(mr) - PB(gr) = PB(mb) - PB(gb)
+    assert torch.allclose(pb[2] - pb[0], pb[3] - pb[1], atol=1e-5)
+    assert torch.allclose(read_checkpoint(str(tmp_path / 'four'))['table']['pb'][4:], pb,
+                          atol=1e-5)      # one PB per sentence, whatever pb_per_sentence
+    cfg0 = load_config('cpu', dict(TINY, pb_additive=False, pb_init_std=1.0, batch_size=2))
+    train(big, cfg0, str(tmp_path / 'free'), epochs=2, progress=False)
+    pb0 = read_checkpoint(str(tmp_path / 'free'))['table']['pb'][:4]
+    assert not torch.allclose(pb0[2] - pb0[0], pb0[3] - pb0[1], atol=1e-2)
+
+
 @pytest.mark.timeout(60)
 def test_checkpoint_errors_say_why_in_our_words(tmp_path):
     import argparse

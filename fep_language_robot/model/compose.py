@@ -11,7 +11,7 @@ unlearned sentence's PB there.  A verb is the verb with its direction or base (`
 import numpy as np
 
 
-def _design(tasks, verbs, nouns):
+def design(tasks, verbs, nouns):
     """Return the one-hot design (n, V + N) of verb and noun of each task."""
     x = np.zeros((len(tasks), len(verbs) + len(nouns)))
     for i, t in enumerate(tasks):
@@ -47,14 +47,14 @@ def additive_fit(pbs, tasks, verbs, nouns):
     the fit does not determine) and ``estimable(verb, noun)``.
     """
     y = np.asarray(pbs, dtype=np.float64)
-    x = _design(tasks, verbs, nouns)
+    x = design(tasks, verbs, nouns)
     coef, _, rank, _ = np.linalg.lstsq(x, y, rcond=None)
     res = float(((y - x @ coef) ** 2).sum())
     tot = float(((y - y.mean(0)) ** 2).sum())
     estimable = _estimable(tasks, verbs, nouns)
 
     def predict(cells):
-        out = _design(cells, verbs, nouns) @ coef
+        out = design(cells, verbs, nouns) @ coef
         out[[not estimable(t.verb, t.noun) for t in cells]] = np.nan
         return out
     n = len(y)

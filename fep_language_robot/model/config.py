@@ -76,6 +76,10 @@ class Config:
     # (the paper: one PB per sequence).  Each PB then gets an update from every batch that
     # holds its sentence, and the PBs of one sentence cannot drift apart.
     pb_per_sentence: bool = False
+    # pb_additive: the training table's PBs are kept at PB = V[verb] + N[noun] (model/compose.py),
+    # projected onto that structure after every update (training/table.py), so that a sentence
+    # never learned has the PB its words give, and the layers learn from additive PBs only.
+    pb_additive: bool = False
     # keypoints: each proprioceptive layer also reads the soft-argmax (x, y) of every channel of
     # its visual layer (model/keypoints.py), a smooth code of where things are.
     keypoints: bool = False

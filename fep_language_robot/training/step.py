@@ -8,7 +8,7 @@ from fep_language_robot.model.loss import TERMS, free_energy
 from fep_language_robot.model.network import to_model_frames
 from fep_language_robot.training.distributed import mean_over_ranks
 from fep_language_robot.training.seeds import step_noise
-from fep_language_robot.training.table import RowAdam, clip_, tie_pb_grads
+from fep_language_robot.training.table import RowAdam, clip_, project_pb, tie_pb_grads
 
 
 @dataclass
@@ -16,7 +16,9 @@ class TrainState:
     """What every training step works on: model, optimisers, table and the data on the device.
 
     ``ddp_model`` is ``model`` itself, or its DDP wrapper in a distributed run; ``groups`` the
-    sentence index of every sequence (tied PBs); ``rank`` and ``world`` the process's place.
+    sentence index of every sequence (tied PBs); ``pb_basis`` the verb-noun structure the PBs
+    are kept on (``cfg.pb_additive``, ``table.additive_basis``); ``rank`` and ``world`` the
+    process's place.
     """
 
     cfg: object
@@ -31,6 +33,7 @@ class TrainState:
     words: torch.Tensor
     seed: int = 0
     groups: torch.Tensor = None
+    pb_basis: tuple = None
     rank: int = 0
     world: int = 1
 
@@ -76,6 +79,8 @@ def train_step(s, batch, epoch, step, focal):
         pb_rows, grads['pb'] = tie_pb_grads(s.groups, rows, grads['pb'])
         rows = {'a_mu': rows, 'a_sigma': rows, 'pb': pb_rows}
     s.table_opt.step(rows, grads)
+    if s.pb_basis is not None:
+        project_pb(s.table, s.pb_basis)
     torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
     s.optimizer.step()
     vals = mean_over_ranks(torch.stack([terms[k].detach() for k in TERMS + ('total',)]), world)

@@ -6,6 +6,8 @@ Adam over the whole table would).
 
 import torch
 
+from fep_language_robot.core.language import NOUNS, VERBS, parse
+from fep_language_robot.model.compose import design
 from fep_language_robot.training.seeds import MIX
 
 
@@ -23,6 +25,24 @@ def init_table(cfg, n, seed, groups=None):
     return {'a_mu': torch.zeros(n, cfg.steps, cfg.z_dim),
             'a_sigma': torch.full((n, cfg.steps, cfg.z_dim), float(cfg.a_sigma_init)),
             'pb': pb}
+
+
+def additive_basis(sentences, device='cpu'):
+    """Return (X, X+) for ``cfg.pb_additive``: the verb-noun design of every sequence, its pinv.
+
+    ``X @ (X+ @ pb)`` is the least-squares fit of PB = V[verb] + N[noun] to the table's PBs
+    (``model/compose.py``): the nearest PBs that have the word-wise structure.
+    """
+    x = torch.as_tensor(design([parse(s) for s in sentences], list(VERBS), list(NOUNS)),
+                        dtype=torch.float64)
+    return x.float().to(device), torch.linalg.pinv(x).float().to(device)
+
+
+@torch.no_grad()
+def project_pb(table, basis):
+    """Replace the table's PBs by their additive fit (``additive_basis``), in place."""
+    x, x_pinv = basis
+    table['pb'].copy_(x @ (x_pinv @ table['pb']))
 
 
 def sentence_groups(sentences):

@@ -50,6 +50,11 @@ class Keypoints(nn.Module):
         return soft_argmax(h, self.log_temp[i], getattr(self, f'grid{i}'))
 
 
+# The scene keypoints' starting temperature, in standard deviations of a map: at 0.25 the
+# softmax of a map is on its few most outstanding pixels.
+SCENE_TEMP = 0.25
+
+
 class SceneKeypoints(nn.Module):
     """Keypoints of the first observed frame, through two convolutions of their own.
 
@@ -65,7 +70,7 @@ class SceneKeypoints(nn.Module):
         c = cfg.scene_keypoints
         self.conv1 = nn.Conv2d(3, 2 * c, 5, padding=2)
         self.conv2 = nn.Conv2d(2 * c, c, 3, padding=1)
-        self.log_temp = nn.Parameter(torch.full((c,), math.log(cfg.keypoint_temp)))
+        self.log_temp = nn.Parameter(torch.full((c,), math.log(SCENE_TEMP)))
         self.register_buffer('grid', pixel_grid(cfg.image_size, cfg.image_size),
                              persistent=False)
 
@@ -75,5 +80,10 @@ class SceneKeypoints(nn.Module):
 
     def forward(self, frame):
         """Return the keypoints (B, 2C) of model frames (B, 3, N, N) in [-1, 1]."""
-        h = torch.tanh(self.conv2(F.relu(self.conv1(frame))))   # (B, C, N, N) in (-1, 1)
+        h = self.conv2(F.relu(self.conv1(frame)))                   # (B, C, N, N)
+        # In standard deviations of each map, so that a map peaks where the frame stands out
+        # (a cube on the table) however small its weights: at the start too, every channel
+        # follows something of the scene (with tanh maps and the visual keypoints'
+        # temperature they sat at the image's centre, and a run stayed at the mean trajectory).
+        h = (h - h.mean((2, 3), keepdim=True)) / (h.std((2, 3), keepdim=True) + 1e-5)
         return soft_argmax(h, self.log_temp, self.grid)

@@ -13,6 +13,7 @@ from model_synth import make_data
 
 from fep_language_robot.checkpoint import export_checkpoint, load_checkpoint, read_checkpoint
 from fep_language_robot.model.config import load_config
+from fep_language_robot.model.network import Model
 from fep_language_robot.train import train
 from fep_language_robot.training.checks import TrainError, check_data
 
@@ -295,6 +296,20 @@ def test_additive_pbs_stay_a_verb_part_plus_a_noun_part(tmp_path):
     train(big, cfg0, str(tmp_path / 'free'), epochs=2, progress=False)
     pb0 = read_checkpoint(str(tmp_path / 'free'))['table']['pb'][:4]
     assert not torch.allclose(pb0[2] - pb0[0], pb0[3] - pb0[1], atol=1e-2)
+
+
+@pytest.mark.timeout(120)
+def test_fixed_scene_keypoints_keep_their_random_weights(tmp_path):
+    data = make_data(4, 5, seed=5)
+    for fixed in (False, True):
+        cfg = load_config('cpu', dict(TINY, scene_keypoints=2, scene_fixed=fixed))
+        train(data, cfg, str(tmp_path / str(fixed)), epochs=2, progress=False)
+        torch.manual_seed(0)
+        start = Model(cfg).state_dict()
+        end = read_checkpoint(str(tmp_path / str(fixed)))['model']
+        moved = {k: not torch.equal(start[k], end[k]) for k in end}
+        assert moved['proprio.layers.0.gates.weight']
+        assert moved['scene.conv1.weight'] != fixed and moved['scene.log_temp'] != fixed
 
 
 @pytest.mark.timeout(60)

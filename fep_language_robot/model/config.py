@@ -93,6 +93,10 @@ class Config:
     # first observed frame, read by every proprioceptive layer at every step (model/keypoints.py,
     # SceneKeypoints): where the cubes are, by a path that only the joints train (0: off)
     scene_keypoints: int = 0
+    # scene_fixed: the scene keypoints' convolutions and temperatures keep their random initial
+    # values (random features that follow the scene from the start and cannot collapse onto
+    # what is the same in every first frame, the arm at home)
+    scene_fixed: bool = False
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)

@@ -98,6 +98,8 @@ class Model(nn.Module):
             lateral = [k + (0 if cfg.keypoints_only else f)
                        for f, k in zip(vision_flat, self.keypoints.dims())]
         self.scene = SceneKeypoints(cfg) if cfg.scene_keypoints else None
+        if self.scene is not None and cfg.scene_fixed:
+            self.scene.requires_grad_(False)
         if self.scene is not None:
             lateral = [n + self.scene.dims() for n in lateral]
         self.att = Attention(cfg) if cfg.use_attention else FixedWindow(cfg)

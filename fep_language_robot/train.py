@@ -51,7 +51,7 @@ from fep_language_robot.training.metrics import (CURVES, METRICS, free_error, pl
 from fep_language_robot.training.seeds import epoch_batches
 from fep_language_robot.training.step import TrainState, make_optimizers, train_step
 from fep_language_robot.training.table import (additive_basis, init_table, project_pb,
-                                                 sentence_groups)
+                                               sentence_groups)
 
 
 @dataclass

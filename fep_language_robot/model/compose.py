@@ -12,7 +12,7 @@ import numpy as np
 
 
 def design(tasks, verbs, nouns):
-    """Return the one-hot design (n, V + N) of verb and noun of each task."""
+    """Return the one-hot matrix (n, V + N) of the verb and the noun of each task."""
     x = np.zeros((len(tasks), len(verbs) + len(nouns)))
     for i, t in enumerate(tasks):
         x[i, verbs.index(t.verb)] = 1.0

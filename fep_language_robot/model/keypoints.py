@@ -60,8 +60,8 @@ class SceneKeypoints(nn.Module):
 
     Beyond the paper (``cfg.scene_keypoints``).  The visual layers' maps are trained by the
     frame prediction, in which VWM-1 carries the still cubes, so their keypoints follow the arm
-    and only the weak joint gradient can turn them to the cubes (docs/experiments.md, "Leaving
-    the mean trajectory sooner").  These maps serve the joints alone: the frame a plan starts
+    and only the weak joint gradient can turn them to the cubes (docs/experiments.md, "What the
+    plateau waits for").  These maps serve the joints alone: the frame a plan starts
     from says where every cube is, and the proprioceptive layers read it at every step.
     """
 
@@ -82,8 +82,8 @@ class SceneKeypoints(nn.Module):
         """Return the keypoints (B, 2C) of model frames (B, 3, N, N) in [-1, 1]."""
         h = self.conv2(F.relu(self.conv1(frame)))                   # (B, C, N, N)
         # In standard deviations of each map, so that a map peaks where the frame stands out
-        # (a cube on the table) however small its weights: at the start too, every channel
-        # follows something of the scene (with tanh maps and the visual keypoints'
-        # temperature they sat at the image's centre, and a run stayed at the mean trajectory).
+        # (a cube on the table) however small its weights: at the start most channels follow
+        # something of the scene (on tanh maps at the visual keypoints' temperature they sat
+        # near the image's centre).
         h = (h - h.mean((2, 3), keepdim=True)) / (h.std((2, 3), keepdim=True) + 1e-5)
         return soft_argmax(h, self.log_temp, self.grid)

@@ -430,6 +430,8 @@ def test_scene_keypoints_give_the_first_step_the_first_frame():
     assert kp.shape == (1, 8) and kp.abs().max() <= 1.0
     with pytest.raises(ConfigError, match='scene_keypoints must be >= 0'):
         load_config('cpu', dict(TINY, scene_keypoints=-1))
+    with pytest.raises(ConfigError, match='scene_fixed needs scene_keypoints'):
+        load_config('cpu', dict(TINY, scene_fixed=True))
 
 
 def test_auto_product_dtype_follows_the_cpu():

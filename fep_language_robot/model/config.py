@@ -198,6 +198,8 @@ class Config:
             raise ConfigError(f'lr_min_ratio must be in [0, 1], got {self.lr_min_ratio}')
         if self.keypoints_only and not self.keypoints:
             raise ConfigError('keypoints_only needs keypoints: true')
+        if self.scene_fixed and not self.scene_keypoints:
+            raise ConfigError('scene_fixed needs scene_keypoints > 0')
         if self.T < 2:
             raise ConfigError(f'T must be at least 2, got {self.T}')
         if not 0.0 <= self.obs_ratio <= 1.0:

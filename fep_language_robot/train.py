@@ -177,6 +177,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
             last = {'epoch': epoch + 1, **{k: v / n for k, v in sums.items()},
                     'free_joint_mae': free_error(model, table, state.frames, joints),
                     'lr': cfg.lr * scale, 'obs_ratio': cfg.obs_ratio_at(epoch),
+                    'T': cfg.T_at(epoch),
                     'seconds': round(time.time() - t0, 3)}
             if not all(math.isfinite(last[k]) for k in TERMS):
                 raise TrainError(f'the loss became non-finite at epoch {epoch + 1}: {last}')

@@ -12,10 +12,11 @@ import torch
 from model_synth import make_data
 
 from fep_language_robot.checkpoint import export_checkpoint, load_checkpoint, read_checkpoint
-from fep_language_robot.model.config import load_config
+from fep_language_robot.model.config import ConfigError, load_config
 from fep_language_robot.model.network import Model
 from fep_language_robot.train import train
 from fep_language_robot.training.checks import TrainError, check_data
+from fep_language_robot.training.table import init_table, sentence_groups
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / 'bags' / 'sample'
@@ -60,7 +61,7 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     data = make_data(6, 5, seed=1)
     # with a warm-up and a teacher-forcing curriculum, which follow the epoch on resume
     sched = dict(TINY, checkpoint_every=2, lr_warmup_epochs=2, obs_ratio_start=1.0,
-                 obs_ratio_epochs=3)
+                 obs_ratio_epochs=3, T_start=3, T_epochs=3)
     train(data, load_config('cpu', sched), str(tmp_path / 'full'), seed=3, epochs=4,
           progress=False)
     train(data, load_config('cpu', sched), str(tmp_path / 'cut'), seed=3, epochs=2,
@@ -82,7 +83,25 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     assert [r['total'] for r in ra] == [r['total'] for r in rb]
     assert [r['lr'] for r in ra] == pytest.approx([1e-3, 2e-3, 3e-3, 3e-3])
     assert [r['obs_ratio'] for r in ra] == pytest.approx([1.0, 2 / 3, 1 / 3, 0.0])
+    assert [r['T'] for r in ra] == [3, 4, 4, 5]
     assert (tmp_path / 'cut' / 'loss_curves.png').stat().st_size > 1000
+
+
+@pytest.mark.timeout(60)
+def test_length_curriculum_trains_on_the_first_frames_only(tmp_path):
+    # T_start 3 of T 5: the rollout runs 2 steps, so the posterior variables of steps 3-4 get no
+    # gradient and keep their initial values while those of steps 1-2 move.
+    data = make_data(3, 5)
+    cfg = dict(TINY, T_start=3, T_epochs=10)
+    train(data, load_config('cpu', cfg), str(tmp_path / 'a'), seed=0, epochs=1, progress=False)
+    first = init_table(load_config('cpu', cfg), len(data), 0,
+                       sentence_groups(data.sentences))['a_mu']
+    a_mu = read_checkpoint(str(tmp_path / 'a'))['table']['a_mu']
+    assert torch.equal(a_mu[:, 2:], first[:, 2:])
+    assert (a_mu[:, :2] - first[:, :2]).abs().min() > 0
+    assert metrics(tmp_path / 'a')[0]['T'] == 3
+    with pytest.raises(ConfigError, match='T_start must be in'):
+        load_config('cpu', dict(TINY, T_start=9))
 
 
 @pytest.mark.timeout(60)

@@ -115,6 +115,11 @@ class Config:
     # so that the real frames and joints carry the scene to every step before the model has to.
     obs_ratio_start: float = -1.0
     obs_ratio_epochs: int = 0
+    # A length curriculum (beyond the paper; 0: off): training starts on the first T_start
+    # frames of every sequence and lengthens them linearly to T over the first T_epochs epochs,
+    # so that the plateau at the mean trajectory is crossed on cheaper, shorter rollouts.
+    T_start: int = 0
+    T_epochs: int = 0
     # --- training ---
     epochs: int = 5000
     batch_size: int = 5
@@ -163,6 +168,12 @@ class Config:
         return self.obs_ratio_start + (self.obs_ratio - self.obs_ratio_start) * (
             epoch / self.obs_ratio_epochs)
 
+    def T_at(self, epoch):
+        """Return the frames per training sequence in 0-based ``epoch`` (the curriculum)."""
+        if not self.T_start or epoch >= self.T_epochs:
+            return self.T
+        return self.T_start + round((self.T - self.T_start) * epoch / self.T_epochs)
+
     @property
     def steps(self):
         """Return the number of rollout steps of a full sequence (frame t predicts t + 1)."""
@@ -202,6 +213,9 @@ class Config:
             raise ConfigError('scene_fixed needs scene_keypoints > 0')
         if self.T < 2:
             raise ConfigError(f'T must be at least 2, got {self.T}')
+        if self.T_start and not 2 <= self.T_start <= self.T:
+            raise ConfigError(f'T_start must be in [2, T = {self.T}] (or 0: no curriculum), '
+                              f'got {self.T_start}')
         if not 0.0 <= self.obs_ratio <= 1.0:
             raise ConfigError(f'obs_ratio must be in [0, 1], got {self.obs_ratio}')
         if self.obs_ratio_start != -1.0 and not 0.0 <= self.obs_ratio_start <= 1.0:
@@ -230,7 +244,7 @@ RANGES = [(k, 0, True) for k in (
     'checkpoint_every', 'keypoint_temp')] + [(k, 0, False) for k in (
         'vwm2_scale_range', 'vwm2_shift_range', 'w', 'w_first',
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
-        'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs',
+        'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs', 'T_epochs',
         'lr_warmup_epochs', 'scene_keypoints')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False)]
 

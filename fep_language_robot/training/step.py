@@ -51,13 +51,14 @@ def train_step(s, batch, epoch, step, focal):
     cfg, rank, world = s.cfg, s.rank, s.world
     device = s.frames.device
     local = batch[rank::world]
-    eps = step_noise(cfg, len(batch), s.seed, epoch, step)[rank::world].to(device)
+    n = cfg.T_at(epoch)                 # frames of each sequence this epoch (curriculum)
+    eps = step_noise(cfg, len(batch), s.seed, epoch, step)[rank::world, :n - 1].to(device)
     rows = {k: s.table[k][local].clone().requires_grad_(True) for k in s.table}
-    x = to_model_frames(s.frames[local])
-    j = s.joints[local]
-    out = s.ddp_model(rows['a_mu'], rows['a_sigma'], rows['pb'], x, j, eps=eps,
-                      obs_ratio=cfg.obs_ratio_at(epoch))
-    terms = free_energy(cfg, out, x[:, 1:], s.codes[local][:, 1:], s.words[local], rows['pb'],
+    x = to_model_frames(s.frames[local, :n])
+    j = s.joints[local, :n]
+    out = s.ddp_model(rows['a_mu'][:, :n - 1], rows['a_sigma'][:, :n - 1], rows['pb'], x, j,
+                      eps=eps, obs_ratio=cfg.obs_ratio_at(epoch))
+    terms = free_energy(cfg, out, x[:, 1:], s.codes[local][:, 1:n], s.words[local], rows['pb'],
                         focal=focal, batch_total=len(batch) / world)
     s.optimizer.zero_grad(set_to_none=True)
     terms['total'].backward()

@@ -38,6 +38,7 @@ from tqdm import tqdm
 from fep_language_robot.checkpoint import (LAST, CheckpointError, atomic_save, make_checkpoint,
                                            read_checkpoint)
 from fep_language_robot.core.atomic import write_text
+from fep_language_robot.core.language import parse
 from fep_language_robot.data import DatasetError, load_bags
 from fep_language_robot.device import pick_device
 from fep_language_robot.model.config import ConfigError, from_dict, load_config
@@ -68,6 +69,14 @@ class Resume:
     def joint_ranges(self):
         """The joint ranges of the run's data (numpy (J, 2))."""
         return self.checkpoint['joint_ranges'].numpy()
+
+
+def trained_rows(sentences, verbs):
+    """Return the indices of the sequences trained in an epoch: those of ``verbs`` (all if None)."""
+    rows = [i for i, s in enumerate(sentences) if verbs is None or parse(s).verb in verbs]
+    if not rows:
+        raise TrainError(f'verbs_start: no training sequence has the verbs {", ".join(verbs)}')
+    return torch.tensor(rows)
 
 
 def read_resume(out):
@@ -110,6 +119,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
     cfg.epochs = epochs
     check_data(data, cfg)
     epoch_batches(len(data), cfg.batch_size, seed, 0, world)  # fails early if unsplittable
+    trained_rows(data.sentences, cfg.verbs_at(start))           # and if the curriculum is empty
 
     init_distributed(world)
     device = pick_device(local_rank=local_rank)
@@ -168,8 +178,10 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
             table_opt.lr = cfg.lr_table * scale
             sums, n = {}, 0
             focal = cfg.focal_epochs < 0 or epoch < cfg.focal_epochs
-            for step, batch in enumerate(epoch_batches(len(data), cfg.batch_size, seed, epoch,
+            active = trained_rows(data.sentences, cfg.verbs_at(epoch))
+            for step, batch in enumerate(epoch_batches(len(active), cfg.batch_size, seed, epoch,
                                                        world)):
+                batch = active[batch]
                 vals = train_step(state, batch, epoch, step, focal)
                 for k, v in vals.items():
                     sums[k] = sums.get(k, 0.0) + v * len(batch)
@@ -177,7 +189,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
             last = {'epoch': epoch + 1, **{k: v / n for k, v in sums.items()},
                     'free_joint_mae': free_error(model, table, state.frames, joints),
                     'lr': cfg.lr * scale, 'obs_ratio': cfg.obs_ratio_at(epoch),
-                    'T': cfg.T_at(epoch),
+                    'T': cfg.T_at(epoch), 'sequences': n,
                     'seconds': round(time.time() - t0, 3)}
             if not all(math.isfinite(last[k]) for k in TERMS):
                 raise TrainError(f'the loss became non-finite at epoch {epoch + 1}: {last}')

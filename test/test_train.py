@@ -12,6 +12,7 @@ import torch
 from model_synth import make_data
 
 from fep_language_robot.checkpoint import export_checkpoint, load_checkpoint, read_checkpoint
+from fep_language_robot.core.language import parse
 from fep_language_robot.model.config import ConfigError, load_config
 from fep_language_robot.model.network import Model
 from fep_language_robot.train import train
@@ -102,6 +103,33 @@ def test_length_curriculum_trains_on_the_first_frames_only(tmp_path):
     assert metrics(tmp_path / 'a')[0]['T'] == 3
     with pytest.raises(ConfigError, match='T_start must be in'):
         load_config('cpu', dict(TINY, T_start=9))
+
+
+@pytest.mark.timeout(60)
+def test_task_curriculum_trains_the_first_verbs_only(tmp_path):
+    # verbs_start 'grasp' for 2 epochs: the PBs of the other sentences keep their initial values
+    # while those of grasp sentences move; from epoch 3 every sequence is trained.
+    data = make_data(3, 5)
+    verbs = [parse(s).verb for s in data.sentences]
+    assert 'grasp' in verbs and set(verbs) != {'grasp'}
+    cfg = dict(TINY, verbs_start='grasp', verbs_epochs=2)
+    train(data, load_config('cpu', cfg), str(tmp_path / 'a'), seed=0, epochs=2, progress=False)
+    first = init_table(load_config('cpu', cfg), len(data), 0,
+                       sentence_groups(data.sentences))['pb']
+    pb = read_checkpoint(str(tmp_path / 'a'))['table']['pb']
+    grasp = torch.tensor([v == 'grasp' for v in verbs])
+    assert torch.equal(pb[~grasp], first[~grasp])
+    assert (pb[grasp] - first[grasp]).abs().amax(1).min() > 0
+    train(data, load_config('cpu', cfg), str(tmp_path / 'a'), epochs=3, resume=True,
+          progress=False)
+    n = [r['sequences'] for r in metrics(tmp_path / 'a')]
+    assert n == [int(grasp.sum())] * 2 + [len(data)]
+    with pytest.raises(ConfigError, match="unknown verb 'jump'"):
+        load_config('cpu', dict(TINY, verbs_start='grasp, jump'))
+    with pytest.raises(TrainError, match='no training sequence has the verbs put on blue'):
+        train(data, load_config('cpu', dict(cfg, verbs_start='put on blue')), str(tmp_path / 'b'),
+              epochs=1, progress=False)
+    assert not (tmp_path / 'b').exists()
 
 
 @pytest.mark.timeout(60)

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import yaml
 
+from fep_language_robot.core.language import VERBS
+
 PARAMS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(
     os.path.abspath(__file__)))), 'params')
 # The installed package keeps the YAML files under share/; fall back to it when run installed.
@@ -120,6 +122,12 @@ class Config:
     # so that the plateau at the mean trajectory is crossed on cheaper, shorter rollouts.
     T_start: int = 0
     T_epochs: int = 0
+    # A task curriculum (beyond the paper; '': off): for the first verbs_epochs epochs only the
+    # sequences of these verbs are trained (comma-separated, as the verbs are spelt: 'grasp',
+    # 'move left', 'put on blue'), so that reaching for the named cube is learned on a few
+    # behaviours before the others share it.
+    verbs_start: str = ''
+    verbs_epochs: int = 0
     # --- training ---
     epochs: int = 5000
     batch_size: int = 5
@@ -174,6 +182,15 @@ class Config:
             return self.T
         return self.T_start + round((self.T - self.T_start) * epoch / self.T_epochs)
 
+    def verbs_at(self, epoch):
+        """Return the verbs trained in 0-based ``epoch`` (None: all; the task curriculum)."""
+        if not self.verbs_start or epoch >= self.verbs_epochs:
+            return None
+        return self._verbs_start()
+
+    def _verbs_start(self):
+        return tuple(v.strip() for v in self.verbs_start.split(',')) if self.verbs_start else ()
+
     @property
     def steps(self):
         """Return the number of rollout steps of a full sequence (frame t predicts t + 1)."""
@@ -216,6 +233,10 @@ class Config:
         if self.T_start and not 2 <= self.T_start <= self.T:
             raise ConfigError(f'T_start must be in [2, T = {self.T}] (or 0: no curriculum), '
                               f'got {self.T_start}')
+        unknown = [v for v in self._verbs_start() if v not in VERBS]
+        if unknown:
+            raise ConfigError(f'verbs_start: unknown verb {unknown[0]!r}, expected '
+                              f'comma-separated verbs of {", ".join(VERBS)}')
         if not 0.0 <= self.obs_ratio <= 1.0:
             raise ConfigError(f'obs_ratio must be in [0, 1], got {self.obs_ratio}')
         if self.obs_ratio_start != -1.0 and not 0.0 <= self.obs_ratio_start <= 1.0:
@@ -245,6 +266,7 @@ RANGES = [(k, 0, True) for k in (
         'vwm2_scale_range', 'vwm2_shift_range', 'w', 'w_first',
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs', 'T_epochs',
+        'verbs_epochs',
         'lr_warmup_epochs', 'scene_keypoints')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False)]
 

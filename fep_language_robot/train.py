@@ -72,7 +72,7 @@ class Resume:
 
 
 def trained_rows(sentences, verbs):
-    """Return the indices of the sequences trained in an epoch: those of ``verbs`` (all if None)."""
+    """Return the indices of the sequences an epoch trains: those of ``verbs`` (all if None)."""
     rows = [i for i, s in enumerate(sentences) if verbs is None or parse(s).verb in verbs]
     if not rows:
         raise TrainError(f'verbs_start: no training sequence has the verbs {", ".join(verbs)}')

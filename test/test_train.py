@@ -101,8 +101,9 @@ def test_length_curriculum_trains_on_the_first_frames_only(tmp_path):
     assert torch.equal(a_mu[:, 2:], first[:, 2:])
     assert (a_mu[:, :2] - first[:, :2]).abs().min() > 0
     assert metrics(tmp_path / 'a')[0]['T'] == 3
-    with pytest.raises(ConfigError, match='T_start must be in'):
-        load_config('cpu', dict(TINY, T_start=9))
+    with pytest.raises(ConfigError, match='T_start must be at least 2'):
+        load_config('cpu', dict(TINY, T_start=1))
+    assert load_config('cpu', dict(TINY, T_start=9, T_epochs=4)).T_at(0) == TINY['T']   # off
 
 
 @pytest.mark.timeout(60)

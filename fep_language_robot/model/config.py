@@ -117,9 +117,10 @@ class Config:
     # so that the real frames and joints carry the scene to every step before the model has to.
     obs_ratio_start: float = -1.0
     obs_ratio_epochs: int = 0
-    # A length curriculum (beyond the paper; 0: off): training starts on the first T_start
-    # frames of every sequence and lengthens them linearly to T over the first T_epochs epochs,
-    # so that the plateau at the mean trajectory is crossed on cheaper, shorter rollouts.
+    # A length curriculum (beyond the paper; 0, or T_start >= T: off): training starts on the
+    # first T_start frames of every sequence and lengthens them linearly to T over the first
+    # T_epochs epochs, so that the plateau at the mean trajectory is crossed on cheaper, shorter
+    # rollouts.
     T_start: int = 0
     T_epochs: int = 0
     # A task curriculum (beyond the paper; '': off): for the first verbs_epochs epochs only the
@@ -178,7 +179,7 @@ class Config:
 
     def T_at(self, epoch):
         """Return the frames per training sequence in 0-based ``epoch`` (the curriculum)."""
-        if not self.T_start or epoch >= self.T_epochs:
+        if not self.T_start or self.T_start >= self.T or epoch >= self.T_epochs:
             return self.T
         return self.T_start + round((self.T - self.T_start) * epoch / self.T_epochs)
 
@@ -230,8 +231,8 @@ class Config:
             raise ConfigError('scene_fixed needs scene_keypoints > 0')
         if self.T < 2:
             raise ConfigError(f'T must be at least 2, got {self.T}')
-        if self.T_start and not 2 <= self.T_start <= self.T:
-            raise ConfigError(f'T_start must be in [2, T = {self.T}] (or 0: no curriculum), '
+        if self.T_start and self.T_start < 2:
+            raise ConfigError(f'T_start must be at least 2 (or 0: no curriculum), '
                               f'got {self.T_start}')
         unknown = [v for v in self._verbs_start() if v not in VERBS]
         if unknown:

@@ -38,6 +38,10 @@
 #   the joint loss left the mean trajectory 4 epochs sooner (below the per-sentence mean at
 #   epoch 28 instead of 32; docs/experiments.md, "Leaving the mean trajectory sooner"); on the
 #   shipped run's data it left it at epoch 21 instead of 27-29 (docs/benchmarks.md).
+#   T_start 25, T_epochs 20: the first 25 frames of every sequence, lengthened to all 50 over 20
+#   epochs: on the shipped run's data the joints left the mean trajectory at epoch 23-25 (21-23
+#   without), after 47 minutes of training instead of 66, since the plateau's epochs are
+#   shorter (docs/benchmarks.md, "fep bench time-to-quality").
 base: paper
 obs_ratio: 0.0
 pb_drive: true
@@ -63,3 +67,5 @@ lr_table: 3.0e-2
 checkpoint_every: 5
 num_threads: 1
 forget_bias: 1.0
+T_start: 25
+T_epochs: 20

@@ -40,8 +40,9 @@
 #   shipped run's data it left it at epoch 21 instead of 27-29 (docs/benchmarks.md).
 #   T_start 25, T_epochs 20: the first 25 frames of every sequence, lengthened to all 50 over 20
 #   epochs: on the shipped run's data the joints left the mean trajectory at epoch 23-25 (21-23
-#   without), after 47 minutes of training instead of 66, since the plateau's epochs are
-#   shorter (docs/benchmarks.md, "fep bench time-to-quality").
+#   without), but epoch 24 came after 47 minutes of training instead of 66, since the
+#   plateau's epochs are shorter; plans of new scenes first succeeded (U-P 6/8) at 57 minutes
+#   instead of 66 (5/8) (docs/benchmarks.md, "The length curriculum"; one seed).
 base: paper
 obs_ratio: 0.0
 pb_drive: true

@@ -90,7 +90,7 @@ def plot(rows, path, target, title=''):
 
 def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_seed=0, seed=0,
                     epochs=None, every=EVERY, cells=CELLS, per_cell=1, iterations=None,
-                    samples=None, target=TARGET, progress=True, log=None):
+                    samples=None, target=TARGET, demos_per_cell=None, progress=True, log=None):
     """Train and evaluate as the module docstring says; return the report dict."""
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     if int(every) < 1 or int(cells) < 1 or int(per_cell) < 1:
@@ -104,11 +104,12 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
     if resume:
         split, split_seed = ((resume.split['group'], resume.split['seed']) if resume.split
                              else (None, 0))
+        demos_per_cell = (resume.split or {}).get('demos_per_cell', demos_per_cell)
     cfg.checkpoint_every = int(every)
     t = time.perf_counter()
     data = load_bags(bags, T=cfg.T, image_size=cfg.image_size,
                      joint_ranges=resume.joint_ranges if resume else None)
-    data, split_info = select_split(data, split, split_seed)
+    data, split_info = select_split(data, split, split_seed, demos_per_cell)
     data_minutes = (time.perf_counter() - t) / 60
     chosen = spread([parse(s).sentence for s in data.sentences], cells)
     rows = [r for r in read_rows(out) if r['epoch'] <= resume.epoch] if resume else []
@@ -146,7 +147,8 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
           progress=progress, log=log, on_checkpoint=on_checkpoint)
     return {'bags': str(bags), 'out': str(out), 'preset': preset,
             'overrides': dict(overrides or {}), 'split': split_info and split_info['group'],
-            'sequences': len(data), 'cells': chosen, 'per_cell': int(per_cell),
+            'sequences': len(data), 'demos_per_cell': demos_per_cell, 'cells': chosen,
+            'per_cell': int(per_cell),
             'every': int(every), 'target': float(target), 'rows': rows,
             'data_minutes': round(data_minutes, 2),
             'minutes_to_target': minutes_to(rows, target),

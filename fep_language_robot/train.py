@@ -222,13 +222,14 @@ def run_from_cli(args, error):
             resume = read_resume(args.out)      # the run's checkpoint decides the configuration
             cfg, ranges, split = resume.cfg, resume.joint_ranges, resume.split
             group, split_seed = (split['group'], split['seed']) if split else (None, 0)
+            per_cell = (split or {}).get('demos_per_cell', args.demos_per_cell)
         else:
-            group, split_seed = args.split, args.seed
+            group, split_seed, per_cell = args.split, args.seed, args.demos_per_cell
         data = load_bags(args.bags, T=cfg.T, image_size=cfg.image_size, joint_ranges=ranges,
                          joint_topic=args.joint_topic, image_topic=args.image_topic,
                          episode_topic=args.episode_topic, skip_unreadable=args.skip_unreadable,
                          warn=lambda text: print(f'fep train: warning: {text}', file=sys.stderr))
-        data, split = select_split(data, group, split_seed)
+        data, split = select_split(data, group, split_seed, per_cell)
         rank, _, _ = dist_env()
         if rank == 0:
             print(f'training on {len(data)} sequences of {len(set(data.sentences))} sentences'

@@ -133,6 +133,23 @@ def test_task_curriculum_trains_the_first_verbs_only(tmp_path):
     assert not (tmp_path / 'b').exists()
 
 
+def test_demos_per_cell_keeps_the_first_demos_of_each_sentence():
+    from fep_language_robot.splits import make_split
+    from fep_language_robot.training.checks import select_split
+    data = make_data(10, 3)                      # 4 sentences in turn: 3, 3, 2, 2 sequences
+    kept, info = select_split(data, per_cell=2)
+    assert [m['i'] for m in kept.meta] == list(range(8)) and info is None
+    assert torch.equal(kept.frames, data.frames[:8])
+    train = {t.sentence for t in make_split('A1', 0).train}
+    kept, info = select_split(data, 'A1', 0, per_cell=1)
+    assert kept.sentences == [s for s in data.sentences[:4] if s in train]
+    assert info['group'] == 'A1' and info['demos_per_cell'] == 1
+    assert 'demos_per_cell' not in select_split(data, 'A1', 0)[1]
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(TrainError, match='--demos-per-cell must be a whole number >= 1'):
+            select_split(data, per_cell=bad)
+
+
 @pytest.mark.timeout(60)
 def test_checkpoint_holds_everything_and_loads_weights_only(tmp_path):
     data = make_data(3, 5)

@@ -45,21 +45,42 @@ def check_data(data, cfg):
         raise TrainError(f'n_words/n_vocab must be {T_WORDS}/{N_VOCAB} for the task language')
 
 
-def select_split(data, group=None, seed=0):
-    """Return (data of the training cells of ``group``, split info), or all data if no group."""
-    if group is None:
+def select_split(data, group=None, seed=0, per_cell=None):
+    """Return (data of the training cells of ``group``, split info), or all data if no group.
+
+    ``per_cell``: keep only the first that many sequences of each sentence (in bag order), e.g.
+    to measure how many demos an epoch needs; the split info records it.
+    """
+    if per_cell is not None and (isinstance(per_cell, bool) or int(per_cell) != per_cell
+                                 or per_cell < 1):
+        raise TrainError(f'--demos-per-cell must be a whole number >= 1, got {per_cell}')
+    info = None
+    index = range(len(data))
+    if group is not None:
+        try:
+            split = make_split(group, seed)
+        except ValueError as e:
+            raise TrainError(str(e)) from None
+        train = set(split.train)
+        index = [i for i in index if parse(data.sentences[i]) in train]
+        if not index:
+            raise TrainError(f'none of the {len(data)} sequences is in a training cell of '
+                             f'{group} (seed {seed})')
+        info = {'group': split.group, 'seed': split.seed,
+                'train': [t.sentence for t in split.train]}
+    if per_cell is not None:
+        kept, count = [], {}
+        for i in index:
+            s = data.sentences[i]
+            count[s] = count.get(s, 0) + 1
+            if count[s] <= per_cell:
+                kept.append(i)
+        index = kept
+        if info is not None:
+            info['demos_per_cell'] = int(per_cell)
+    if info is None and per_cell is None:
         return data, None
-    try:
-        split = make_split(group, seed)
-    except ValueError as e:
-        raise TrainError(str(e)) from None
-    train = set(split.train)
-    index = [i for i, s in enumerate(data.sentences) if parse(s) in train]
-    if not index:
-        raise TrainError(f'none of the {len(data)} sequences is in a training cell of {group} '
-                         f'(seed {seed})')
-    return data.subset(index), {'group': split.group, 'seed': split.seed,
-                                'train': [t.sentence for t in split.train]}
+    return data.subset(list(index)), info
 
 
 def check_out(out, resume):

@@ -196,7 +196,8 @@ def cells_of(split, sentences):
 
     ``split``: the checkpoint's ``split`` dict (group, seed, train[, test]); ``sentences``:
     those with PB rows in its table.  The grid is the group's; learned are the grid's cells with
-    rows, held-out the split's test cells (``make_split`` when the dict has none) without rows.
+    rows, held-out the split's test cells (``make_split`` when the dict has none) without rows,
+    or its validation cells when it set some aside (then the test cells stay out of sight).
     """
     if not split or not split.get('group'):
         raise AnalyseError('the checkpoint records no data split (trained without --split), '
@@ -208,7 +209,7 @@ def cells_of(split, sentences):
     nouns, verbs = GROUPS[made.group[0]]
     cells = [Task(n, v) for v in verbs for n in nouns]
     have = {parse(s) for s in sentences}
-    test = split.get('test')
+    test = split.get('validation') or split.get('test')
     test = {parse(s) for s in test} if test is not None else set(made.test)
     learned = [c for c in cells if c in have]
     heldout = [c for c in cells if c in test and c not in have]

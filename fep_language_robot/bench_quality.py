@@ -4,11 +4,13 @@ Trains a recipe from scratch on bags (as ``fep train`` does, split included) and
 ``every`` epochs, plans and executes a fixed small set of new scenes of learned sentences as
 ``fep evaluate`` does (each plan from the scene's first observation, executed in the simulator,
 judged by the demonstrator's success test): ``U-P`` on the test grid and ``T`` on the training
-grid, the same cells and scene seeds at every evaluation.  Each evaluation gives one row:
-epoch, training minutes (wall clock of training alone: the evaluations' own time is counted
-apart, in ``eval_minutes``), U-P and T success.  The figure to improve is ``minutes_to_target``:
-the training minutes at the first evaluation where both reach ``target``; the training loss is
-not the measure.
+grid, the same cells and scene seeds at every evaluation; with ``validation`` cells set aside
+from the split's training cells (``splits.validation_cells``), those too as ``U-C`` on both
+grids (unlearned compositions to choose recipes on; the split's held-out cells stay unseen).
+Each evaluation gives one row: epoch, training minutes (wall clock of training alone: the
+evaluations' own time is counted apart, in ``eval_minutes``), U-P, T (and U-C) success.
+The figure to improve is ``minutes_to_target``: the training minutes at the first evaluation
+where U-P and T both reach ``target``; the training loss is not the measure.
 
 Files in ``OUT``: ``run/`` (the training run: ``last.pt``, metrics), ``quality.jsonl`` (one row
 per evaluation) and ``time_to_quality.png`` (success against training minutes).  An ``OUT``
@@ -73,8 +75,9 @@ def plot(rows, path, target, title=''):
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7, 4.5))
     minutes = [r['train_minutes'] for r in rows]
-    for tag, style in (('U-P', 'o-'), ('T', 's--')):
-        ax.plot(minutes, [100 * r[tag] for r in rows], style, label=f'{tag} success')
+    for tag, style in (('U-P', 'o-'), ('T', 's--'), ('U-C', '^:')):
+        if all(tag in r for r in rows):
+            ax.plot(minutes, [100 * r[tag] for r in rows], style, label=f'{tag} success')
     ax.axhline(100 * target, color='grey', lw=0.8, ls=':', label=f'target {target:.0%}')
     ax.set_xlabel('training minutes (evaluations not counted)')
     ax.set_ylabel('task success, new scenes (%)')
@@ -90,7 +93,8 @@ def plot(rows, path, target, title=''):
 
 def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_seed=0, seed=0,
                     epochs=None, every=EVERY, cells=CELLS, per_cell=1, iterations=None,
-                    samples=None, target=TARGET, demos_per_cell=None, progress=True, log=None):
+                    samples=None, target=TARGET, demos_per_cell=None, validation=0,
+                    progress=True, log=None):
     """Train and evaluate as the module docstring says; return the report dict."""
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     if int(every) < 1 or int(cells) < 1 or int(per_cell) < 1:
@@ -105,17 +109,21 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
         split, split_seed = ((resume.split['group'], resume.split['seed']) if resume.split
                              else (None, 0))
         demos_per_cell = (resume.split or {}).get('demos_per_cell', demos_per_cell)
+        validation = len((resume.split or {}).get('validation', []))
     cfg.checkpoint_every = int(every)
     t = time.perf_counter()
     data = load_bags(bags, T=cfg.T, image_size=cfg.image_size,
                      joint_ranges=resume.joint_ranges if resume else None)
-    data, split_info = select_split(data, split, split_seed, demos_per_cell)
+    data, split_info = select_split(data, split, split_seed, demos_per_cell, validation)
+    held = (split_info or {}).get('validation', [])
     data_minutes = (time.perf_counter() - t) / 60
     chosen = spread([parse(s).sentence for s in data.sentences], cells)
     rows = [r for r in read_rows(out) if r['epoch'] <= resume.epoch] if resume else []
     offset = rows[-1]['train_minutes'] if rows else 0.0
     log(f'time to quality: {len(data)} training sequences; every {every} epochs, '
-        f'{len(chosen)} learned sentences x {per_cell} new scene(s) on each grid'
+        f'{len(chosen)} learned sentences'
+        + (f' and {len(held)} validation compositions' if held else '')
+        + f' x {per_cell} new scene(s) on each grid'
         + (f'; resuming at epoch {resume.epoch}' if resume else ''))
     clock = {'start': time.perf_counter(), 'eval': 0.0}
 
@@ -123,12 +131,13 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
         t = time.perf_counter()
         threads = torch.get_num_threads()    # the planner sets its own; training keeps its
         success = {}
-        for tag, grid in (('U-P', 'test'), ('T', 'train')):
-            report = evaluate(path, cells=chosen, grid=grid, per_cell=per_cell, seed=EVAL_SEED,
-                              iterations=iterations, samples=samples, device='cpu',
-                              describe=False)
-            success[tag] = float(sum(r['success'] for r in report['scenes'])
-                                 / len(report['scenes']))
+        for grid in ('test', 'train'):
+            report = evaluate(path, cells=chosen + held, grid=grid, per_cell=per_cell,
+                              seed=EVAL_SEED, iterations=iterations, samples=samples,
+                              device='cpu', describe=False)
+            for r in report['scenes']:
+                success.setdefault(r['tag'], []).append(r['success'])
+        success = {tag: float(sum(v) / len(v)) for tag, v in sorted(success.items())}
         torch.set_num_threads(threads)
         clock['eval'] += time.perf_counter() - t
         train_s = time.perf_counter() - clock['start'] - clock['eval']
@@ -137,9 +146,9 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
         rows.append(row)
         write_text(os.path.join(out, ROWS), ''.join(json.dumps(r) + '\n' for r in rows))
         plot(rows, os.path.join(out, PLOT), target, title)
-        log(f'epoch {epoch}: {row["train_minutes"]:.1f} min of training, U-P '
-            f'{success["U-P"]:.0%}, T {success["T"]:.0%} (evaluation {row["eval_minutes"]:.1f} '
-            'min, not counted)')
+        log(f'epoch {epoch}: {row["train_minutes"]:.1f} min of training, '
+            + ', '.join(f'{tag} {v:.0%}' for tag, v in success.items())
+            + f' (evaluation {row["eval_minutes"]:.1f} min, not counted)')
 
     title = f'{preset} preset{" (resumed)" if resume else ""}, split {split or "none"}'
     os.makedirs(out, exist_ok=True)
@@ -148,7 +157,7 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
     return {'bags': str(bags), 'out': str(out), 'preset': preset,
             'overrides': dict(overrides or {}), 'split': split_info and split_info['group'],
             'sequences': len(data), 'demos_per_cell': demos_per_cell, 'cells': chosen,
-            'per_cell': int(per_cell),
+            'validation': held, 'per_cell': int(per_cell),
             'every': int(every), 'target': float(target), 'rows': rows,
             'data_minutes': round(data_minutes, 2),
             'minutes_to_target': minutes_to(rows, target),
@@ -175,10 +184,12 @@ def format_result(r):
              f'sequences; evaluated on {len(r["cells"])} learned sentences x {r["per_cell"]} new '
              f'scene(s) per grid every {r["every"]} epochs ({r["machine"]["cpu"]}, '
              f'{r["machine"]["cpu_capability"]})', '',
-             '| epoch | training min | U-P | T | evaluation min |', '|---:|---:|---:|---:|---:|']
+             '| epoch | training min | U-P | T | U-C (validation) | evaluation min |',
+             '|---:|---:|---:|---:|---:|---:|']
     for row in r['rows']:
+        uc = f'{row["U-C"]:.0%}' if 'U-C' in row else '-'
         lines.append(f'| {row["epoch"]} | {row["train_minutes"]:.1f} | {row["U-P"]:.0%} | '
-                     f'{row["T"]:.0%} | {row["eval_minutes"]:.1f} |')
+                     f'{row["T"]:.0%} | {uc} | {row["eval_minutes"]:.1f} |')
     m = r['minutes_to_target']
     lines += ['', f'U-P and T >= {r["target"]:.0%} after '
               + (f'{m:.1f} minutes of training' if m is not None else 'no evaluation yet')

@@ -201,7 +201,7 @@ def cmd_bench_time_to_quality(args):
                             every=args.every, cells=args.cells, per_cell=args.per_cell,
                             iterations=args.iterations, samples=args.samples,
                             target=args.target, demos_per_cell=args.demos_per_cell,
-                            progress=not args.no_progress)
+                            validation=args.validation, progress=not args.no_progress)
     except (ConfigError, DatasetError, TrainError, CheckpointError, ValueError) as e:
         raise CliError(str(e))
     print(json.dumps(r) if args.json else format_result(r))
@@ -484,6 +484,9 @@ def build_parser():
                    help='success that U-P and T must both reach (default 0.8)')
     p.add_argument('--demos-per-cell', type=int, metavar='N',
                    help='train on the first N demos of each cell only (default: all)')
+    p.add_argument('--validation', type=int, default=0, metavar='N',
+                   help='set N of the split\'s training cells aside and evaluate them as '
+                        'unlearned compositions (U-C) too (default 0)')
     p.add_argument('--no-progress', action='store_true', help='no training progress bar')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_time_to_quality)
@@ -582,6 +585,9 @@ def build_parser():
     p.add_argument('--seed', type=int, default=0, help='seed of the split and the run')
     p.add_argument('--demos-per-cell', type=int, metavar='N',
                    help='train on the first N demos of each cell only (default: all)')
+    p.add_argument('--validation', type=int, default=0, metavar='N',
+                   help='with --split: set N of its training cells aside as validation '
+                        'compositions, never trained (default 0)')
     p.add_argument('--epochs', type=int, help='epochs (default: the preset\'s)')
     p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
     p.add_argument('--out', required=True, help='run folder, e.g. runs/cpu')

@@ -13,6 +13,9 @@ A split is a pure function of (group, ratio, seed): cells are ordered by a SHA-2
 ``"group:seed:attempt:sentence"`` (stable across machines and Python versions), the first ``n``
 form the training set, and an attempt is retried with the next counter until every noun and every
 verb of the group has at least one training cell.
+
+Validation cells (``validation_cells``): training cells set aside as unlearned compositions of
+their own, to choose recipes on without looking at the split's held-out cells (the test).
 """
 
 import hashlib
@@ -85,3 +88,30 @@ def make_split(group, seed=0):
             return Split(group, seed, nouns, verbs, tuple(sorted(train, key=cells.index)),
                          tuple(sorted(test, key=cells.index)))
     raise RuntimeError(f'no covering split found for {group} seed {seed}')  # pragma: no cover
+
+
+def validation_cells(split, n):
+    """Return ``n`` training cells of ``split`` to set aside as validation compositions.
+
+    Spread over verbs and nouns (each pick takes the cell whose verb, then noun, has been
+    picked least, ties in a hashed order as ``make_split``'s), never leaving a noun or a verb
+    without a training cell; a ValueError if ``n`` cannot be met.
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f'--validation must be a whole number >= 0, got {n!r}')
+    kept, chosen = list(split.train), []
+    while len(chosen) < n:
+        def covers(task):
+            rest = [t for t in kept if t != task]
+            return ({t.noun for t in rest} == set(split.nouns)
+                    and {t.verb for t in rest} == set(split.verbs))
+        free = [t for t in kept if covers(t)]
+        if not free:
+            raise ValueError(f'{split.group} (seed {split.seed}) has room for {len(chosen)} '
+                             f'validation cells, not {n}')
+        task = min(free, key=lambda t: (sum(c.verb == t.verb for c in chosen),
+                                        sum(c.noun == t.noun for c in chosen),
+                                        _rank(split.group, split.seed, 'validation', t)))
+        kept.remove(task)
+        chosen.append(task)
+    return tuple(sorted(chosen, key=split.train.index))

@@ -223,17 +223,21 @@ def run_from_cli(args, error):
             cfg, ranges, split = resume.cfg, resume.joint_ranges, resume.split
             group, split_seed = (split['group'], split['seed']) if split else (None, 0)
             per_cell = (split or {}).get('demos_per_cell', args.demos_per_cell)
+            validation = len((split or {}).get('validation', []))
         else:
             group, split_seed, per_cell = args.split, args.seed, args.demos_per_cell
+            validation = args.validation
         data = load_bags(args.bags, T=cfg.T, image_size=cfg.image_size, joint_ranges=ranges,
                          joint_topic=args.joint_topic, image_topic=args.image_topic,
                          episode_topic=args.episode_topic, skip_unreadable=args.skip_unreadable,
                          warn=lambda text: print(f'fep train: warning: {text}', file=sys.stderr))
-        data, split = select_split(data, group, split_seed, per_cell)
+        data, split = select_split(data, group, split_seed, per_cell, validation)
         rank, _, _ = dist_env()
         if rank == 0:
             print(f'training on {len(data)} sequences of {len(set(data.sentences))} sentences'
-                  + (f' (split {split["group"]}, seed {split["seed"]})' if split else ''))
+                  + (f' (split {split["group"]}, seed {split["seed"]})' if split else '')
+                  + (f'; validation compositions set aside: {", ".join(split["validation"])}'
+                     if split and split.get('validation') else ''))
         last = train(data, cfg, args.out, seed=args.seed, epochs=args.epochs,
                      resume=resume, split=split, progress=not args.no_progress)
     except (ConfigError, DatasetError, TrainError, CheckpointError) as e:

@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-from fep_language_robot.splits import GROUP_NAMES, GROUPS, make_split, TRAIN_COUNTS
+from fep_language_robot.splits import (GROUP_NAMES, GROUPS, make_split, TRAIN_COUNTS,
+                                      validation_cells)
 
 TABLE_1 = {'A': (40, (32, 24, 16)), 'B': (30, (24, 18, 12)), 'C': (15, (12, 9, 6)),
            'D': (9, (7, 6, 3))}
@@ -38,6 +39,24 @@ def test_deterministic_and_seed_dependent():
     # Pinned: the hash ordering must give the same split on every machine and Python version.
     assert [t.sentence for t in make_split('D3', 1).train] == [
         'grasp red .', 'put green on green .', 'move blue left .']
+
+
+def test_validation_cells_leave_every_word_trained_and_spread_over_verbs():
+    nouns, verbs = GROUPS['A']
+    for seed in range(10):
+        s = make_split('A1', seed)
+        held = validation_cells(s, 8)
+        rest = set(s.train) - set(held)
+        assert len(set(held)) == 8 and set(held) <= set(s.train) and len(rest) == 24
+        assert {t.noun for t in rest} == set(nouns) and {t.verb for t in rest} == set(verbs)
+        assert len({t.verb for t in held}) == 8, (seed, held)    # one per verb when there is room
+        assert validation_cells(s, 8) == held and validation_cells(s, 0) == ()
+    d2 = make_split('D2', 0)
+    assert len(validation_cells(d2, 2)) == 2
+    with pytest.raises(ValueError, match=r'D2 \(seed 0\) has room for 2 validation cells, not 3'):
+        validation_cells(d2, 3)
+    with pytest.raises(ValueError, match='--validation must be a whole number >= 0'):
+        validation_cells(d2, -1)
 
 
 def test_bad_arguments():

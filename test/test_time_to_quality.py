@@ -7,11 +7,14 @@ import pytest
 
 from fep_language_robot.bench_quality import (PLOT, ROWS, format_result, minutes_to, spread,
                                               time_to_quality)
+from fep_language_robot.checkpoint import LAST, read_checkpoint
 from fep_sim_bridge.dataset import generate
 
 TINY = {'T': 10, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 2}
 CELLS = ['grasp red', 'move blue left']
+D2 = ['grasp red', 'move red left', 'put red on green', 'grasp green', 'grasp blue',
+      'move blue left']       # the training cells of D2 (seed 0); validation 1: move blue left
 
 
 def test_minutes_to_target_and_spread():
@@ -26,18 +29,22 @@ def test_minutes_to_target_and_spread():
 @pytest.mark.timeout(600)
 def test_time_to_quality_evaluates_every_checkpoint_and_resumes(tmp_path):
     bag = tmp_path / 'bag'
-    generate(bag, per_cell=1, cells=CELLS, grid='train', seed=0, T=TINY['T'], progress=False)
+    generate(bag, per_cell=1, cells=D2, grid='train', seed=0, T=TINY['T'], progress=False)
     out = tmp_path / 'ttq'
     lines = []
     t = time.perf_counter()
-    r = time_to_quality(bag, out, overrides=TINY, split=None, epochs=2, every=1, cells=2,
-                        iterations=2, samples=1, progress=False, log=lines.append)
+    r = time_to_quality(bag, out, overrides=TINY, split='D2', epochs=2, every=1, cells=2,
+                        iterations=2, samples=1, validation=1, progress=False,
+                        log=lines.append)
     wall = (time.perf_counter() - t) / 60
     rows = r['rows']
-    assert [x['epoch'] for x in rows] == [1, 2] and r['cells'] == ['grasp red .',
-                                                                   'move blue left .']
+    # The validation cell is not trained and is evaluated as an unlearned composition.
+    assert r['validation'] == ['move blue left .'] and r['sequences'] == 5
+    assert 'move blue left .' not in read_checkpoint(str(out / 'run' / LAST))['sentences']
+    assert [x['epoch'] for x in rows] == [1, 2] and r['cells'] == ['grasp blue .',
+                                                                   'grasp red .']
     for x in rows:
-        assert 0.0 <= x['U-P'] <= 1.0 and 0.0 <= x['T'] <= 1.0 and x['eval_minutes'] > 0
+        assert all(0.0 <= x[tag] <= 1.0 for tag in ('U-P', 'T', 'U-C')) and x['eval_minutes'] > 0
     # Training minutes exclude the evaluations: with them they make up the wall clock.
     assert 0 < rows[0]['train_minutes'] <= rows[1]['train_minutes']
     counted = rows[-1]['train_minutes'] + sum(x['eval_minutes'] for x in rows)
@@ -51,6 +58,7 @@ def test_time_to_quality_evaluates_every_checkpoint_and_resumes(tmp_path):
     again = time_to_quality(bag, out, epochs=3, every=1, cells=2, iterations=2, samples=1,
                             progress=False, log=lines.append)
     assert [x['epoch'] for x in again['rows']] == [1, 2, 3]
+    assert again['validation'] == r['validation'] and 'U-C' in again['rows'][2]
     assert again['rows'][:2] == rows and again['rows'][2]['train_minutes'] > rows[1][
         'train_minutes']
     assert any('resuming at epoch 2' in x for x in lines)

@@ -148,6 +148,13 @@ def test_demos_per_cell_keeps_the_first_demos_of_each_sentence():
     for bad in (0, -2, 1.5, True):
         with pytest.raises(TrainError, match='--demos-per-cell must be a whole number >= 1'):
             select_split(data, per_cell=bad)
+    # Validation cells (A1 seed 0, 8 of them, "grasp red ." first) are set aside as well.
+    kept, info = select_split(data, 'A1', 0, validation=8)
+    assert 'grasp red .' in info['validation'] and 'grasp red .' not in kept.sentences
+    assert len(info['validation']) == 8 and len(info['train']) == 24
+    assert not set(info['validation']) & set(info['train'])
+    with pytest.raises(TrainError, match='--validation needs a split'):
+        select_split(data, validation=2)
 
 
 @pytest.mark.timeout(60)

@@ -6,7 +6,7 @@ import torch
 
 from fep_language_robot.checkpoint import LAST
 from fep_language_robot.core.language import N_VOCAB, T_WORDS, parse
-from fep_language_robot.splits import make_split
+from fep_language_robot.splits import make_split, validation_cells
 
 
 class TrainError(ValueError):
@@ -45,12 +45,16 @@ def check_data(data, cfg):
         raise TrainError(f'n_words/n_vocab must be {T_WORDS}/{N_VOCAB} for the task language')
 
 
-def select_split(data, group=None, seed=0, per_cell=None):
+def select_split(data, group=None, seed=0, per_cell=None, validation=0):
     """Return (data of the training cells of ``group``, split info), or all data if no group.
 
     ``per_cell``: keep only the first that many sequences of each sentence (in bag order), e.g.
-    to measure how many demos an epoch needs; the split info records it.
+    to measure how many demos an epoch needs; ``validation``: set that many of the training
+    cells aside too (``splits.validation_cells``), as unlearned compositions to choose recipes
+    on.  The split info records both.
     """
+    if validation and group is None:
+        raise TrainError('--validation needs a split (--split GROUP)')
     if per_cell is not None and (isinstance(per_cell, bool) or int(per_cell) != per_cell
                                  or per_cell < 1):
         raise TrainError(f'--demos-per-cell must be a whole number >= 1, got {per_cell}')
@@ -61,13 +65,19 @@ def select_split(data, group=None, seed=0, per_cell=None):
             split = make_split(group, seed)
         except ValueError as e:
             raise TrainError(str(e)) from None
-        train = set(split.train)
+        try:
+            held = validation_cells(split, validation)
+        except ValueError as e:
+            raise TrainError(str(e)) from None
+        train = set(split.train) - set(held)
         index = [i for i in index if parse(data.sentences[i]) in train]
         if not index:
             raise TrainError(f'none of the {len(data)} sequences is in a training cell of '
                              f'{group} (seed {seed})')
         info = {'group': split.group, 'seed': split.seed,
-                'train': [t.sentence for t in split.train]}
+                'train': [t.sentence for t in split.train if t in train]}
+        if held:
+            info['validation'] = [t.sentence for t in held]
     if per_cell is not None:
         kept, count = [], {}
         for i in index:

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from fep_language_robot.splits import (GROUP_NAMES, GROUPS, make_split, TRAIN_COUNTS,
-                                      validation_cells)
+                                       validation_cells)
 
 TABLE_1 = {'A': (40, (32, 24, 16)), 'B': (30, (24, 18, 12)), 'C': (15, (12, 9, 6)),
            'D': (9, (7, 6, 3))}

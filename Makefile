@@ -63,7 +63,7 @@ interfaces: $(VENV)/.interfaces
 venv: $(VENV)/.installed $(VENV)/.interfaces
 
 test: $(VENV)/.installed $(VENV)/.interfaces
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q --durations=15 $(PYTEST_ARGS)
 
 # The closed loop: sim, planner and describer nodes, a few goals, a table and PNGs in runs/demo.
 demo: $(VENV)/.installed $(VENV)/.interfaces

@@ -299,11 +299,12 @@ def test_model_info_and_bench_train():
     r = fep('model-info', '--preset', 'cpu', '--set', 'use_vwm1=false')
     ablation = [line for line in r.stdout.splitlines() if line.startswith('ablation: ')]
     assert r.returncode == 0 and ablation and 'use_vwm1 = False' in ablation[0]
-    r = fep('bench', 'train', '--preset', 'cpu', '--batch', '2', '--steps', '1', '--set', 'T=4',
-            '--json')
+    r = fep('bench', 'train', '--preset', 'cpu', '--batch', '2', '--steps', '1', '--set', 'T=6',
+            '--set', 'T_start=3', '--set', 'T_epochs=2', '--json')
     assert r.returncode == 0, r.stderr
     bench = json.loads(r.stdout)
     assert bench['batch'] == 2 and bench['seconds_per_sequence'] > 0
+    assert bench['T'] == 6              # whole sequences, not the length curriculum's first
     assert bench['peak_memory_mb'] > 0
     assert (bench['product_dtype'], bench['compile']) == ('float32', False)
 

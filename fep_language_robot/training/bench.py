@@ -41,12 +41,13 @@ def bench_train(cfg, batch, steps=3, seed=0):
                        table_opt=table_opt, table=table, frames=frames,
                        joints=joints, codes=codes, words=words, seed=seed)
     rows = torch.arange(batch)
+    epoch = max(cfg.T_epochs, cfg.obs_ratio_epochs)     # after every curriculum: whole sequences
     times = []
     for i in range(steps + 1):
         if device.type == 'cuda':
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
-        train_step(state, rows, 0, i, True)
+        train_step(state, rows, epoch, i, True)
         if device.type == 'cuda':
             torch.cuda.synchronize(device)
         times.append(time.perf_counter() - t0)
@@ -55,7 +56,7 @@ def bench_train(cfg, batch, steps=3, seed=0):
             'seconds_per_sequence': round(step_s / batch, 4),
             'peak_memory_mb': round(peak_memory_mb(device), 1), 'device': str(device),
             'threads': torch.get_num_threads(), 'torch': torch.__version__,
-            'params': sum(p.numel() for p in model.parameters()), 'T': cfg.T,
+            'params': sum(p.numel() for p in model.parameters()), 'T': cfg.T_at(epoch),
             'product_dtype': product_dtype(cfg), 'compile': cfg.compile,
             'cpu_bf16_units': cpu_bf16_units()}
 

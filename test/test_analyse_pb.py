@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from fep_language_robot.analyse import (heldout_scores, kernel_pca,
+from fep_language_robot.analyse import (cells_of, heldout_scores, kernel_pca,
                                         leave_one_out)
 from fep_language_robot.model.compose import additive_fit
 from fep_language_robot.checkpoint import atomic_save, make_checkpoint
@@ -135,6 +135,17 @@ def test_heldout_ranks_and_kernel_pca():
     assert pca['transform'](x) == pytest.approx(pca['points'], abs=1e-9)
     rbf = kernel_pca(x, 'rbf')
     assert rbf['gamma'] > 0 and rbf['transform'](x) == pytest.approx(rbf['points'], abs=1e-9)
+
+
+def test_a_validation_split_analyses_its_validation_cells_not_the_test():
+    from fep_language_robot.splits import validation_cells
+    held = [t.sentence for t in validation_cells(SPLIT, 6)]
+    train = [t.sentence for t in SPLIT.train if t.sentence not in held]
+    split = {'group': 'A1', 'seed': 0, 'train': train, 'validation': held}
+    _, _, learned, heldout = cells_of(split, train)
+    assert sorted(t.sentence for t in heldout) == sorted(held) and len(learned) == 26
+    _, _, _, heldout = cells_of({'group': 'A1', 'seed': 0, 'train': train}, train)
+    assert {t.sentence for t in heldout} == {t.sentence for t in SPLIT.test}
 
 
 def test_checkpoints_that_cannot_be_analysed_are_named(tmp_path, capsys):

@@ -71,9 +71,19 @@ class Resume:
         return self.checkpoint['joint_ranges'].numpy()
 
 
-def trained_rows(sentences, verbs):
-    """Return the indices of the sequences an epoch trains: those of ``verbs`` (all if None)."""
-    rows = [i for i, s in enumerate(sentences) if verbs is None or parse(s).verb in verbs]
+def trained_rows(sentences, verbs, per_sentence=None):
+    """Return the indices of the sequences an epoch trains (the curricula).
+
+    Those of ``verbs`` (all if None), and of each sentence only its first ``per_sentence``
+    (all if None).
+    """
+    rows, count = [], {}
+    for i, s in enumerate(sentences):
+        if verbs is not None and parse(s).verb not in verbs:
+            continue
+        count[s] = count.get(s, 0) + 1
+        if per_sentence is None or count[s] <= per_sentence:
+            rows.append(i)
     if not rows:
         raise TrainError(f'verbs_start: no training sequence has the verbs {", ".join(verbs)}')
     return torch.tensor(rows)
@@ -119,7 +129,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
     cfg.epochs = epochs
     check_data(data, cfg)
     epoch_batches(len(data), cfg.batch_size, seed, 0, world)  # fails early if unsplittable
-    trained_rows(data.sentences, cfg.verbs_at(start))           # and if the curriculum is empty
+    trained_rows(data.sentences, cfg.verbs_at(start), cfg.demos_at(start))  # an empty curriculum
 
     init_distributed(world)
     device = pick_device(local_rank=local_rank)
@@ -178,7 +188,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
             table_opt.lr = cfg.lr_table * scale
             sums, n = {}, 0
             focal = cfg.focal_epochs < 0 or epoch < cfg.focal_epochs
-            active = trained_rows(data.sentences, cfg.verbs_at(epoch))
+            active = trained_rows(data.sentences, cfg.verbs_at(epoch), cfg.demos_at(epoch))
             for step, batch in enumerate(epoch_batches(len(active), cfg.batch_size, seed, epoch,
                                                        world)):
                 batch = active[batch]

@@ -133,6 +133,22 @@ def test_task_curriculum_trains_the_first_verbs_only(tmp_path):
     assert not (tmp_path / 'b').exists()
 
 
+def test_data_curriculum_trains_the_first_demos_of_each_sentence_first(tmp_path):
+    # demos_start 1 for 1 epoch: the second sequences of the first two sentences (rows 4, 5)
+    # keep their initial posterior variables while the first of each sentence move.
+    data = make_data(6, 5)
+    cfg = load_config('cpu', dict(TINY, demos_start=1, demos_epochs=1))
+    assert (cfg.demos_at(0), cfg.demos_at(1)) == (1, None)
+    train(data, cfg, str(tmp_path / 'a'), seed=0, epochs=1, progress=False)
+    a_mu = read_checkpoint(str(tmp_path / 'a'))['table']['a_mu']
+    assert torch.equal(a_mu[4:], torch.zeros_like(a_mu[4:]))
+    assert a_mu[:4].flatten(1).abs().amax(1).min() > 0
+    train(data, cfg, str(tmp_path / 'a'), epochs=2, resume=True, progress=False)
+    assert [r['sequences'] for r in metrics(tmp_path / 'a')] == [4, 6]
+    with pytest.raises(ConfigError, match='demos_start must be >= 0'):
+        load_config('cpu', dict(TINY, demos_start=-1))
+
+
 def test_demos_per_cell_keeps_the_first_demos_of_each_sentence():
     from fep_language_robot.splits import make_split
     from fep_language_robot.training.checks import select_split

@@ -129,6 +129,12 @@ class Config:
     # behaviours before the others share it.
     verbs_start: str = ''
     verbs_epochs: int = 0
+    # A data curriculum (beyond the paper; 0: off): for the first demos_epochs epochs only the
+    # first demos_start sequences of each sentence are trained, so that the epochs of the
+    # plateau at the mean trajectory, whose end comes after a number of epochs rather than of
+    # updates, cost less; then every sequence.
+    demos_start: int = 0
+    demos_epochs: int = 0
     # --- training ---
     epochs: int = 5000
     batch_size: int = 5
@@ -188,6 +194,12 @@ class Config:
         if not self.verbs_start or epoch >= self.verbs_epochs:
             return None
         return self._verbs_start()
+
+    def demos_at(self, epoch):
+        """Return the sequences per sentence trained in 0-based ``epoch`` (None: all)."""
+        if not self.demos_start or epoch >= self.demos_epochs:
+            return None
+        return self.demos_start
 
     def _verbs_start(self):
         return tuple(v.strip() for v in self.verbs_start.split(',')) if self.verbs_start else ()
@@ -267,7 +279,7 @@ RANGES = [(k, 0, True) for k in (
         'vwm2_scale_range', 'vwm2_shift_range', 'w', 'w_first',
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs', 'T_epochs',
-        'verbs_epochs',
+        'verbs_epochs', 'demos_start', 'demos_epochs',
         'lr_warmup_epochs', 'scene_keypoints')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False)]
 

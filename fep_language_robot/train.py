@@ -45,7 +45,7 @@ from fep_language_robot.model.config import ConfigError, from_dict, load_config
 from fep_language_robot.model.loss import TERMS
 from fep_language_robot.model.network import Model
 from fep_language_robot.training.checks import (TrainError, check_data, check_epochs, check_out,
-                                                select_split)
+                                                first_of_each, select_split)
 from fep_language_robot.training.distributed import dist_env, init_distributed, wrap_model
 from fep_language_robot.training.metrics import (CURVES, METRICS, free_error, plot_curves,
                                                  read_metrics)
@@ -77,13 +77,9 @@ def trained_rows(sentences, verbs, per_sentence=None):
     Those of ``verbs`` (all if None), and of each sentence only its first ``per_sentence``
     (all if None).
     """
-    rows, count = [], {}
-    for i, s in enumerate(sentences):
-        if verbs is not None and parse(s).verb not in verbs:
-            continue
-        count[s] = count.get(s, 0) + 1
-        if per_sentence is None or count[s] <= per_sentence:
-            rows.append(i)
+    rows = [i for i, s in enumerate(sentences) if verbs is None or parse(s).verb in verbs]
+    if per_sentence is not None:
+        rows = first_of_each(sentences, rows, per_sentence)
     if not rows:
         raise TrainError(f'verbs_start: no training sequence has the verbs {", ".join(verbs)}')
     return torch.tensor(rows)

@@ -79,18 +79,22 @@ def select_split(data, group=None, seed=0, per_cell=None, validation=0):
         if held:
             info['validation'] = [t.sentence for t in held]
     if per_cell is not None:
-        kept, count = [], {}
-        for i in index:
-            s = data.sentences[i]
-            count[s] = count.get(s, 0) + 1
-            if count[s] <= per_cell:
-                kept.append(i)
-        index = kept
+        index = first_of_each(data.sentences, index, per_cell)
         if info is not None:
             info['demos_per_cell'] = int(per_cell)
     if info is None and per_cell is None:
         return data, None
     return data.subset(list(index)), info
+
+
+def first_of_each(sentences, index, n):
+    """Return the indices of ``index`` that are among the first ``n`` of their sentence."""
+    kept, count = [], {}
+    for i in index:
+        count[sentences[i]] = count.get(sentences[i], 0) + 1
+        if count[sentences[i]] <= n:
+            kept.append(i)
+    return kept
 
 
 def check_out(out, resume):

@@ -63,9 +63,6 @@ def select_split(data, group=None, seed=0, per_cell=None, validation=0):
     if group is not None:
         try:
             split = make_split(group, seed)
-        except ValueError as e:
-            raise TrainError(str(e)) from None
-        try:
             held = validation_cells(split, validation)
         except ValueError as e:
             raise TrainError(str(e)) from None

@@ -43,6 +43,12 @@
 #   without), but epoch 24 came after 47 minutes of training instead of 66, since the
 #   plateau's epochs are shorter; plans of new scenes first succeeded (U-P 6/8) at 57 minutes
 #   instead of 66 (5/8) (docs/benchmarks.md, "The length curriculum"; one seed).
+#   pb_additive: the PBs kept at V[verb] + N[noun] (model/config.py): with 6 of split A1's
+#   training cells set aside as validation compositions (`fep bench time-to-quality
+#   --validation 6`, 26 cells, 80 epochs), the validation compositions' plans of new scenes
+#   succeeded 19 of 60 times over epochs 40-80 against 2 of 60 with free PBs, the learned
+#   sentences' 44 of 80 against 32 of 80 (docs/experiments.md, "Validation compositions on the
+#   full problem"; one seed).
 base: paper
 obs_ratio: 0.0
 pb_drive: true
@@ -70,3 +76,4 @@ num_threads: 1
 forget_bias: 1.0
 T_start: 25
 T_epochs: 20
+pb_additive: true

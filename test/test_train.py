@@ -48,6 +48,11 @@ def test_cpu_preset_overfits_four_sequences_and_separates_pbs(tmp_path):
     assert last['vision'] < first['vision'] / 10, (first, last)
     assert last['joints'] < first['joints'] / 10, (first, last)
     assert last['language'] < first['language'] / 4, (first, last)
+    # Each verb's free-running error is logged apart (grasp 1, move 2, put 1 sequence) and falls.
+    for verb in ('grasp', 'move', 'put'):
+        assert last[f'free_mae_{verb}'] < first[f'free_mae_{verb}'] / 2, (verb, first, last)
+    assert not [k for k in last if k.startswith('free_mae_') and k[9:] not in
+                ('grasp', 'move', 'put')], last
     model, cfg2, extras = load_checkpoint(str(out))
     pb = extras['table']['pb']
     with torch.no_grad():

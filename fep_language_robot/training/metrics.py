@@ -3,6 +3,8 @@
 import json
 import os
 
+import torch
+
 from fep_language_robot.core.atomic import atomic_path
 from fep_language_robot.model.loss import TERMS
 from fep_language_robot.probe import generate
@@ -10,6 +12,7 @@ from fep_language_robot.probe import generate
 METRICS = 'metrics.jsonl'
 CURVES = 'loss_curves.png'
 FREE_PROBE = 20  # sequences whose free-running error is logged every epoch
+VERB_PROBE = 8   # sequences of each verb (the sentence's first word) logged apart
 
 
 def read_metrics(out, upto):
@@ -66,3 +69,25 @@ def free_error(model, table, frames, joints, n=FREE_PROBE):
                    frames[:k], joints[:k])[0]
     model.train()
     return round(float((gen - joints[:k, 1:]).abs().mean()), 5)
+
+
+def free_error_by_verb(model, table, frames, joints, sentences, n=VERB_PROBE):
+    """Return ``{'free_mae_VERB': MAE}``: ``free_error`` of the first ``n`` sequences per verb.
+
+    The verb is a sentence's first word (grasp, move, put): one number for all sequences hides
+    a verb that is still at its mean trajectory while the others are learned.
+    """
+    rows = {}
+    for i, s in enumerate(sentences):
+        verb = s.split()[0]
+        if len(rows.setdefault(verb, [])) < n:
+            rows[verb].append(i)
+    model.eval()
+    out = {}
+    for verb, idx in sorted(rows.items()):
+        idx = torch.tensor(idx)
+        gen = generate(model, table['a_mu'][idx], table['a_sigma'][idx], table['pb'][idx],
+                       frames[idx], joints[idx])[0]
+        out[f'free_mae_{verb}'] = round(float((gen - joints[idx, 1:]).abs().mean()), 5)
+    model.train()
+    return out

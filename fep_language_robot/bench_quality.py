@@ -19,6 +19,7 @@ last row (what was trained after that row and before the stop is not counted).
 """
 
 import json
+import math
 import os
 import sys
 import time
@@ -110,7 +111,10 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
                              else (None, 0))
         demos_per_cell = (resume.split or {}).get('demos_per_cell', demos_per_cell)
         validation = len((resume.split or {}).get('validation', []))
-    cfg.checkpoint_every = int(every)
+    # A checkpoint at every evaluation and at least as often as the preset's, so that a
+    # stopped run loses little; the evaluations stay every ``every`` epochs (and at the last).
+    cfg.checkpoint_every = math.gcd(int(every), int(cfg.checkpoint_every))
+    last_epoch = epochs or cfg.epochs
     t = time.perf_counter()
     data = load_bags(bags, T=cfg.T, image_size=cfg.image_size,
                      joint_ranges=resume.joint_ranges if resume else None)
@@ -128,6 +132,8 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
     clock = {'start': time.perf_counter(), 'eval': 0.0}
 
     def on_checkpoint(epoch, path):
+        if epoch % int(every) and epoch != last_epoch:
+            return
         t = time.perf_counter()
         threads = torch.get_num_threads()    # the planner sets its own; training keeps its
         success = {}

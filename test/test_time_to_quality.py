@@ -54,10 +54,13 @@ def test_time_to_quality_evaluates_every_checkpoint_and_resumes(tmp_path):
     assert (out / PLOT).stat().st_size > 1000
     assert any('epoch 2:' in x and 'not counted' in x for x in lines)
     assert '| 2 |' in format_result(r) and r['machine']['cpu_capability']
-    # Resumed with more epochs: the run continues, the minutes go on from the last row.
-    again = time_to_quality(bag, out, epochs=3, every=1, cells=2, iterations=2, samples=1,
+    # Resumed with more epochs: the run continues, the minutes go on from the last row, and
+    # with --every 2 epoch 3 is checkpointed (the run's own cadence, 1) but not evaluated.
+    again = time_to_quality(bag, out, epochs=4, every=2, cells=2, iterations=2, samples=1,
                             progress=False, log=lines.append)
-    assert [x['epoch'] for x in again['rows']] == [1, 2, 3]
+    assert [x['epoch'] for x in again['rows']] == [1, 2, 4]
+    ck = read_checkpoint(str(out / 'run' / LAST))
+    assert ck['epoch'] == 4 and ck['config']['checkpoint_every'] == 1
     assert again['validation'] == r['validation'] and 'U-C' in again['rows'][2]
     assert again['rows'][:2] == rows and again['rows'][2]['train_minutes'] > rows[1][
         'train_minutes']

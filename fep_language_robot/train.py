@@ -47,8 +47,8 @@ from fep_language_robot.model.network import Model
 from fep_language_robot.training.checks import (TrainError, check_data, check_epochs, check_out,
                                                 first_of_each, select_split)
 from fep_language_robot.training.distributed import dist_env, init_distributed, wrap_model
-from fep_language_robot.training.metrics import (CURVES, METRICS, free_error,
-                                                 free_error_by_verb, plot_curves, read_metrics)
+from fep_language_robot.training.metrics import (CURVES, METRICS, free_errors, plot_curves,
+                                                 read_metrics)
 from fep_language_robot.training.seeds import epoch_batches
 from fep_language_robot.training.step import TrainState, make_optimizers, train_step
 from fep_language_robot.training.table import (additive_basis, init_table, project_pb,
@@ -193,8 +193,7 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
                     sums[k] = sums.get(k, 0.0) + v * len(batch)
                 n += len(batch)
             last = {'epoch': epoch + 1, **{k: v / n for k, v in sums.items()},
-                    'free_joint_mae': free_error(model, table, state.frames, joints),
-                    **free_error_by_verb(model, table, state.frames, joints, data.sentences),
+                    **free_errors(model, table, state.frames, joints, data.sentences),
                     'lr': cfg.lr * scale, 'obs_ratio': cfg.obs_ratio_at(epoch),
                     'T': cfg.T_at(epoch), 'sequences': n,
                     'seconds': round(time.time() - t0, 3)}

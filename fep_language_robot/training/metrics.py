@@ -57,37 +57,32 @@ def plot_curves(rows, path):
     plt.close(fig)
 
 
-def free_error(model, table, frames, joints, n=FREE_PROBE):
-    """Return the joint MAE of generating the first ``n`` sequences from frame 0 alone.
+def free_errors(model, table, frames, joints, sentences, n=FREE_PROBE, per_verb=VERB_PROBE):
+    """Return the joint MAE of generating sequences from frame 0 alone, overall and per verb.
 
     With the trained latents (posterior means): the planner's regime, logged every epoch next
-    to the loss terms (``fep probe`` measures more, on a checkpoint).
+    to the loss terms (``fep probe`` measures more, on a checkpoint).  ``free_joint_mae``: the
+    first ``n`` sequences; ``free_mae_VERB``: the first ``per_verb`` of each verb (a
+    sentence's first word), since one number for all hides a verb still at its mean trajectory
+    while the others are learned.  One rollout covers both.
     """
-    model.eval()
-    k = min(n, len(frames))
-    gen = generate(model, table['a_mu'][:k], table['a_sigma'][:k], table['pb'][:k],
-                   frames[:k], joints[:k])[0]
-    model.train()
-    return round(float((gen - joints[:k, 1:]).abs().mean()), 5)
-
-
-def free_error_by_verb(model, table, frames, joints, sentences, n=VERB_PROBE):
-    """Return ``{'free_mae_VERB': MAE}``: ``free_error`` of the first ``n`` sequences per verb.
-
-    The verb is a sentence's first word (grasp, move, put): one number for all sequences hides
-    a verb that is still at its mean trajectory while the others are learned.
-    """
-    rows = {}
+    first = list(range(min(n, len(frames))))
+    verbs = {}
     for i, s in enumerate(sentences):
-        verb = s.split()[0]
-        if len(rows.setdefault(verb, [])) < n:
-            rows[verb].append(i)
+        rows = verbs.setdefault(s.split()[0], [])
+        if len(rows) < per_verb:
+            rows.append(i)
+    idx = sorted(set(first).union(*verbs.values()))
+    at = {i: k for k, i in enumerate(idx)}
+    rows = torch.tensor(idx)
     model.eval()
-    out = {}
-    for verb, idx in sorted(rows.items()):
-        idx = torch.tensor(idx)
-        gen = generate(model, table['a_mu'][idx], table['a_sigma'][idx], table['pb'][idx],
-                       frames[idx], joints[idx])[0]
-        out[f'free_mae_{verb}'] = round(float((gen - joints[idx, 1:]).abs().mean()), 5)
+    gen = generate(model, table['a_mu'][rows], table['a_sigma'][rows], table['pb'][rows],
+                   frames[rows], joints[rows])[0]
     model.train()
-    return out
+    err = (gen - joints[rows, 1:]).abs()                            # (len(idx), T - 1, J)
+
+    def mae(sel):
+        return round(float(err[[at[i] for i in sel]].mean()), 5)
+
+    return {'free_joint_mae': mae(first),
+            **{f'free_mae_{verb}': mae(sel) for verb, sel in sorted(verbs.items())}}

@@ -524,7 +524,12 @@ def build_parser():
     p.add_argument('--checkpoint', help='checkpoint (default: the one shipped in the package)')
     p.add_argument('--grid', default='test', choices=('train', 'test'),
                    help='object positions (default test: positions never trained on)')
-    p.add_argument('--cells', nargs='+', metavar='SENTENCE', help='cells (default: all 40)')
+    p.add_argument('--cells', nargs='+', metavar='SENTENCE',
+                   help='cells as sentences, or "learned" / "unlearned": the cells the '
+                        'checkpoint was trained on / the others (default: all 40)')
+    p.add_argument('--actions', nargs='+', metavar='ACTION',
+                   help='only the cells of these actions (grasp, move, put), e.g. --cells '
+                        'learned --actions put: the learned puts (default: all)')
     p.add_argument('--per-cell', type=int, default=1, help='scenes per cell (default 1)')
     p.add_argument('--seed', type=int, default=0, help='first scene seed and planner seed')
     p.add_argument('--iterations', type=int, help='inference iterations (default 50)')

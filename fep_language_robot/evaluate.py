@@ -62,14 +62,14 @@ from fep_language_robot.closed_loop import PERTURBATIONS, execute_closed_loop
 from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.episode import DATA_RATE_HZ, DEFAULT_T, GRIDS
 from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
-from fep_language_robot.core.language import SentenceError
+from fep_language_robot.core.language import ACTIONS, ALL_TASKS, SentenceError, parse
 from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bags, resample
 from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_LR,
                                           DEFAULT_PATIENCE, DEFAULT_REPLAN_PAST, DEFAULT_SAMPLES,
                                           DEFAULT_START,
                                           Describer, Planner, default_checkpoint)
 from fep_language_robot.montage import montage, png_name, write_png
-from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner, cell_tasks
+from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
 from fep_sim_bridge.success import FAILURE_TAGS, failure_tag, judge, task_goal
 
@@ -77,6 +77,7 @@ from fep_sim_bridge.success import FAILURE_TAGS, failure_tag, judge, task_goal
 MAX_EXTRA_SCENES = 10
 DEFAULT_BATCH = 8
 TAGS = ('U-P', 'U-C', 'T')
+CELL_SETS = ('learned', 'unlearned')
 MASK_TOPIC = '/camera/segmentation'
 PARTS = ('arm', 'cubes')
 
@@ -248,8 +249,35 @@ def bag_scenes(runner, bags, T, indices=None):
     return scenes
 
 
+def select_tasks(cells=None, trained=None, actions=None):
+    """Return the tasks that ``cells`` and ``actions`` name, in the order of ``ALL_TASKS``.
+
+    ``cells``: sentences, or ``learned`` / ``unlearned`` (the cells whose sentence is in
+    ``trained``, the checkpoint's, / the others); None: all 40.  ``actions``: keep only cells
+    of these actions (grasp, move, put); None: all.  So ``learned`` with ``put`` are the puts
+    a model was trained on.  Raises ``SentenceError`` for a bad sentence and ``ValueError``
+    for a bad action, a set without ``trained``, or nothing selected.
+    """
+    bad = [a for a in actions or () if a not in ACTIONS]
+    if bad:
+        raise ValueError(f'unknown action "{bad[0]}", expected one of {", ".join(ACTIONS)}')
+    picked = set()
+    for c in cells or [t.sentence for t in ALL_TASKS]:
+        if c in CELL_SETS:
+            if trained is None:
+                raise ValueError(f'--cells {c} needs a checkpoint (its trained sentences)')
+            picked |= {t for t in ALL_TASKS if (t.sentence in trained) == (c == 'learned')}
+        else:
+            picked.add(parse(c))
+    tasks = [t for t in ALL_TASKS if t in picked and (not actions or t.action in actions)]
+    if not tasks:
+        raise ValueError(f'no cells selected by --cells {" ".join(cells or ["(all)"])}'
+                         + (f' and --actions {" ".join(actions)}' if actions else ''))
+    return tasks
+
+
 def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, bags=None,
-                    log=None):
+                    log=None, actions=None):
     """Replay every scene's own demo as its plan (see the module docstring); return the report.
 
     Scenes are the demonstrator's demos of ``cells`` (``per_cell`` scenes each, seeds from
@@ -271,7 +299,8 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
         if bags:
             scenes = bag_scenes(runner, bags, T)
         else:
-            scenes = demo_scenes(runner, cell_tasks(cells), grid, per_cell, seed, T, say)
+            scenes = demo_scenes(runner, select_tasks(cells, trained, actions), grid, per_cell,
+                                 seed, T, say)
         if not scenes:
             raise ValueError('no scenes to replay: every demonstrator demo failed')
         for k, c in enumerate(scenes):
@@ -357,8 +386,12 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
              samples=None, device='auto', batch=DEFAULT_BATCH, describe=True, bags=None,
              describe_method=DEFAULT_DESCRIBE, start=DEFAULT_START, patience=DEFAULT_PATIENCE,
              lr=DEFAULT_LR, log=None, perturb='none', replan_every=0,
-             describe_start=DEFAULT_START, montage_dir=None, replan_past=DEFAULT_REPLAN_PAST):
+             describe_start=DEFAULT_START, montage_dir=None, replan_past=DEFAULT_REPLAN_PAST,
+             actions=None):
     """Run the evaluation (see the module docstring); return the report as a dict.
+
+    ``cells``, ``actions``: which cells (``select_tasks``; ``learned`` and ``unlearned`` by the
+    checkpoint's trained sentences).
 
     ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
     ``start``, ``patience``, ``lr``: the planner's settings (``inference.Planner``);
@@ -378,7 +411,6 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     if perturb not in PERTURBATIONS or int(replan_every) < 0:
         raise ValueError(f'--perturb must be one of {", ".join(PERTURBATIONS)} and '
                          f'--replan-every >= 0, got {perturb!r} and {replan_every}')
-    tasks = cell_tasks(cells)
     path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
     opts = dict(device=device, iterations=iterations or DEFAULT_ITERATIONS,
                 samples=samples or DEFAULT_SAMPLES, seed=seed)
@@ -387,6 +419,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                           sentences=planner.sentences, table=planner.table,
                           method=describe_method, start=describe_start, **opts)
     trained = set(planner.sentences)
+    tasks = select_tasks(cells, trained, actions)
     say = log or (lambda text: None)
     started = time.perf_counter()
     runner = SegmentingRunner(planner.T)
@@ -612,7 +645,7 @@ def run_from_cli(args, error):
         if args.replay:
             report = evaluate_replay(args.checkpoint, cells=args.cells, grid=args.grid,
                                      per_cell=args.per_cell, seed=args.seed, bags=args.bags,
-                                     log=log)
+                                     log=log, actions=args.actions)
         else:
             report = evaluate(args.checkpoint, cells=args.cells, grid=args.grid,
                               per_cell=args.per_cell, seed=args.seed,
@@ -622,7 +655,7 @@ def run_from_cli(args, error):
                               describe_method=args.describe_method, perturb=args.perturb,
                               describe_start=args.describe_start, montage_dir=args.montage,
                               replan_past=args.replan_past,
-                              replan_every=args.replan_every,
+                              replan_every=args.replan_every, actions=args.actions,
                               **{k: getattr(args, k) for k in ('start', 'patience', 'lr')
                                  if getattr(args, k) is not None})
     except (CheckpointError, SentenceError, ValueError) as e:

@@ -13,7 +13,7 @@ import pytest
 
 from fep_language_robot.evaluate import (SegmentingRunner, count_failures, markdown,
                                          part_errors, resample_demo, resample_masks,
-                                         summarise, visual_error)
+                                         select_tasks, summarise, visual_error)
 from fep_sim_bridge.dataset import START_NS, DemoRunner
 from fep_sim_bridge.demonstrator import run_offline
 from fep_sim_bridge.sim import CUBE_SIZE, MOVE_DISTANCE, shares_scene
@@ -246,3 +246,25 @@ def test_evaluate_reports_failure_tags_and_part_errors_per_scene():
     for t in r['tags']:
         assert set(t['failures']) == set(FAILURE_TAGS) and t['visual_error_arm'] > 0
     assert '| visual arm | visual cubes |' in markdown(r)
+
+
+def test_cells_are_selected_by_sentence_set_and_action():
+    """learned / unlearned follow the trained sentences; --actions narrows; bad input is named."""
+    trained = {'grasp red .', 'put red on green .', 'move blue left .'}
+    learned = select_tasks(['learned'], trained)
+    assert [t.sentence for t in learned] == ['grasp red .', 'put red on green .',
+                                             'move blue left .']
+    unlearned = select_tasks(['unlearned'], trained)
+    assert len(unlearned) == 37 and not {t.sentence for t in unlearned} & trained
+    puts = select_tasks(['learned'], trained, ['put'])
+    assert [t.sentence for t in puts] == ['put red on green .']
+    # Sentences and sets mix without repeats; all 40 by default; the order is ALL_TASKS'.
+    mixed = select_tasks(['put red on green', 'learned'], trained)
+    assert mixed == learned
+    assert len(select_tasks()) == 40 and len(select_tasks(actions=['move'])) == 20
+    with pytest.raises(ValueError, match='needs a checkpoint'):
+        select_tasks(['learned'])
+    with pytest.raises(ValueError, match='unknown action "jump"'):
+        select_tasks(actions=['jump'])
+    with pytest.raises(ValueError, match='no cells selected'):
+        select_tasks(['grasp red'], trained, ['put'])

@@ -365,6 +365,10 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
                           '--checkpoint', path, '--cells', 'grasp pink'],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and 'pink' in bad.stderr
+    bad = subprocess.run([sys.executable, '-m', 'fep_language_robot.cli', 'evaluate',
+                          '--checkpoint', path, '--cells', 'learned', '--actions', 'jump'],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and 'unknown action "jump"' in bad.stderr
 
 
 @pytest.mark.timeout(120)

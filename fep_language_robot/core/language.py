@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 NOUNS = ('red', 'green', 'blue', 'purple', 'yellow')
+ACTIONS = ('grasp', 'move', 'put')
 BASES = ('green', 'blue', 'yellow')
 DIRECTIONS = ('left', 'right', 'front', 'back')
 VERBS = (('grasp',) + tuple(f'move {d}' for d in DIRECTIONS)
@@ -23,7 +24,7 @@ VERBS = (('grasp',) + tuple(f'move {d}' for d in DIRECTIONS)
 T_WORDS = 5
 END = '.'
 N_VOCAB = 20
-_WORDS = ('grasp', 'move', 'put', 'on') + DIRECTIONS + NOUNS + (END,)
+_WORDS = ACTIONS + ('on',) + DIRECTIONS + NOUNS + (END,)
 VOCAB = _WORDS + tuple(f'<unused{i}>' for i in range(len(_WORDS), N_VOCAB))
 WORD_INDEX = {w: i for i, w in enumerate(VOCAB)}
 
@@ -122,7 +123,7 @@ def parse(text):
 
     def nxt():
         return next(it, None)
-    action = _expect(nxt(), ('grasp', 'move', 'put'), 'verb')
+    action = _expect(nxt(), ACTIONS, 'verb')
     noun = _expect(nxt(), NOUNS, 'colour')
     if action == 'grasp':
         verb = 'grasp'

@@ -6,6 +6,8 @@ checkpoint and demos (its training data or others), what planning needs:
 - ``train_regime`` / ``free``: joint MAE (normalised joints) and visual MSE (pixels in [0, 1]) of
   the rollout with the trained latents (posterior means), fed the observations as in training
   (``obs_ratio`` of the checkpoint) and generating from frame 0 only (the planner's regime);
+  ``free_by_action``: the free joint MAE of each action's sequences (grasp, move, put), which
+  tells an action still at its mean trajectory from the others;
 - ``sensitivity``: how much the generated joints move (mean absolute difference) when A is set
   to zero (the prior's start) or when PB is replaced by the PB of another sentence;
 - ``spread``: the spread of generated trajectories across the scenes of one sentence and across
@@ -139,6 +141,11 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
         fj, ff, pbt, kl = generate(model, a_mu, a_sigma, pb, sub.frames, sub.joints)
         report['train_regime'] = errors(tj, tf, sub)
         report['free'] = errors(fj, ff, sub)
+        by_action = {}
+        for i, s in enumerate(sub.sentences):
+            by_action.setdefault(s.split()[0], []).append(i)
+        report['free_by_action'] = {a: _sig((fj[idx] - sub.joints[idx, 1:]).abs().mean())
+                                    for a, idx in sorted(by_action.items())}
         report['kl_nats'] = _sig(kl.mean())
         zj = generate(model, torch.zeros_like(a_mu), a_sigma, pb, sub.frames, sub.joints)[0]
         # PB of another sentence: the next sequence (in table order) of a different sentence.
@@ -231,6 +238,9 @@ def format_report(r):
         if name in r:
             lines.append(f'  {name:<13} joint MAE {f(r[name]["joint_mae"])}, visual MSE '
                          f'{f(r[name]["visual_mse"])}')
+    if 'free_by_action' in r:
+        lines.append('  free by action joint MAE ' + ', '.join(
+            f'{a} {f(v)}' for a, v in r['free_by_action'].items()))
     if 'sensitivity' in r:
         s = r['sensitivity']
         lines.append(f'  sensitivity   A -> 0: {f(s["a_to_zero"])}, PB of another sentence: '

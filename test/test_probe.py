@@ -20,7 +20,7 @@ TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_di
 
 def shared_data():
     """Four demos: two scenes, each demonstrated with two sentences."""
-    data = make_data(4, TINY['T'], sentences=('grasp red .', 'grasp blue .'))
+    data = make_data(4, TINY['T'], sentences=('grasp red .', 'move blue left .'))
     data.meta = [{'seed': i // 2, 'grid': 'train', 'cells': {'red': [i // 2, 0]},
                   't_start_ns': i} for i in range(4)]
     for a, b in ((1, 0), (3, 2)):     # the same first observation within a scene
@@ -77,8 +77,15 @@ def test_probe_tells_a_dead_latent_from_a_live_one(tmp_path):
     assert live['kl_nats'] > dead['kl_nats'] >= 0.0
     # The training regime and generation from frame 0 agree when nothing is mixed in.
     assert abs(live['train_regime']['joint_mae'] - live['free']['joint_mae']) < 1e-6
+    # Per action: one number per action of the data, whose mean over the (here equally
+    # many) sequences of each action is the overall error.
+    acts = live['free_by_action']
+    n = {a: sum(s.split()[0] == a for s in data.sentences) for a in acts}
+    assert set(acts) == {'grasp', 'move'} and abs(acts['grasp'] - acts['move']) > 1e-4
+    overall = sum(acts[a] * n[a] for a in acts) / sum(n.values())
+    assert abs(overall - live['free']['joint_mae']) < 1e-3 * live['free']['joint_mae']
     text = format_report(live)
-    assert 'sensitivity' in text and 'contrast' in text
+    assert 'sensitivity' in text and 'contrast' in text and 'free by action' in text
 
 
 def test_probe_of_demos_not_in_the_table_measures_plans_only(tmp_path):

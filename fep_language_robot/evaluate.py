@@ -250,10 +250,11 @@ def bag_scenes(runner, bags, T, indices=None):
 
 
 def select_tasks(cells=None, trained=None, actions=None):
-    """Return the tasks that ``cells`` and ``actions`` name, in the order of ``ALL_TASKS``.
+    """Return the tasks that ``cells`` and ``actions`` name, in the order given, without repeats.
 
     ``cells``: sentences, or ``learned`` / ``unlearned`` (the cells whose sentence is in
-    ``trained``, the checkpoint's, / the others); None: all 40.  ``actions``: keep only cells
+    ``trained``, the checkpoint's, / the others, in the order of ``ALL_TASKS``); None: all 40.
+    The order matters: it decides which plans share a batch.  ``actions``: keep only cells
     of these actions (grasp, move, put); None: all.  So ``learned`` with ``put`` are the puts
     a model was trained on.  Raises ``SentenceError`` for a bad sentence and ``ValueError``
     for a bad action, a set without ``trained``, or nothing selected.
@@ -261,15 +262,15 @@ def select_tasks(cells=None, trained=None, actions=None):
     bad = [a for a in actions or () if a not in ACTIONS]
     if bad:
         raise ValueError(f'unknown action "{bad[0]}", expected one of {", ".join(ACTIONS)}')
-    picked = set()
+    picked = []
     for c in cells or [t.sentence for t in ALL_TASKS]:
         if c in CELL_SETS:
             if trained is None:
                 raise ValueError(f'--cells {c} needs a checkpoint (its trained sentences)')
-            picked |= {t for t in ALL_TASKS if (t.sentence in trained) == (c == 'learned')}
+            picked += [t for t in ALL_TASKS if (t.sentence in trained) == (c == 'learned')]
         else:
-            picked.add(parse(c))
-    tasks = [t for t in ALL_TASKS if t in picked and (not actions or t.action in actions)]
+            picked.append(parse(c))
+    tasks = [t for t in dict.fromkeys(picked) if not actions or t.action in actions]
     if not tasks:
         raise ValueError(f'no cells selected by --cells {" ".join(cells or ["(all)"])}'
                          + (f' and --actions {" ".join(actions)}' if actions else ''))

@@ -31,7 +31,7 @@ import torch
 
 from fep_language_robot.checkpoint import load_checkpoint
 from fep_language_robot.core.joints import denormalise, normalise
-from fep_language_robot.core.language import decode
+from fep_language_robot.core.language import decode, parse
 from fep_language_robot.inference import Planner
 from fep_language_robot.model import loss as L
 from fep_language_robot.model.network import to_model_frames
@@ -143,7 +143,7 @@ def probe(checkpoint, data, plan_scenes=2, iterations=50, samples=5, seed=0, pla
         report['free'] = errors(fj, ff, sub)
         by_action = {}
         for i, s in enumerate(sub.sentences):
-            by_action.setdefault(s.split()[0], []).append(i)
+            by_action.setdefault(parse(s).action, []).append(i)
         report['free_by_action'] = {a: _sig((fj[idx] - sub.joints[idx, 1:]).abs().mean())
                                     for a, idx in sorted(by_action.items())}
         report['kl_nats'] = _sig(kl.mean())

@@ -258,9 +258,13 @@ def test_cells_are_selected_by_sentence_set_and_action():
     assert len(unlearned) == 37 and not {t.sentence for t in unlearned} & trained
     puts = select_tasks(['learned'], trained, ['put'])
     assert [t.sentence for t in puts] == ['put red on green .']
-    # Sentences and sets mix without repeats; all 40 by default; the order is ALL_TASKS'.
+    # Sentences and sets mix without repeats, in the order given (a set in ALL_TASKS' order);
+    # all 40 by default.
     mixed = select_tasks(['put red on green', 'learned'], trained)
-    assert mixed == learned
+    assert [t.sentence for t in mixed] == ['put red on green .', 'grasp red .',
+                                           'move blue left .']
+    assert [t.sentence for t in select_tasks(['move blue left', 'grasp red'])] == [
+        'move blue left .', 'grasp red .']
     assert len(select_tasks()) == 40 and len(select_tasks(actions=['move'])) == 20
     with pytest.raises(ValueError, match='needs a checkpoint'):
         select_tasks(['learned'])

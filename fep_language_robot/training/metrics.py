@@ -6,6 +6,7 @@ import os
 import torch
 
 from fep_language_robot.core.atomic import atomic_path
+from fep_language_robot.core.language import parse
 from fep_language_robot.model.loss import TERMS
 from fep_language_robot.probe import generate
 
@@ -69,7 +70,7 @@ def free_errors(model, table, frames, joints, sentences, n=FREE_PROBE, per_verb=
     first = list(range(min(n, len(frames))))
     verbs = {}
     for i, s in enumerate(sentences):
-        rows = verbs.setdefault(s.split()[0], [])
+        rows = verbs.setdefault(parse(s).action, [])
         if len(rows) < per_verb:
             rows.append(i)
     idx = sorted(set(first).union(*verbs.values()))

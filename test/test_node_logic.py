@@ -725,8 +725,10 @@ def test_sim_loop_catches_up_a_trajectory_and_skips_ahead_only_when_idle():
         if q is not None:
             ticks.append(t)
 
-    loop = SimLoop(publish, rate=20.0, render=False, clock=clock,
-                   log=lambda level, text: logs.append(text))
+    def log(level, text):       # with the last tick published before it (loop's thread)
+        logs.append((text, ticks[-1] if ticks else None))
+
+    loop = SimLoop(publish, rate=20.0, render=False, clock=clock, log=log)
     try:
         start = clock() + 0.2
         target = np.array(HOME) + [0.1, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -739,7 +741,10 @@ def test_sim_loop_catches_up_a_trajectory_and_skips_ahead_only_when_idle():
         deadline = time.monotonic() + 20.0
         while not (ticks and ticks[-1] >= start + 1.05) and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert any('catching up' in x for x in logs) and not any('skipping' in x for x in logs)
+        # Never skipped during the trajectory; right after its last frame (start + 1.0) a
+        # loaded machine may still be > MAX_LAG_S behind, and then skipping ahead is right.
+        assert any('catching up' in x for x, _ in logs), logs
+        assert not any('skipping' in x and t < start + 1.0 - 0.025 for x, t in logs), logs
         jump[0] = 2.0              # a stall with no trajectory running
         time.sleep(0.3)
     finally:
@@ -750,4 +755,4 @@ def test_sim_loop_catches_up_a_trajectory_and_skips_ahead_only_when_idle():
     during = ticks[first:first + 21]
     assert 0 <= during[0] - start <= 1 / PHYSICS_HZ + 1e-6
     assert np.allclose(np.diff(during), 0.05), during
-    assert any('skipping ahead' in x for x in logs), logs
+    assert any('skipping ahead' in x for x, _ in logs), logs

@@ -16,6 +16,9 @@ IFACE_SOURCES := $(IFACE)/package.xml $(IFACE)/CMakeLists.txt $(wildcard $(IFACE
 IFACE_BUILD := $(VENV)/build/fep_interfaces
 PREFIX = $(abspath $(VENV))
 JOBS ?= 2
+# Test processes (pytest-xdist), one a core: each test runs torch on one thread; the tests of a
+# file share one process (and its module fixtures).  TEST_JOBS=0 runs them in this process.
+TEST_JOBS ?= $(shell nproc)
 
 .PHONY: test venv install interfaces clean lint demo
 
@@ -63,7 +66,7 @@ interfaces: $(VENV)/.interfaces
 venv: $(VENV)/.installed $(VENV)/.interfaces
 
 test: $(VENV)/.installed $(VENV)/.interfaces
-	$(PY) -m pytest -q --durations=15 $(PYTEST_ARGS)
+	$(PY) -m pytest -q --durations=15 -n $(TEST_JOBS) --dist loadfile $(PYTEST_ARGS)
 
 # The closed loop: sim, planner and describer nodes, a few goals, a table and PNGs in runs/demo.
 demo: $(VENV)/.installed $(VENV)/.interfaces

@@ -12,8 +12,24 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def own_domain():
+    """Return a ROS domain id of this test process's own (100..199).
+
+    Suites running at the same time differ by pid; the workers of one ``pytest -n N`` run
+    (pytest-xdist) take N consecutive ids of a block chosen by the run, so they never share one.
+    """
+    worker = os.environ.get('PYTEST_XDIST_WORKER', '')
+    if not worker.startswith('gw'):
+        return 100 + os.getpid() % 100
+    n = max(1, min(100, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1'))))
+    run = int(os.environ.get('PYTEST_XDIST_TESTRUNUID', '0')[:8] or '0', 16)
+    return 100 + (run % (100 // n)) * n + int(worker[2:]) % n
+
+
 # A domain of our own, so that tests running at the same time do not hear each other.
-DOMAIN = 100 + os.getpid() % 100
+DOMAIN = own_domain()
 
 
 def start_node(module, *params):

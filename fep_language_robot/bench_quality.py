@@ -15,7 +15,7 @@ where U-P and T both reach ``target``; the training loss is not the measure.
 Files in ``OUT``: ``run/`` (the training run: ``last.pt``, metrics), ``quality.jsonl`` (one row
 per evaluation) and ``time_to_quality.png`` (success against training minutes).  An ``OUT``
 whose ``run/last.pt`` exists is resumed: training continues from it and the minutes from its
-last row (what was trained after that row and before the stop is not counted).
+last row plus the epochs trained after that row (their seconds in ``run/metrics.jsonl``).
 """
 
 import json
@@ -34,6 +34,7 @@ from fep_language_robot.evaluate import evaluate
 from fep_language_robot.model.config import load_config
 from fep_language_robot.train import read_resume, train
 from fep_language_robot.training.checks import select_split
+from fep_language_robot.training.metrics import read_metrics
 
 ROWS = 'quality.jsonl'
 PLOT = 'time_to_quality.png'
@@ -59,6 +60,17 @@ def read_rows(out):
         return []
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def resumed_minutes(rows, metrics):
+    """Return the training minutes a resumed run goes on from.
+
+    Its last row's minutes, plus the seconds (``metrics.jsonl``) of the epochs trained after
+    that row and before the stop, which no row counted.
+    """
+    last = rows[-1] if rows else {'epoch': 0, 'train_minutes': 0.0}
+    later = sum(m.get('seconds', 0.0) for m in metrics if m['epoch'] > last['epoch'])
+    return last['train_minutes'] + later / 60
 
 
 def minutes_to(rows, target):
@@ -123,7 +135,7 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
     data_minutes = (time.perf_counter() - t) / 60
     chosen = spread([parse(s).sentence for s in data.sentences], cells)
     rows = [r for r in read_rows(out) if r['epoch'] <= resume.epoch] if resume else []
-    offset = rows[-1]['train_minutes'] if rows else 0.0
+    offset = resumed_minutes(rows, read_metrics(run, resume.epoch)) if resume else 0.0
     log(f'time to quality: {len(data)} training sequences; every {every} epochs, '
         f'{len(chosen)} learned sentences'
         + (f' and {len(held)} validation compositions' if held else '')

@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from fep_language_robot.bench_quality import (PLOT, ROWS, format_result, minutes_to, spread,
-                                              time_to_quality)
+from fep_language_robot.bench_quality import (PLOT, ROWS, format_result, minutes_to,
+                                              resumed_minutes, spread, time_to_quality)
 from fep_language_robot.checkpoint import LAST, read_checkpoint
 from fep_sim_bridge.dataset import generate
 
@@ -18,12 +18,17 @@ D2 = ['grasp red', 'move red left', 'put red on green', 'grasp green', 'grasp bl
 
 
 def test_minutes_to_target_and_spread():
-    rows = [{'train_minutes': 5.0, 'U-P': 0.9, 'T': 0.5},
-            {'train_minutes': 9.0, 'U-P': 0.75, 'T': 0.9},
-            {'train_minutes': 12.5, 'U-P': 0.8, 'T': 0.8}]
+    rows = [{'epoch': 1, 'train_minutes': 5.0, 'U-P': 0.9, 'T': 0.5},
+            {'epoch': 2, 'train_minutes': 9.0, 'U-P': 0.75, 'T': 0.9},
+            {'epoch': 3, 'train_minutes': 12.5, 'U-P': 0.8, 'T': 0.8}]
     assert minutes_to(rows, 0.8) == 12.5      # both at once, not each on its own
     assert minutes_to(rows, 0.5) == 5.0 and minutes_to(rows, 0.95) is None
     assert spread(['d', 'a', 'c', 'b'], 2) == ['a', 'c'] and spread(['b', 'a'], 5) == ['a', 'b']
+    # Resumed at epoch 3 after rows up to epoch 2: epoch 3's training seconds count too.
+    metrics = [{'epoch': e, 'seconds': 60.0 * e} for e in (1, 2, 3)]
+    assert resumed_minutes(rows[:2], metrics) == pytest.approx(9.0 + 3.0)
+    assert resumed_minutes([], metrics) == pytest.approx(6.0)
+    assert resumed_minutes(rows[:2], metrics[:2]) == pytest.approx(9.0)
 
 
 @pytest.mark.timeout(600)

@@ -34,15 +34,11 @@
 #   model memorises its scenes (README, "New scenes: memorised or generalised");
 #   batch 10, lr 3e-3: more updates per epoch (the joint loss stays at the mean trajectory for
 #   about 500 updates before the scene and the sentence start to shape it).
-#   forget_bias 1: the LSTMs' forget gates start at sigmoid(1); on the compose yardstick's data
-#   the joint loss left the mean trajectory 4 epochs sooner (below the per-sentence mean at
-#   epoch 28 instead of 32; docs/experiments.md, "Leaving the mean trajectory sooner"); on the
-#   shipped run's data it left it at epoch 21 instead of 27-29 (docs/benchmarks.md).
-#   T_start 25, T_epochs 20: the first 25 frames of every sequence, lengthened to all 50 over 20
-#   epochs: on the shipped run's data the joints left the mean trajectory at epoch 23-25 (21-23
-#   without), but epoch 24 came after 47 minutes of training instead of 66, since the
-#   plateau's epochs are shorter; plans of new scenes first succeeded (U-P 6/8) at 57 minutes
-#   instead of 66 (5/8) (docs/benchmarks.md, "The length curriculum"; one seed).
+#   forget_bias and the length curriculum (T_start, T_epochs), in this preset for a while to
+#   leave the mean trajectory sooner, are off again: with both, the descent after the plateau
+#   was slower (joint loss 7.7 at epoch 40 against 4.5 without, the same data and additive PBs)
+#   and the learned puts were not learned (5/22 new scenes at epoch 80 against 8/22 at epoch
+#   40 without; docs/experiments.md, "Why the puts come late"; one seed each).
 #   pb_additive: the PBs kept at V[verb] + N[noun] (model/config.py): with 6 of split A1's
 #   training cells set aside as validation compositions (`fep bench time-to-quality
 #   --validation 6`, 26 cells, 80 epochs), the validation compositions' plans of new scenes
@@ -73,7 +69,4 @@ lr: 3.0e-3
 lr_table: 3.0e-2
 checkpoint_every: 5
 num_threads: 1
-forget_bias: 1.0
-T_start: 25
-T_epochs: 20
 pb_additive: true

@@ -37,8 +37,8 @@
 #   forget_bias and the length curriculum (T_start, T_epochs), in this preset for a while to
 #   leave the mean trajectory sooner, are off again: with both, the descent after the plateau
 #   was slower (joint loss 7.7 at epoch 40 against 4.5 without, the same data and additive PBs)
-#   and the learned puts were not learned (5/22 new scenes at epoch 80 against 8/22 at epoch
-#   40 without; docs/experiments.md, "Why the puts come late"; one seed each).
+#   and the learned puts came later (5/22 succeeded in new scenes at epoch 80 against 8/22 at
+#   epoch 40 without; docs/experiments.md, "Why the puts come late"; one seed each).
 #   pb_additive: the PBs kept at V[verb] + N[noun] (model/config.py): with 6 of split A1's
 #   training cells set aside as validation compositions (`fep bench time-to-quality
 #   --validation 6`, 26 cells, 80 epochs), the validation compositions' plans of new scenes

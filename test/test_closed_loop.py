@@ -52,8 +52,9 @@ def test_replanning_recovers_a_cube_moved_before_the_grasp(loop):
     """The sentence's cube moved 4.2 cm during the reach: the open-loop plan closes the gripper
     where the cube was; replanning every 0.5 s with the observed past fed to the rollout
     (``past='inputs'``) follows it and grasps it.  Unperturbed, replanning keeps this plan's
-    success.  (Measured on this scene with the shipped checkpoint on an AMD EPYC; over 20
-    scenes it recovers only 3 and costs unperturbed ones: docs/experiments.md.)
+    success.  (Holds on this scene for the shipped checkpoint and the one before it, on an AMD
+    EPYC; over 20 scenes the one before recovered only 3 and cost unperturbed ones:
+    docs/experiments.md.)
     """
     planner, sim = loop
     sentence, seed = 'grasp red .', 1

@@ -467,7 +467,9 @@ def build_parser():
     p.add_argument('--bags', nargs='+', required=True, help='training bags (as fep train)')
     p.add_argument('--out', default='runs/time_to_quality', help='folder of run and report')
     p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
-    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE',
+                   help='override a preset key; resuming, only the step sizes and their '
+                        'schedule may change (RESUME_KEYS in model/config.py)')
     p.add_argument('--split', default='A1',
                    help='training cells of this group (default A1; "" for all cells)')
     p.add_argument('--split-seed', type=int, default=0, help='split seed (default 0)')
@@ -594,7 +596,9 @@ def build_parser():
                    help='with --split: set N of its training cells aside as validation '
                         'compositions, never trained (default 0)')
     p.add_argument('--epochs', type=int, help='epochs (default: the preset\'s)')
-    p.add_argument('--set', action='append', metavar='KEY=VALUE', help='override a preset key')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE',
+                   help='override a preset key; resuming, only the step sizes and their '
+                        'schedule may change (RESUME_KEYS in model/config.py)')
     p.add_argument('--out', required=True, help='run folder, e.g. runs/cpu')
     p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')

@@ -41,7 +41,7 @@ from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.language import parse
 from fep_language_robot.data import DatasetError, load_bags
 from fep_language_robot.device import pick_device
-from fep_language_robot.model.config import ConfigError, from_dict, load_config
+from fep_language_robot.model.config import ConfigError, from_dict, load_config, resume_config
 from fep_language_robot.model.loss import TERMS
 from fep_language_robot.model.network import Model
 from fep_language_robot.training.checks import (TrainError, check_data, check_epochs, check_out,
@@ -226,6 +226,7 @@ def run_from_cli(args, error):
         ranges, resume = None, False
         if args.resume:
             resume = read_resume(args.out)      # the run's checkpoint decides the configuration
+            resume.cfg = resume_config(resume.cfg, args.set or [])   # but for its schedule
             cfg, ranges, split = resume.cfg, resume.joint_ranges, resume.split
             group, split_seed = (split['group'], split['seed']) if split else (None, 0)
             per_cell = (split or {}).get('demos_per_cell', args.demos_per_cell)

@@ -479,6 +479,11 @@ def test_lr_schedule_warms_up_then_decays_to_its_floor():
     assert scales[-1] == pytest.approx(0.1) and scales[4] == pytest.approx(0.55)
     assert all(a > b for a, b in zip(scales[2:], scales[3:]))
     assert load_config('cpu', TINY).lr_scale(100) == 1.0
+    late = load_config('cpu', dict(TINY, lr_schedule='cosine', lr_decay_start=4, epochs=7))
+    assert [late.lr_scale(e) for e in range(4)] == [1.0] * 4 and late.lr_scale(6) == \
+        pytest.approx(late.lr_min_ratio)
+    with pytest.raises(ConfigError, match='lr_decay_start must be >= -1'):
+        load_config('cpu', dict(TINY, lr_decay_start=-2))
     with pytest.raises(ConfigError, match=r'adam_beta2 must be in \(0, 1\)'):
         load_config('cpu', dict(TINY, adam_beta2=1.0))
     with pytest.raises(ConfigError, match='lr_schedule must be one of constant, cosine'):

@@ -39,7 +39,7 @@ def trained(tmp_path_factory):
     for i, s in enumerate(data.sentences):
         target = torch.linspace(0.1, 0.9, 6).roll(SENTENCES.index(s))
         data.joints[i] = (1 - ramp) * 0.5 + ramp * target
-    train(data, load_config('cpu', TINY), out, seed=0, epochs=150, progress=False)
+    train(data, load_config('cpu', TINY), out, seed=0, epochs=100, progress=False)
     return str(out / 'last.pt'), data
 
 

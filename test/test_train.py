@@ -13,9 +13,9 @@ from model_synth import make_data
 
 from fep_language_robot.checkpoint import export_checkpoint, load_checkpoint, read_checkpoint
 from fep_language_robot.core.language import parse
-from fep_language_robot.model.config import ConfigError, load_config
+from fep_language_robot.model.config import ConfigError, load_config, resume_config
 from fep_language_robot.model.network import Model
-from fep_language_robot.train import train
+from fep_language_robot.train import read_resume, train
 from fep_language_robot.training.checks import TrainError, check_data
 from fep_language_robot.training.table import init_table, sentence_groups
 
@@ -109,6 +109,31 @@ def test_length_curriculum_trains_on_the_first_frames_only(tmp_path):
     with pytest.raises(ConfigError, match='T_start must be at least 2'):
         load_config('cpu', dict(TINY, T_start=1))
     assert load_config('cpu', dict(TINY, T_start=9, T_epochs=4)).T_at(0) == TINY['T']   # off
+
+
+@pytest.mark.timeout(120)
+def test_a_resumed_run_takes_a_new_step_size_schedule_and_nothing_else(tmp_path):
+    """``--resume --set``: the schedule may change (a decaying tail from epoch 2), the model not."""
+    data = make_data(3, 5)
+    out = str(tmp_path / 'a')
+    train(data, load_config('cpu', TINY), out, seed=0, epochs=2, progress=False)
+    point = read_resume(out)
+    with pytest.raises(ConfigError, match=r'--set z_dim: a resumed run keeps the configuration '
+                                          r'of its checkpoint \(z_dim=3\)'):
+        resume_config(point.cfg, ['z_dim=4', 'lr=0.01'])
+    with pytest.raises(ConfigError, match='unknown key bogus'):
+        resume_config(point.cfg, ['bogus=1'])
+    same = resume_config(point.cfg, ['z_dim=3', 'T=5'])      # the command that started it
+    assert same.to_dict() == point.cfg.to_dict()
+    point.cfg = resume_config(point.cfg, ['lr=0.01', 'lr_schedule=cosine', 'lr_decay_start=2',
+                                          'lr_min_ratio=0.1'])
+    train(data, point.cfg, out, epochs=5, resume=point, progress=False)
+    lrs = [r['lr'] for r in metrics(out)]
+    assert lrs[:2] == [TINY.get('lr', load_config('cpu').lr)] * 2     # the run before
+    assert lrs[2:] == pytest.approx([0.01, 0.0055, 0.001])            # cosine over epochs 3-5
+    assert read_resume(out).cfg.lr_schedule == 'cosine'               # kept by the checkpoint
+    r = fep('train', '--bags', SAMPLE, '--out', out, '--resume', '--set', 'pb_dim=9', timeout=60)
+    assert r.returncode == 2 and '--set pb_dim: a resumed run keeps' in r.stderr, r.stderr
 
 
 @pytest.mark.timeout(60)

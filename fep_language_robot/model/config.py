@@ -145,6 +145,9 @@ class Config:
     lr_schedule: str = 'constant'
     lr_warmup_epochs: int = 0
     lr_min_ratio: float = 0.1
+    # first 0-based epoch of the cosine's descent (-1: where the warm-up ends); until then the
+    # full step size.  With ``fep train --resume`` it gives a run a decaying tail of its own.
+    lr_decay_start: int = -1
     weight_decay: float = 1.0e-5     # weights only (authors' code)
     adam_beta2: float = 0.999        # Adam's second-moment decay, weights and table (torch's)
     grad_clip: float = 0.2           # l2 norm clip, weights and table clipped separately
@@ -169,10 +172,11 @@ class Config:
         """Return the factor of lr and lr_table in 0-based ``epoch`` (the schedule)."""
         if epoch < self.lr_warmup_epochs:
             return (epoch + 1) / (self.lr_warmup_epochs + 1)
-        if self.lr_schedule == 'constant':
+        begin = max(self.lr_warmup_epochs, self.lr_decay_start)
+        if self.lr_schedule == 'constant' or epoch < begin:
             return 1.0
-        span = max(self.epochs - 1 - self.lr_warmup_epochs, 1)
-        done = min((epoch - self.lr_warmup_epochs) / span, 1.0)
+        span = max(self.epochs - 1 - begin, 1)
+        done = min((epoch - begin) / span, 1.0)
         cosine = 0.5 * (1.0 + math.cos(math.pi * done))
         return self.lr_min_ratio + (1.0 - self.lr_min_ratio) * cosine
 
@@ -281,7 +285,8 @@ RANGES = [(k, 0, True) for k in (
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs', 'T_epochs',
         'verbs_epochs', 'demos_start', 'demos_epochs',
         'lr_warmup_epochs', 'scene_keypoints')] + [
-    ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False)]
+    ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False),
+    ('lr_decay_start', -1, False)]
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(Config)}
@@ -384,6 +389,30 @@ def load_config(preset='paper', overrides=None):
         overrides = parse_overrides(overrides)
     values.update(overrides or {})
     return from_dict(values, where=f'{path} + --set overrides')
+
+
+# The keys a resumed run may change (``--resume --set``): the step sizes and their schedule and
+# how the run executes; the model, the data and the batches stay those of its checkpoint.
+RESUME_KEYS = ('lr', 'lr_table', 'lr_schedule', 'lr_min_ratio', 'lr_decay_start', 'grad_clip',
+               'checkpoint_every', 'num_threads', 'compile')
+
+
+def resume_config(cfg, overrides):
+    """Return a resumed run's ``cfg`` with ``overrides`` (``key=value`` strings or a dict).
+
+    A key may change only if it is in RESUME_KEYS; one set to the value the checkpoint already
+    has is accepted whatever it is, so that the command that started a run also resumes it.
+    """
+    values = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
+    from_dict({**cfg.to_dict(), **values}, where='--set overrides')  # unknown keys, bad values
+    current = cfg.to_dict()
+    changed = sorted(k for k, v in values.items()
+                     if k not in RESUME_KEYS and _coerce(k, v) != current[k])
+    if changed:
+        raise ConfigError(f'--set {", ".join(changed)}: a resumed run keeps the configuration '
+                          f'of its checkpoint ({", ".join(f"{k}={current[k]}" for k in changed)});'
+                          f' on --resume only {", ".join(RESUME_KEYS)} can change')
+    return from_dict({**current, **values}, where='the checkpoint + --set overrides')
 
 
 def cpu_bf16_units():

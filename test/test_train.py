@@ -113,7 +113,7 @@ def test_length_curriculum_trains_on_the_first_frames_only(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_a_resumed_run_takes_a_new_step_size_schedule_and_nothing_else(tmp_path):
-    """``--resume --set``: the schedule may change (a decaying tail from epoch 2), the model no."""
+    """``--resume --set`` changes the schedule (a decaying tail from epoch 2), not the model."""
     data = make_data(3, 5)
     out = str(tmp_path / 'a')
     train(data, load_config('cpu', TINY), out, seed=0, epochs=2, progress=False)

@@ -129,7 +129,7 @@ def test_a_resumed_run_takes_a_new_step_size_schedule_and_nothing_else(tmp_path)
                                           'lr_min_ratio=0.1'])
     train(data, point.cfg, out, epochs=5, resume=point, progress=False)
     lrs = [r['lr'] for r in metrics(out)]
-    assert lrs[:2] == [TINY.get('lr', load_config('cpu').lr)] * 2     # the run before
+    assert lrs[:2] == pytest.approx([load_config('cpu', TINY).lr] * 2)   # the run before
     assert lrs[2:] == pytest.approx([0.01, 0.0055, 0.001])            # cosine over epochs 3-5
     assert read_resume(out).cfg.lr_schedule == 'cosine'               # kept by the checkpoint
     r = fep('train', '--bags', SAMPLE, '--out', out, '--resume', '--set', 'pb_dim=9', timeout=60)

@@ -404,15 +404,14 @@ def resume_config(cfg, overrides):
     has is accepted whatever it is, so that the command that started a run also resumes it.
     """
     values = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
-    from_dict({**cfg.to_dict(), **values}, where='--set overrides')  # unknown keys, bad values
     current = cfg.to_dict()
-    changed = sorted(k for k, v in values.items()
-                     if k not in RESUME_KEYS and _coerce(k, v) != current[k])
+    new = from_dict({**current, **values}, where='the checkpoint + --set overrides')
+    changed = sorted(k for k in values if k not in RESUME_KEYS and getattr(new, k) != current[k])
     if changed:
         raise ConfigError(f'--set {", ".join(changed)}: a resumed run keeps the configuration '
                           f'of its checkpoint ({", ".join(f"{k}={current[k]}" for k in changed)});'
                           f' on --resume only {", ".join(RESUME_KEYS)} can change')
-    return from_dict({**current, **values}, where='the checkpoint + --set overrides')
+    return new
 
 
 def cpu_bf16_units():

@@ -353,6 +353,11 @@ def test_fixed_window_is_the_identity_warp():
         assert torch.allclose(torch.autograd.grad(out, img, upstream)[0],
                               torch.autograd.grad(ref, img, upstream)[0], atol=1e-5)
     assert win.inverse(torch.ones(1, 1, 40, 40), identity)[0, 0, 0, 0] < 1  # zero padding
+    # At glimpse_size == image_size the warp of the identity is the identity, and it is skipped.
+    same = FixedWindow(load_config('cpu', {'image_size': 32, 'glimpse_size': 32}))
+    img = torch.rand(3, 5, 32, 32, generator=g)
+    assert torch.allclose(warp(img, identity, 32), img, atol=1e-5)
+    assert same.glimpse(img, identity) is img and same.inverse(img, identity) is img
 
 
 def test_gaussian_kl_and_frame_conversion():

@@ -110,12 +110,14 @@ class FixedWindow(nn.Module):
     """The no-attention ablation: the window is always the whole image (a bilinear resize).
 
     The map is the identity (1, 0, 0) of ``warp``, the same for every image and step, so its
-    interpolation matrices are made once.
+    interpolation matrices are made once; at ``glimpse_size == image_size`` it is the identity
+    and is skipped.
     """
 
     def __init__(self, cfg):
         super().__init__()
         self.image_size, self.glimpse_size = cfg.image_size, cfg.glimpse_size
+        self.same = cfg.image_size == cfg.glimpse_size
         identity = torch.tensor([[1.0, 0.0, 0.0]])
         self.register_buffer('down', warp_weights(identity, cfg.image_size,
                                                   cfg.glimpse_size)[0, 0], persistent=False)
@@ -128,11 +130,11 @@ class FixedWindow(nn.Module):
 
     def glimpse(self, img, params):
         """Return the whole image resized to the window resolution."""
-        return resize(img, self.down)
+        return img if self.same else resize(img, self.down)
 
     def inverse(self, win, params):
         """Return the window resized back to the image resolution."""
-        return resize(win, self.up)
+        return win if self.same else resize(win, self.up)
 
 
 class VWM2Transform(nn.Module):

@@ -162,7 +162,9 @@ class Model(nn.Module):
         tran = None
         if cfg.use_vwm2:
             tran = self.vwm2_tf(vwm2, self.vwm2_tf.params(r[-1]))
-        v_pred, vwm1, vwm2 = fuse(cfg, v_net, masks, vwm1, vwm2, tran, self.att, att_p)
+        # Contiguous images, whichever layout the resizes left: one compiled variant.
+        v_pred, vwm1, vwm2 = (x if x is None else x.contiguous()
+                              for x in fuse(cfg, v_net, masks, vwm1, vwm2, tran, self.att, att_p))
         return new_vh, new_vc, new_mh, new_mc, d, a, att_p, vwm1, vwm2, v_pred, logp
 
     def initial_attention(self, fused, batch, like):
@@ -229,7 +231,10 @@ class Model(nn.Module):
         drive = self.task(pb) if cfg.pb_drive else None
         scene = self.scene(frames[:, 0]) if self.scene is not None else None   # (B, 2C)
         for t in range(steps):  # step t + 1 predicts frame t + 1
-            vh, vc, mh, mc, d, a, att_p, vwm1, vwm2, v_pred, logp = self._step_fn(
+            # Step 1 runs eagerly: its zero state needs no gradient, and a compiled variant of
+            # its own would take two of dynamo's eight recompiles (one with, one without grad).
+            step = self._step if t == 0 else self._step_fn
+            vh, vc, mh, mc, d, a, att_p, vwm1, vwm2, v_pred, logp = step(
                 fused, x_img, code_in, zs[t], drive, scene, vh, vc, mh, mc, d, a, att_p, vwm1,
                 vwm2)
             preds.append(v_pred)
@@ -241,10 +246,10 @@ class Model(nn.Module):
             # Inputs of step t + 2.
             x_img, code_in = v_pred, logp.exp().flatten(1)
             if past:
-                if t + 1 < k_obs:
-                    x_img, code_in = frames[:, t + 1], codes[:, t + 1]
+                if t + 1 < k_obs:   # contiguous like v_pred: one compiled variant for both
+                    x_img, code_in = frames[:, t + 1].contiguous(), codes[:, t + 1]
             elif k_obs > 1 and t + 2 < cfg.closed_loop_from:
-                x_img, code_in = frames[:, t + 1], codes[:, t + 1]
+                x_img, code_in = frames[:, t + 1].contiguous(), codes[:, t + 1]
             elif k_obs > 1 and ratio > 0.0:
                 x_img = torch.lerp(x_img, frames[:, t + 1], ratio)
                 code_in = torch.lerp(code_in, codes[:, t + 1], ratio)

@@ -67,7 +67,7 @@ from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bag
 from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_LR,
                                           DEFAULT_PATIENCE, DEFAULT_REPLAN_PAST, DEFAULT_SAMPLES,
                                           DEFAULT_START,
-                                          Describer, Planner, default_checkpoint)
+                                          Describer, Planner, default_checkpoint, resize_frames)
 from fep_language_robot.montage import montage, png_name, write_png
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner
 from fep_sim_bridge.sim import PHYSICS_HZ, Trajectory, TrajectoryError, layout
@@ -144,6 +144,21 @@ def visual_error(frames, reference, mask=None):
     if not m.any():
         return None
     return float(sq[m].mean())
+
+
+def at_size(reference, masks, size):
+    """Return the demo's frames (T, H, W, 3) and masks at the model's ``size``.
+
+    A model trained on smaller images (``image_size``) is judged at its own resolution: the
+    frames resized as the loader resizes them, each mask pixel set where more than half of its
+    area was (so that no pixel is both arm and cube).
+    """
+    if reference.shape[1] == size:
+        return reference, masks
+    if masks is not None:
+        masks = {part: resize_frames(np.repeat(m[..., None].astype(np.uint8) * 255, 3, -1),
+                                     size)[..., 0] > 128 for part, m in masks.items()}
+    return resize_frames(reference, size), masks
 
 
 def part_errors(frames, reference, masks):
@@ -472,13 +487,16 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
         runner.close()
     ranges = planner.joint_ranges
     rows = []
+    for c in scenes:
+        c['frames_model'], c['masks_model'] = at_size(c['frames'], c.get('masks'),
+                                                      c['plan'].frames.shape[1])
     for i, c in enumerate(scenes if montage_dir else ()):
         name = png_name(i, c['sentence']).replace('.png', f'_seed{c["seed"]}.png')
         os.makedirs(montage_dir, exist_ok=True)
-        write_png(os.path.join(montage_dir, name), montage(c['plan'].frames, c['frames']))
+        write_png(os.path.join(montage_dir, name), montage(c['plan'].frames, c['frames_model']))
     for c in scenes:
         plan, d = c['plan'], c.get('description')
-        vis = visual_error(plan.frames, c['frames'])
+        vis = visual_error(plan.frames, c['frames_model'])
         prop = proprio_error(plan.joints, c['joints'], ranges)
         rows.append({'sentence': c['sentence'], 'seed': c['seed'],
                      'tag': tag_of(c['sentence'], trained, c['grid']),
@@ -489,7 +507,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                      'reason_replan': c.get('reason_replan'), 'replans': c.get('replans'),
                      'replan_seconds': c.get('replan_seconds'),
                      'visual_error': vis,
-                     **part_errors(plan.frames, c['frames'], c.get('masks')),
+                     **part_errors(plan.frames, c['frames_model'], c['masks_model']),
                      'proprio_error': prop,
                      'vp_error': vis + prop, 'plan_loss': plan.loss,
                      'plan_seconds': plan.seconds,

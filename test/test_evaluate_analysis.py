@@ -11,7 +11,7 @@ one part only.
 import numpy as np
 import pytest
 
-from fep_language_robot.evaluate import (SegmentingRunner, count_failures, markdown,
+from fep_language_robot.evaluate import (SegmentingRunner, at_size, count_failures, markdown,
                                          part_errors, resample_demo, resample_masks,
                                          select_tasks, summarise, visual_error)
 from fep_sim_bridge.dataset import START_NS, DemoRunner
@@ -190,6 +190,28 @@ def test_arm_error_is_measured_on_the_arm_pixels_only(recorded):
                                                       'visual_error_cubes': None}
     nowhere = np.zeros_like(masks['arm'])
     assert visual_error(imagined, reference, nowhere) is None
+
+
+def test_a_smaller_model_is_judged_at_its_own_resolution(recorded):
+    # A model of 32 x 32 images plans 32 x 32 frames: the 64 x 64 demo and its masks are
+    # brought to that size (the loader's resize), and its own frames score nothing.
+    masked, _ = recorded
+    reference, _ = resample_demo(masked, 50)
+    masks = resample_masks(masked, 50)
+    assert at_size(reference, masks, 64) == (reference, masks)
+    small, small_masks = at_size(reference, masks, 32)
+    assert small.shape == (50, 32, 32, 3) and small.dtype == np.uint8
+    for part in ('arm', 'cubes'):
+        m = small_masks[part]
+        assert m.shape == (50, 32, 32) and m.dtype == bool
+        # A quarter of the pixels, each set where 3 or 4 of its four were: about the same share.
+        assert abs(m.mean() - masks[part].mean()) < 0.3 * masks[part].mean()
+    assert not (small_masks['arm'] & small_masks['cubes']).any()
+    # The frames are the demo's, averaged: a 2 x 2 block's mean, within rounding.
+    block = reference.reshape(50, 32, 2, 32, 2, 3).mean((2, 4))
+    assert np.abs(small.astype(float) - block).max() <= 1.0
+    assert visual_error(small, small) == 0.0
+    assert part_errors(small, small, small_masks)['visual_error_arm'] == 0.0
 
 
 def test_summary_and_markdown_count_the_failure_tags():

@@ -46,7 +46,7 @@ from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.language import parse
 from fep_language_robot.core.node_main import receive_ns
 from fep_language_robot.data import image_to_rgb
-from fep_language_robot.inference import default_checkpoint
+from fep_language_robot.inference import default_checkpoint, resize_frames
 from fep_language_robot.montage import montage, png_name, write_png
 from fep_language_robot.observations import ObservationBuffer, WindowError
 from fep_language_robot.splits import make_split
@@ -344,7 +344,8 @@ def run_goal(client, procs, i, sentence, seed, grid, split, out):
     except WindowError as e:      # the PNG gets no camera row, the table says why
         observed = None
         result.error = f'no camera frames of the execution: {e}'
-    if observed is not None:
+    if observed is not None:      # at the model's resolution, as fep evaluate compares them
+        observed = resize_frames(observed, imagined.shape[1])
         result.frame0_diff = round(float(np.abs(imagined[0].astype(np.float32)
                                                 - observed[0].astype(np.float32)).mean()), 3)
     if frame0_differs(result):

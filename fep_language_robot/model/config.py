@@ -36,12 +36,16 @@ class Config:
 
     # --- data ---
     T: int = 50                      # frames per sequence; the rollout runs T - 1 steps
-    image_size: int = 64             # observed frames are image_size x image_size RGB
+    # frames are resized to image_size x image_size RGB (by the loader and the nodes; fep
+    # evaluate judges plans at this size)
+    image_size: int = 64
     n_joints: int = 6
     n_words: int = 5                 # word steps of a sentence
     n_vocab: int = 20
     # --- vision (ConvLSTM) ---
-    glimpse_size: int = 40           # attention window resolution (64 -> 40: factor 0.625)
+    # attention window resolution (64 -> 40: factor 0.625); without attention the whole frame
+    # at this size
+    glimpse_size: int = 40
     vision_channels: list = field(default_factory=lambda: [16, 32, 64])
     kernel: int = 5                  # conv kernel (stride 2 up, padding kernel // 2)
     deconv_kernel: int = 6           # transposed conv kernel (stride 2 down, padding 2)

@@ -198,7 +198,8 @@ def test_a_smaller_model_is_judged_at_its_own_resolution(recorded):
     masked, _ = recorded
     reference, _ = resample_demo(masked, 50)
     masks = resample_masks(masked, 50)
-    assert at_size(reference, masks, 64) == (reference, masks)
+    same, same_masks = at_size(reference, masks, 64)
+    assert same is reference and same_masks is masks
     small, small_masks = at_size(reference, masks, 32)
     assert small.shape == (50, 32, 32, 3) and small.dtype == np.uint8
     for part in ('arm', 'cubes'):
@@ -210,8 +211,13 @@ def test_a_smaller_model_is_judged_at_its_own_resolution(recorded):
     # The frames are the demo's, averaged: a 2 x 2 block's mean, within rounding.
     block = reference.reshape(50, 32, 2, 32, 2, 3).mean((2, 4))
     assert np.abs(small.astype(float) - block).max() <= 1.0
-    assert visual_error(small, small) == 0.0
-    assert part_errors(small, small, small_masks)['visual_error_arm'] == 0.0
+    # Frames and masks still line up: a plan off by 128 of 255 on the arm's pixels only.
+    imagined = small.copy()
+    arm = small_masks['arm']
+    imagined[arm] = (small[arm].astype(int) + 128) % 256
+    e = part_errors(imagined, small, small_masks)
+    assert e['visual_error_arm'] == pytest.approx((128 / 255) ** 2, rel=1e-9)
+    assert e['visual_error_cubes'] < 1e-12
 
 
 def test_summary_and_markdown_count_the_failure_tags():

@@ -39,7 +39,13 @@ def start_node(module, *params):
     for p in params:
         args += ['-p', p]
     return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=_die_with_parent)
+
+
+def _die_with_parent():
+    """Have the kernel end a node when the test process ends (a timed-out test included)."""
+    import ctypes
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)      # PR_SET_PDEATHSIG
 
 
 def stop(proc, sig=signal.SIGINT, timeout=10):

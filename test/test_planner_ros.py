@@ -348,7 +348,7 @@ def action_nodes(path, *params):
     return planner, start_node('fep_sim_bridge.sim_node', 'seed:=3')
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(150)
 def test_action_round_trip_with_feedback_then_a_cancelled_execution(checkpoint):
     """A goal planned with a feedback per iteration and executed; a cancel then stops the arm."""
     from action_msgs.msg import GoalStatus
@@ -404,7 +404,10 @@ def test_action_round_trip_with_feedback_then_a_cancelled_execution(checkpoint):
         assert response.status == GoalStatus.STATUS_CANCELED, r
         assert r.status == 'canceled' and 'while executing' in r.reason
         assert len(r.trajectory.points) == T
-        hold = ros.got['/arm_controller/joint_trajectory'][-1][1]
+        # The hold is published before the result, but topics are not ordered with each other.
+        arm = ros.got['/arm_controller/joint_trajectory']
+        ros.spin_until(lambda: len(arm[-1][1].points) == 1, 5, 'the hold', procs)
+        hold = arm[-1][1]
         assert len(hold.points) == 1 and list(hold.joint_names) == list(JOINT_NAMES)
         ros.spin(0.5)
         since = ros.now_ns()

@@ -46,11 +46,27 @@ EVAL_SEED = 500_000
 
 
 def spread(sentences, n):
-    """Return ``n`` of ``sentences`` spread over their sorted order (all if fewer)."""
+    """Return ``n`` of ``sentences`` (all if fewer), sorted, each action by its share of them.
+
+    The counts are the largest-remainder shares of ``n`` (every action at least one when ``n``
+    allows), each action's sentences taken evenly over their sorted order: with 8 of split A1's
+    32 learned cells, 1 grasp, 4 moves and 3 puts (spread over all 32 sorted, 2 puts of 11).
+    """
     sentences = sorted(set(sentences))
     if len(sentences) <= n:
         return sentences
-    return [sentences[int(i * len(sentences) / n)] for i in range(n)]
+    groups = {}
+    for s in sentences:
+        groups.setdefault(parse(s).action, []).append(s)
+    share = {a: n * len(g) / len(sentences) for a, g in groups.items()}
+    take = {a: int(q) for a, q in share.items()}
+    for a in sorted(share, key=lambda a: take[a] - share[a])[:n - sum(take.values())]:
+        take[a] += 1
+    for a in (a for a in groups if take[a] == 0 and n >= len(groups)):
+        take[max(take, key=take.get)] -= 1
+        take[a] = 1
+    return sorted(g[int(i * len(g) / take[a])] for a, g in groups.items()
+                  for i in range(take[a]))
 
 
 def read_rows(out):
@@ -135,8 +151,10 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
     data, split_info = select_split(data, split, split_seed, demos_per_cell, validation)
     held = (split_info or {}).get('validation', [])
     data_minutes = (time.perf_counter() - t) / 60
-    chosen = spread([parse(s).sentence for s in data.sentences], cells)
     rows = [r for r in read_rows(out) if r['epoch'] <= resume.epoch] if resume else []
+    # A resumed run keeps the cells its rows were judged on.
+    chosen = (rows[-1]['cells'] if rows and 'cells' in rows[-1]
+              else spread([parse(s).sentence for s in data.sentences], cells))
     offset = resumed_minutes(rows, read_metrics(run, resume.epoch)) if resume else 0.0
     log(f'time to quality: {len(data)} training sequences; every {every} epochs, '
         f'{len(chosen)} learned sentences'
@@ -162,7 +180,8 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
         clock['eval'] += time.perf_counter() - t
         train_s = time.perf_counter() - clock['start'] - clock['eval']
         row = {'epoch': epoch, 'train_minutes': round(offset + train_s / 60, 2),
-               'eval_minutes': round((time.perf_counter() - t) / 60, 2), **success}
+               'eval_minutes': round((time.perf_counter() - t) / 60, 2), **success,
+               'cells': chosen}
         rows.append(row)
         write_text(os.path.join(out, ROWS), ''.join(json.dumps(r) + '\n' for r in rows))
         plot(rows, os.path.join(out, PLOT), target, title)

@@ -477,7 +477,8 @@ def build_parser():
     p.add_argument('--epochs', type=int, help='epochs (default: the preset\'s)')
     p.add_argument('--every', type=int, default=4, help='evaluate every N epochs (default 4)')
     p.add_argument('--cells', type=int, default=8,
-                   help='learned sentences evaluated, spread over the trained ones (default 8)')
+                   help='learned sentences evaluated, each action in proportion to its share '
+                        'of the trained ones (default 8; a resumed run keeps its cells)')
     p.add_argument('--per-cell', type=int, default=1,
                    help='new scenes per sentence and grid (default 1)')
     p.add_argument('--iterations', type=int, help='planning iterations (default 50)')

@@ -23,7 +23,16 @@ def test_minutes_to_target_and_spread():
             {'epoch': 3, 'train_minutes': 12.5, 'U-P': 0.8, 'T': 0.8}]
     assert minutes_to(rows, 0.8) == 12.5      # both at once, not each on its own
     assert minutes_to(rows, 0.5) == 5.0 and minutes_to(rows, 0.95) is None
-    assert spread(['d', 'a', 'c', 'b'], 2) == ['a', 'c'] and spread(['b', 'a'], 5) == ['a', 'b']
+    # Each action in proportion to its share (largest remainders), evenly over its sorted cells.
+    moves = [f'move {n} {d}' for n in ('red', 'blue') for d in ('left', 'right', 'front', 'back')]
+    puts = ['put red on green', 'put blue on green', 'put red on blue', 'put blue on yellow']
+    cells = ['grasp red', 'grasp blue'] + moves + puts           # 2 + 8 + 4 of 14
+    assert spread(cells, 7) == sorted(['grasp blue', 'move blue back', 'move blue left',
+                                       'move red back', 'move red left', 'put blue on green',
+                                       'put red on blue'])
+    assert spread(cells, 3) == ['grasp blue', 'move blue back', 'put blue on green']
+    assert spread(puts + ['grasp red'], 2) == ['grasp red', 'put blue on green']
+    assert spread(['move red left', 'grasp red'], 5) == ['grasp red', 'move red left']
     # Resumed at epoch 3 after rows up to epoch 2: epoch 3's training seconds count too.
     metrics = [{'epoch': e, 'seconds': 60.0 * e} for e in (1, 2, 3)]
     assert resumed_minutes(rows[:2], metrics) == pytest.approx(9.0 + 3.0)
@@ -47,7 +56,8 @@ def test_time_to_quality_evaluates_every_checkpoint_and_resumes(tmp_path):
     assert r['validation'] == ['move blue left .'] and r['sequences'] == 5
     assert 'move blue left .' not in read_checkpoint(str(out / 'run' / LAST))['sentences']
     assert [x['epoch'] for x in rows] == [1, 2] and r['cells'] == ['grasp blue .',
-                                                                   'grasp red .']
+                                                                   'move red left .']
+    assert all(x['cells'] == r['cells'] for x in rows)
     for x in rows:
         assert all(0.0 <= x[tag] <= 1.0 for tag in ('U-P', 'T', 'U-C')) and x['eval_minutes'] > 0
     # Training minutes exclude the evaluations: with them they make up the wall clock.
@@ -60,9 +70,11 @@ def test_time_to_quality_evaluates_every_checkpoint_and_resumes(tmp_path):
     assert any('epoch 2:' in x and 'not counted' in x for x in lines)
     assert '| 2 |' in format_result(r) and r['machine']['cpu_capability']
     # Resumed with more epochs: the run continues, the minutes go on from the last row, and
-    # with --every 2 epoch 3 is checkpointed (the run's own cadence, 1) but not evaluated.
-    again = time_to_quality(bag, out, epochs=4, every=2, cells=2, iterations=2, samples=1,
+    # with --every 2 epoch 3 is checkpointed (the run's own cadence, 1) but not evaluated;
+    # its evaluations keep the cells of its rows whatever --cells says now.
+    again = time_to_quality(bag, out, epochs=4, every=2, cells=1, iterations=2, samples=1,
                             progress=False, log=lines.append)
+    assert again['cells'] == r['cells'] and again['rows'][2]['cells'] == r['cells']
     assert [x['epoch'] for x in again['rows']] == [1, 2, 4]
     ck = read_checkpoint(str(out / 'run' / LAST))
     assert ck['epoch'] == 4 and ck['config']['checkpoint_every'] == 1

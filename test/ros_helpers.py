@@ -4,6 +4,7 @@ Nodes under test run as ``python -m module`` processes with ``cwd`` = the reposi
 that they use the source tree; the test's own node lives in a private ``rclpy.Context``.
 """
 
+import ctypes
 import os
 import signal
 import subprocess
@@ -42,10 +43,12 @@ def start_node(module, *params):
                             stderr=subprocess.STDOUT, text=True, preexec_fn=_die_with_parent)
 
 
+_prctl = ctypes.CDLL(None).prctl     # bound here: the forked child may not import (locks)
+
+
 def _die_with_parent():
     """Have the kernel end a node when the test process ends (a timed-out test included)."""
-    import ctypes
-    ctypes.CDLL(None).prctl(1, signal.SIGTERM)      # PR_SET_PDEATHSIG
+    _prctl(1, signal.SIGTERM)      # PR_SET_PDEATHSIG
 
 
 def stop(proc, sig=signal.SIGINT, timeout=10):

@@ -25,14 +25,14 @@ T = 10
 SENTENCES = ('grasp red .', 'move green left .')
 TINY = {'T': T, 'vision_channels': [4, 8, 8], 'proprio_units': [16, 16, 8],
         'readout_hidden': 16, 'd_dim': 16, 'z_dim': 2, 'lang_units': 8, 'pb_dim': 2,
-        'batch_size': 1, 'checkpoint_every': 1000, 'lr': 1e-2, 'lr_table': 1e-1,
-        'num_threads': 1}
+        'batch_size': 2, 'checkpoint_every': 1000, 'lr': 1e-2, 'lr_table': 1e-1,
+        'num_threads': 1, 'image_size': 32, 'glimpse_size': 32}
 
 
 @pytest.fixture(scope='module')
 def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp('content') / 'run'
-    data = make_data(4, T, seed=0, sentences=SENTENCES)
+    data = make_data(4, T, seed=0, size=32, sentences=SENTENCES)
     # One scene and one start for all: only the sentence tells the trajectories apart.
     data.frames[:] = data.frames[0].clone()
     ramp = torch.linspace(0, 1, T).view(T, 1)

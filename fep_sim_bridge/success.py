@@ -31,9 +31,10 @@ action confused, the motion itself well formed), the next two are failures of th
   (or too far), not lifted high enough, not released, dropped or pushed instead of carried,
   off the base, tilted.
 - ``nothing moved``: no cube moved and none is held.
-- ``swapped``: ``put Y on Y``: the base ``Y2`` was put on ``Y``, what the sentence says with
-  the roles of its two cubes swapped (the task names the cube of the five-cube layout as the
-  one to move).
+- ``swapped``: put: the base was put on the cube to move, what the sentence says with the
+  roles of its two cubes swapped (``put yellow on green``: green put on yellow; in ``put Y on
+  Y`` the base ``Y2`` put on ``Y``, the task naming the cube of the five-cube layout as the one
+  to move).
 """
 
 from dataclasses import dataclass

@@ -28,6 +28,8 @@ How compositional the space is:
 - additive fit ``PB ~ V[verb] + N[noun]`` by least squares on the learned PBs: ``r2`` (share of
   the PBs' variance around their mean it explains) beside ``r2_chance``, its expected value for
   PBs without any structure (i.i.d. noise: (rank - 1) / (n - 1) of the one-hot design);
+- ``noun_in_verb_span`` (``model/compose.py``): how much of each noun's contrast lies in the
+  span of the verbs' contrasts (0: a layer can read the noun whatever the verb);
 - leave-one-out: each learned PB predicted by the fit to the other learned sentences; ``share``
   = how often the prediction is nearest its own PB among all learned PBs (chance 1 / n);
 - each held-out sentence: the distance of its inferred PB to its additive prediction relative
@@ -52,7 +54,7 @@ from fep_language_robot.core.atomic import atomic_path
 from fep_language_robot.core.language import SentenceError, Task, decode, encode, parse
 from fep_language_robot.evaluate import observe_start
 from fep_language_robot.inference import Planner, default_checkpoint
-from fep_language_robot.model.compose import additive_fit
+from fep_language_robot.model.compose import additive_fit, noun_in_verb_span
 from fep_language_robot.splits import GROUPS, make_split
 from fep_sim_bridge.sim import ArmSim
 
@@ -304,6 +306,7 @@ def analyse(checkpoint=None, out=DEFAULT_OUT, kernel=DEFAULT_KERNEL, gamma=None,
     inferred = inferred_pbs(planner, heldout, int(scenes), int(seed), grid, log)
     fit = additive_fit(learned_pbs, learned, verbs, nouns)
     loo = leave_one_out(learned_pbs, learned, verbs, nouns)
+    overlap = noun_in_verb_span(learned_pbs, learned, verbs, nouns)
     rows = heldout_scores(inferred, heldout, fit, cells, learned_pbs, learned)
     for row, d in zip(rows, decode_pbs(planner.model, inferred)):
         row.update(decoded=d, decodes=d == row['sentence'])
@@ -331,7 +334,8 @@ def analyse(checkpoint=None, out=DEFAULT_OUT, kernel=DEFAULT_KERNEL, gamma=None,
         'heldout': rows,
         'median_learned_distance': _r(median_distance(learned_pbs)),
         'additive': {'r2': _r(fit['r2']), 'r2_chance': _r(fit['r2_chance']),
-                     'loo': {k: _r(v) for k, v in loo.items()}},
+                     'loo': {k: _r(v) for k, v in loo.items()},
+                     'noun_in_verb_span': {k: _r(v) for k, v in overlap.items()}},
         'learned_decode_share': _r(np.mean([d == t.sentence
                                             for d, t in zip(learned_decoded, learned)])),
         'heldout_summary': {
@@ -468,6 +472,8 @@ def format_report(r):
         f'(chance for unstructured PBs {a["r2_chance"]:.3f})',
         f'  leave-one-out: {loo["hits"]}/{loo["predictable"]} learned PBs predicted nearest '
         f'their own (chance {loo["chance"]:.3f}), predictive R^2 {loo["r2"]:.3f}',
+        '  noun parts inside the verb parts\' span (0: readable whatever the verb): '
+        + ', '.join(f'{n} {v:.2f}' for n, v in a['noun_in_verb_span'].items()),
         f'  learned PBs decoding their sentence: {r["learned_decode_share"]:.3f}; median '
         f'distance between two learned PBs {r["median_learned_distance"]:.3f}',
     ]

@@ -135,7 +135,8 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
     model = Model(cfg).to(device)
     groups = sentence_groups(data.sentences).to(device)
     table = {k: v.to(device) for k, v in init_table(cfg, len(data), seed, groups).items()}
-    basis = additive_basis(data.sentences, device) if cfg.pb_additive else None
+    basis = (additive_basis(data.sentences, device, cfg.pb_noun_dims) if cfg.pb_additive
+             else None)
     if basis is not None:
         project_pb(table, basis)
     optimizer, table_opt = make_optimizers(cfg, model, table)

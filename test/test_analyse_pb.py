@@ -15,7 +15,7 @@ import torch
 
 from fep_language_robot.analyse import (cells_of, heldout_scores, kernel_pca,
                                         leave_one_out)
-from fep_language_robot.model.compose import additive_fit
+from fep_language_robot.model.compose import additive_fit, noun_in_verb_span
 from fep_language_robot.checkpoint import atomic_save, make_checkpoint
 from fep_language_robot.cli import main
 from fep_language_robot.core.language import Task, encode
@@ -108,6 +108,24 @@ def test_compositional_pb_space_is_told_from_an_unstructured_one(tmp_path, capsy
     rc, out, _ = run_cli(['analyse', 'pb', '--checkpoint', str(tmp_path / 'random.pt'),
                           '--out', '', '--scenes', '1'], capsys)
     assert rc == 0 and 'compositionality = ' in out and 'leave-one-out' in out
+    assert "noun parts inside the verb parts' span" in out
+    assert set(comp['additive']['noun_in_verb_span']) == set(SPLIT.nouns[1:])
+
+
+def test_noun_in_verb_span_tells_separate_parts_from_shared_ones():
+    """Verb and noun on separate dims: 0; in 4 dims 7 verb contrasts span them all: 1."""
+    rng = np.random.default_rng(1)
+    verbs, nouns, tasks = SPLIT.verbs, SPLIT.nouns, SPLIT.train
+    v, n = rng.normal(size=(len(verbs), 10)), rng.normal(size=(len(nouns), 6))
+    blocks = np.stack([np.concatenate([v[verbs.index(t.verb)], n[nouns.index(t.noun)]])
+                       for t in tasks])
+    apart = noun_in_verb_span(blocks, tasks, verbs, nouns)
+    assert set(apart) == set(nouns[1:]) and max(apart.values()) < 1e-6
+    shared = noun_in_verb_span(pb_rows(tasks, True, 4), tasks, verbs, nouns)
+    assert min(shared.values()) > 1 - 1e-6
+    # 16 shared dims: random parts overlap partly (7 + 4 directions of 16)
+    mixed = noun_in_verb_span(pb_rows(tasks, True, 16), tasks, verbs, nouns)
+    assert 0.2 < np.mean(list(mixed.values())) < 0.95
 
 
 def test_heldout_ranks_and_kernel_pca():

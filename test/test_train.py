@@ -17,7 +17,8 @@ from fep_language_robot.model.config import ConfigError, load_config, resume_con
 from fep_language_robot.model.network import Model
 from fep_language_robot.train import read_resume, train
 from fep_language_robot.training.checks import TrainError, check_data
-from fep_language_robot.training.table import init_table, sentence_groups
+from fep_language_robot.training.table import (additive_basis, init_table, project_pb,
+                                               sentence_groups)
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / 'bags' / 'sample'
@@ -415,6 +416,38 @@ def test_additive_pbs_stay_a_verb_part_plus_a_noun_part(tmp_path):
     train(big, cfg0, str(tmp_path / 'free'), epochs=2, progress=False)
     pb0 = read_checkpoint(str(tmp_path / 'free'))['table']['pb'][:4]
     assert not torch.allclose(pb0[2] - pb0[0], pb0[3] - pb0[1], atol=1e-2)
+    # pb_noun_dims 2: the first two dims carry the verb alone, the last two the noun alone
+    cfg2 = load_config('cpu', dict(TINY, pb_additive=True, pb_noun_dims=2, pb_init_std=1.0,
+                                   batch_size=2))
+    train(big, cfg2, str(tmp_path / 'blocks'), epochs=2, progress=False)
+    pb2 = read_checkpoint(str(tmp_path / 'blocks'))['table']['pb'][:4]  # gr, gb, mr, mb
+    assert torch.allclose(pb2[0, :2], pb2[1, :2], atol=1e-5)          # grasp
+    assert torch.allclose(pb2[2, :2], pb2[3, :2], atol=1e-5)          # move left
+    assert torch.allclose(pb2[0, 2:], pb2[2, 2:], atol=1e-5)          # red
+    assert torch.allclose(pb2[1, 2:], pb2[3, 2:], atol=1e-5)          # blue
+    assert (pb2[0] - pb2[3]).abs().min() > 1e-3                      # and they differ
+
+
+def test_pb_blocks_are_the_nearest_word_wise_pbs():
+    """project_pb with noun dims: each block the mean of its word's rows; idempotent."""
+    sentences = ['grasp red .', 'grasp blue .', 'move red left .', 'move blue left .',
+                 'grasp red .', 'move red left .']
+    basis = additive_basis(sentences, noun_dims=2)
+    table = {'pb': torch.randn(6, 5, generator=torch.Generator().manual_seed(0))}
+    before = table['pb'].clone()
+    project_pb(table, basis)
+    pb = table['pb']
+    grasp = before[[0, 1, 4], :3].mean(0)
+    assert torch.allclose(pb[[0, 1, 4], :3], grasp.expand(3, 3), atol=1e-5)
+    blue = before[[1, 3], 3:].mean(0)
+    assert torch.allclose(pb[[1, 3], 3:], blue.expand(2, 2), atol=1e-5)
+    again = {'pb': pb.clone()}
+    project_pb(again, basis)
+    assert torch.allclose(again['pb'], pb, atol=1e-5)
+    with pytest.raises(ConfigError, match='pb_noun_dims 4 needs pb_additive'):
+        load_config('cpu', {'pb_dim': 4, 'pb_noun_dims': 4})
+    with pytest.raises(ConfigError, match='pb_noun_dims 2 needs pb_additive'):
+        load_config('cpu', {'pb_additive': False, 'pb_noun_dims': 2})
 
 
 @pytest.mark.timeout(120)

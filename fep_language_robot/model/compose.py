@@ -61,3 +61,26 @@ def additive_fit(pbs, tasks, verbs, nouns):
     return {'r2': 1.0 - res / tot if tot > 0 else 1.0,
             'r2_chance': (rank - 1) / (n - 1) if n > 1 else 1.0,
             'predict': predict, 'estimable': estimable}
+
+
+def noun_in_verb_span(pbs, tasks, verbs, nouns):
+    """Return how much of each noun contrast lies in the span of the verb contrasts, 0 to 1.
+
+    The parts of the least-squares fit ``V[verb] + N[noun]``: for each noun but the first that
+    the tasks hold, the length share of ``N[noun] - N[first]`` inside the span of the fitted
+    ``V[verb] - V[first verb]``.  0: the noun can be read from a PB whatever its verb (the
+    two lie on separate directions, as with ``pb_noun_dims``); near 1: a noun's change looks
+    like a change of verb.  A dict noun -> share.
+    """
+    y = np.asarray(pbs, dtype=np.float64)
+    coef = np.linalg.lstsq(design(tasks, verbs, nouns), y, rcond=None)[0]
+    vs = [i for i, v in enumerate(verbs) if any(t.verb == v for t in tasks)]
+    ns = [j for j, n in enumerate(nouns) if any(t.noun == n for t in tasks)]
+    v_part, n_part = coef[:len(verbs)][vs], coef[len(verbs):][ns]
+    _, s, vt = np.linalg.svd(v_part[1:] - v_part[0], full_matrices=False)
+    span = vt[s > 1e-6 * max(s.max(initial=0.0), 1e-12)]
+    shares = {}
+    for j, d in zip(ns[1:], n_part[1:] - n_part[0]):
+        norm = np.linalg.norm(d)
+        shares[nouns[j]] = float(np.linalg.norm(span @ d) / norm) if norm > 0 else 0.0
+    return shares

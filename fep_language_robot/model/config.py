@@ -86,6 +86,11 @@ class Config:
     # projected onto that structure after every update (training/table.py), so that a sentence
     # never learned has the PB its words give, and the layers learn from additive PBs only.
     pb_additive: bool = False
+    # pb_noun_dims: with pb_additive, k > 0 keeps the verb and the noun on separate dims, PB =
+    # [V[verb], N[noun]] with the noun on the last k (training/table.py): additive PBs of 10
+    # dims cannot hold 8 verb parts and 5 noun parts apart (12 directions), and the shipped
+    # model's noun contrasts lie 77-95 % inside its verb parts' span.  0: both on every dim.
+    pb_noun_dims: int = 0
     # keypoints: each proprioceptive layer also reads the soft-argmax (x, y) of every channel of
     # its visual layer (model/keypoints.py), a smooth code of where things are.
     keypoints: bool = False
@@ -247,6 +252,9 @@ class Config:
             raise ConfigError(f'lr_min_ratio must be in [0, 1], got {self.lr_min_ratio}')
         if self.keypoints_only and not self.keypoints:
             raise ConfigError('keypoints_only needs keypoints: true')
+        if self.pb_noun_dims and not (self.pb_additive and self.pb_noun_dims < self.pb_dim):
+            raise ConfigError(f'pb_noun_dims {self.pb_noun_dims} needs pb_additive: true and '
+                              f'fewer dims than pb_dim ({self.pb_dim}), one left for the verb')
         if self.scene_fixed and not self.scene_keypoints:
             raise ConfigError('scene_fixed needs scene_keypoints > 0')
         if self.T < 2:
@@ -288,7 +296,7 @@ RANGES = [(k, 0, True) for k in (
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs', 'T_epochs',
         'verbs_epochs', 'demos_start', 'demos_epochs',
-        'lr_warmup_epochs', 'scene_keypoints')] + [
+        'lr_warmup_epochs', 'scene_keypoints', 'pb_noun_dims')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False),
     ('lr_decay_start', -1, False)]
 

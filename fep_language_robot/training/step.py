@@ -33,7 +33,7 @@ class TrainState:
     words: torch.Tensor
     seed: int = 0
     groups: torch.Tensor = None
-    pb_basis: tuple = None
+    pb_basis: list = None
     rank: int = 0
     world: int = 1
 

@@ -27,22 +27,32 @@ def init_table(cfg, n, seed, groups=None):
             'pb': pb}
 
 
-def additive_basis(sentences, device='cpu'):
-    """Return (X, X+) for ``cfg.pb_additive``: the verb-noun design of every sequence, its pinv.
+def additive_basis(sentences, device='cpu', noun_dims=0):
+    """Return the projection of ``cfg.pb_additive``: a list of (dims, X, X+) blocks of the PB.
 
-    ``X @ (X+ @ pb)`` is the least-squares fit of PB = V[verb] + N[noun] to the table's PBs
-    (``model/compose.py``): the nearest PBs that have the word-wise structure.
+    ``X @ (X+ @ pb[:, dims])`` is the least-squares fit of the word-wise structure to those
+    dims of the table's PBs (``model/compose.py``): the nearest PBs that have it.  With
+    ``noun_dims`` 0 one block, PB = V[verb] + N[noun] on every dim; with ``noun_dims`` k
+    (``cfg.pb_noun_dims``) two, PB = [V[verb], N[noun]]: the verb on all dims but the last k,
+    the noun alone on those.
     """
     x = torch.as_tensor(design([parse(s) for s in sentences], list(VERBS), list(NOUNS)),
                         dtype=torch.float64)
-    return x.float().to(device), torch.linalg.pinv(x).float().to(device)
+    if noun_dims:
+        blocks = [(slice(0, -noun_dims), x[:, :len(VERBS)]),
+                  (slice(-noun_dims, None), x[:, len(VERBS):])]
+    else:
+        blocks = [(slice(None), x)]
+    return [(dims, b.float().to(device), torch.linalg.pinv(b).float().to(device))
+            for dims, b in blocks]
 
 
 @torch.no_grad()
 def project_pb(table, basis):
-    """Replace the table's PBs by their additive fit (``additive_basis``), in place."""
-    x, x_pinv = basis
-    table['pb'].copy_(x @ (x_pinv @ table['pb']))
+    """Replace the table's PBs by their word-wise fit (``additive_basis``), in place."""
+    pb = table['pb']
+    for dims, x, x_pinv in basis:
+        pb[:, dims] = x @ (x_pinv @ pb[:, dims])
 
 
 def sentence_groups(sentences):

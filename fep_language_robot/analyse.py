@@ -28,8 +28,9 @@ How compositional the space is:
 - additive fit ``PB ~ V[verb] + N[noun]`` by least squares on the learned PBs: ``r2`` (share of
   the PBs' variance around their mean it explains) beside ``r2_chance``, its expected value for
   PBs without any structure (i.i.d. noise: (rank - 1) / (n - 1) of the one-hot design);
-- ``noun_in_verb_span`` (``model/compose.py``): how much of each noun's contrast lies in the
-  span of the verbs' contrasts (0: a layer can read the noun whatever the verb);
+- ``noun_in_verb_span`` (``model/compose.py``): how much of each noun's part lies in the
+  span of the verbs' parts, beside its value for random parts (0: the noun is on directions
+  no verb uses);
 - leave-one-out: each learned PB predicted by the fit to the other learned sentences; ``share``
   = how often the prediction is nearest its own PB among all learned PBs (chance 1 / n);
 - each held-out sentence: the distance of its inferred PB to its additive prediction relative
@@ -125,7 +126,7 @@ def kernel_pca(x, kernel=DEFAULT_KERNEL, gamma=None, components=2):
             'gamma': None if kernel == 'linear' else float(gamma), 'transform': transform}
 
 
-def leave_one_out(pbs, tasks, verbs, nouns):
+def leave_one_out(pbs, tasks, verbs, nouns, noun_dims=0):
     """Predict each learned PB from the fit to the others; return a dict.
 
     Keys: ``hits`` (predictions nearest their own PB among all learned PBs), ``predictable``
@@ -138,7 +139,7 @@ def leave_one_out(pbs, tasks, verbs, nouns):
     ranks, err, tot = [], 0.0, 0.0
     for i in range(n):
         rest = [j for j in range(n) if j != i]
-        fit = additive_fit(y[rest], [tasks[j] for j in rest], verbs, nouns)
+        fit = additive_fit(y[rest], [tasks[j] for j in rest], verbs, nouns, noun_dims)
         pred = fit['predict']([tasks[i]])[0]
         if np.isnan(pred).any():
             ranks.append(None)
@@ -304,9 +305,10 @@ def analyse(checkpoint=None, out=DEFAULT_OUT, kernel=DEFAULT_KERNEL, gamma=None,
     learned_pbs = np.stack([planner.trained_pb[t.sentence].double().cpu().numpy()
                             for t in learned])
     inferred = inferred_pbs(planner, heldout, int(scenes), int(seed), grid, log)
-    fit = additive_fit(learned_pbs, learned, verbs, nouns)
-    loo = leave_one_out(learned_pbs, learned, verbs, nouns)
-    overlap = noun_in_verb_span(learned_pbs, learned, verbs, nouns)
+    noun_dims = planner.cfg.pb_noun_dims
+    fit = additive_fit(learned_pbs, learned, verbs, nouns, noun_dims)
+    loo = leave_one_out(learned_pbs, learned, verbs, nouns, noun_dims)
+    overlap, overlap_chance = noun_in_verb_span(fit, learned, verbs, nouns)
     rows = heldout_scores(inferred, heldout, fit, cells, learned_pbs, learned)
     for row, d in zip(rows, decode_pbs(planner.model, inferred)):
         row.update(decoded=d, decodes=d == row['sentence'])
@@ -335,7 +337,8 @@ def analyse(checkpoint=None, out=DEFAULT_OUT, kernel=DEFAULT_KERNEL, gamma=None,
         'median_learned_distance': _r(median_distance(learned_pbs)),
         'additive': {'r2': _r(fit['r2']), 'r2_chance': _r(fit['r2_chance']),
                      'loo': {k: _r(v) for k, v in loo.items()},
-                     'noun_in_verb_span': {k: _r(v) for k, v in overlap.items()}},
+                     'noun_in_verb_span': {k: _r(v) for k, v in overlap.items()},
+                     'noun_in_verb_span_chance': _r(overlap_chance)},
         'learned_decode_share': _r(np.mean([d == t.sentence
                                             for d, t in zip(learned_decoded, learned)])),
         'heldout_summary': {
@@ -472,8 +475,10 @@ def format_report(r):
         f'(chance for unstructured PBs {a["r2_chance"]:.3f})',
         f'  leave-one-out: {loo["hits"]}/{loo["predictable"]} learned PBs predicted nearest '
         f'their own (chance {loo["chance"]:.3f}), predictive R^2 {loo["r2"]:.3f}',
-        '  noun parts inside the verb parts\' span (0: readable whatever the verb): '
-        + ', '.join(f'{n} {v:.2f}' for n, v in a['noun_in_verb_span'].items()),
+        '  noun parts inside the verb parts\' span: '
+        + (', '.join(f'{n} {v:.2f}' for n, v in a['noun_in_verb_span'].items()) or '-')
+        + f' (random parts: about {a["noun_in_verb_span_chance"]:.2f}; 0: on directions no '
+        'verb uses)',
         f'  learned PBs decoding their sentence: {r["learned_decode_share"]:.3f}; median '
         f'distance between two learned PBs {r["median_learned_distance"]:.3f}',
     ]

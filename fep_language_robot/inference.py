@@ -230,7 +230,7 @@ class _Inference:
         self.sentences = tuple(sentences)       # the sentences it was trained on
         self.table = table                      # the training table (A, PB rows), if any
         self.trained_pb = _sentence_means(table, sentences, self.device)
-        self.composed = _composer(self.trained_pb)
+        self.composed = _composer(self.trained_pb, self.cfg.pb_noun_dims)
         self.joint_names = tuple(JOINT_NAMES)
         self.T = int(self.cfg.T)
         self.image_size = int(self.cfg.image_size)
@@ -394,8 +394,10 @@ def _sentence_means(table, sentences, device):
     return {s: pbs[idx].mean(0).to(device) for s, idx in rows.items()}
 
 
-def _composer(trained_pb):
+def _composer(trained_pb, noun_dims=0):
     """Return ``task -> PB`` (tensor) of ``V[verb] + N[noun]`` fitted to ``trained_pb``.
+
+    ``noun_dims``: the checkpoint's ``pb_noun_dims`` (the blocks' structure, ``additive_fit``).
 
     None for a task whose verb and noun the trained sentences do not determine (or with fewer
     than two trained sentences).
@@ -406,7 +408,7 @@ def _composer(trained_pb):
     verbs = sorted({t.verb for t in tasks})
     nouns = sorted({t.noun for t in tasks})
     pbs = torch.stack(list(trained_pb.values()))
-    fit = additive_fit(pbs.cpu().double().numpy(), tasks, verbs, nouns)
+    fit = additive_fit(pbs.cpu().double().numpy(), tasks, verbs, nouns, noun_dims)
     cache = {}
 
     def composed(task):

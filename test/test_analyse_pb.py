@@ -16,6 +16,7 @@ import torch
 from fep_language_robot.analyse import (cells_of, heldout_scores, kernel_pca,
                                         leave_one_out)
 from fep_language_robot.model.compose import additive_fit, noun_in_verb_span
+from fep_language_robot.inference import _composer
 from fep_language_robot.checkpoint import atomic_save, make_checkpoint
 from fep_language_robot.cli import main
 from fep_language_robot.core.language import Task, encode
@@ -109,23 +110,53 @@ def test_compositional_pb_space_is_told_from_an_unstructured_one(tmp_path, capsy
                           '--out', '', '--scenes', '1'], capsys)
     assert rc == 0 and 'compositionality = ' in out and 'leave-one-out' in out
     assert "noun parts inside the verb parts' span" in out
-    assert set(comp['additive']['noun_in_verb_span']) == set(SPLIT.nouns[1:])
+    assert set(comp['additive']['noun_in_verb_span']) == set(SPLIT.nouns)
+
+
+def blocks(tasks, verbs, nouns, seed=1):
+    """Return PB = [V[verb] (10 dims), N[noun] (6 dims)] of random parts, one per task."""
+    rng = np.random.default_rng(seed)
+    v, n = rng.normal(size=(len(verbs), 10)), rng.normal(size=(len(nouns), 6))
+    return np.stack([np.concatenate([v[verbs.index(t.verb)], n[nouns.index(t.noun)]])
+                     for t in tasks])
 
 
 def test_noun_in_verb_span_tells_separate_parts_from_shared_ones():
     """Verb and noun on separate dims: 0; in 4 dims 7 verb contrasts span them all: 1."""
-    rng = np.random.default_rng(1)
-    verbs, nouns, tasks = SPLIT.verbs, SPLIT.nouns, SPLIT.train
-    v, n = rng.normal(size=(len(verbs), 10)), rng.normal(size=(len(nouns), 6))
-    blocks = np.stack([np.concatenate([v[verbs.index(t.verb)], n[nouns.index(t.noun)]])
-                       for t in tasks])
-    apart = noun_in_verb_span(blocks, tasks, verbs, nouns)
-    assert set(apart) == set(nouns[1:]) and max(apart.values()) < 1e-6
-    shared = noun_in_verb_span(pb_rows(tasks, True, 4), tasks, verbs, nouns)
-    assert min(shared.values()) > 1 - 1e-6
-    # 16 shared dims: random parts overlap partly (7 + 4 directions of 16)
-    mixed = noun_in_verb_span(pb_rows(tasks, True, 16), tasks, verbs, nouns)
+    verbs, nouns, tasks = list(SPLIT.verbs), list(SPLIT.nouns), SPLIT.train
+
+    def span(pbs, noun_dims=0):
+        return noun_in_verb_span(additive_fit(pbs, tasks, verbs, nouns, noun_dims), tasks,
+                                 verbs, nouns)
+    apart, chance = span(blocks(tasks, verbs, nouns))
+    assert set(apart) == set(nouns) and max(apart.values()) < 1e-6
+    assert 0.6 < chance < 0.7             # sqrt(7 / 16)
+    assert max(span(blocks(tasks, verbs, nouns), noun_dims=6)[0].values()) < 1e-6
+    shared, chance = span(pb_rows(tasks, True, 4))
+    assert min(shared.values()) > 1 - 1e-6 and chance > 1 - 1e-6
+    # 16 shared dims: random parts overlap partly (7 + 4 directions of 16), near chance
+    mixed, chance = span(pb_rows(tasks, True, 16))
     assert 0.2 < np.mean(list(mixed.values())) < 0.95
+    # Parts that are not tied by any trained cell are left out, not measured at random:
+    # C3's 6 cells fall into unconnected parts; with blocks the measure stays 0.
+    c3 = make_split('C3', 0)
+    part, _ = noun_in_verb_span(additive_fit(blocks(c3.train, verbs, nouns), c3.train, verbs,
+                                             nouns), c3.train, verbs, nouns)
+    assert max(part.values(), default=0.0) < 1e-6
+
+
+def test_blocks_compose_every_cell_of_a_trained_verb_and_noun():
+    """pb_noun_dims: any trained verb and noun fix a PB, linked by trained cells or not."""
+    c3 = make_split('C3', 0)
+    verbs, nouns = list(c3.verbs), list(c3.nouns)
+    pbs = blocks(c3.train + c3.test, verbs, nouns)
+    trained = {t.sentence: torch.as_tensor(p) for t, p in zip(c3.train, pbs)}
+    plain, split = _composer(trained), _composer(trained, noun_dims=6)
+    got = [split(t) for t in c3.test]
+    assert all(g is not None for g in got)
+    for g, want in zip(got, pbs[len(c3.train):]):
+        assert torch.allclose(g, torch.as_tensor(want), atol=1e-6)
+    assert sum(plain(t) is None for t in c3.test) > 0    # the sums need linked cells
 
 
 def test_heldout_ranks_and_kernel_pca():

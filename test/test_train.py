@@ -400,11 +400,13 @@ def test_one_pb_per_sentence_stays_tied_and_apart(tmp_path):
     assert got == {0: 3.0, 2: 3.0, 4: 3.0, 1: 5.0}
 
 
+FOUR_CELLS = ('grasp red .', 'grasp blue .', 'move red left .', 'move blue left .')
+
+
 @pytest.mark.timeout(120)
 def test_additive_pbs_stay_a_verb_part_plus_a_noun_part(tmp_path):
     """pb_additive: the trained PBs stay V[verb] + N[noun] (a constraint on a 2 x 2 grid)."""
-    big = make_data(8, 5, seed=4, sentences=('grasp red .', 'grasp blue .', 'move red left .',
-                                             'move blue left .'))
+    big = make_data(8, 5, seed=4, sentences=FOUR_CELLS)
     cfg = load_config('cpu', dict(TINY, pb_additive=True, pb_init_std=1.0, batch_size=2))
     train(big, cfg, str(tmp_path / 'four'), epochs=2, progress=False)
     pb = read_checkpoint(str(tmp_path / 'four'))['table']['pb'][:4]
@@ -416,7 +418,12 @@ def test_additive_pbs_stay_a_verb_part_plus_a_noun_part(tmp_path):
     train(big, cfg0, str(tmp_path / 'free'), epochs=2, progress=False)
     pb0 = read_checkpoint(str(tmp_path / 'free'))['table']['pb'][:4]
     assert not torch.allclose(pb0[2] - pb0[0], pb0[3] - pb0[1], atol=1e-2)
-    # pb_noun_dims 2: the first two dims carry the verb alone, the last two the noun alone
+
+
+@pytest.mark.timeout(120)
+def test_pb_noun_dims_keep_the_verb_and_the_noun_on_their_own_dims(tmp_path):
+    """pb_noun_dims 2: the first two dims carry the verb alone, the last two the noun alone."""
+    big = make_data(8, 5, seed=4, sentences=FOUR_CELLS)
     cfg2 = load_config('cpu', dict(TINY, pb_additive=True, pb_noun_dims=2, pb_init_std=1.0,
                                    batch_size=2))
     train(big, cfg2, str(tmp_path / 'blocks'), epochs=2, progress=False)
@@ -444,8 +451,8 @@ def test_pb_blocks_are_the_nearest_word_wise_pbs():
     again = {'pb': pb.clone()}
     project_pb(again, basis)
     assert torch.allclose(again['pb'], pb, atol=1e-5)
-    with pytest.raises(ConfigError, match='pb_noun_dims 4 needs pb_additive'):
-        load_config('cpu', {'pb_dim': 4, 'pb_noun_dims': 4})
+    with pytest.raises(ConfigError, match='fewer dims than pb_dim'):
+        load_config('cpu', {'pb_additive': True, 'pb_dim': 4, 'pb_noun_dims': 4})
     with pytest.raises(ConfigError, match='pb_noun_dims 2 needs pb_additive'):
         load_config('cpu', {'pb_additive': False, 'pb_noun_dims': 2})
 

@@ -20,11 +20,12 @@ def design(tasks, verbs, nouns):
     return x
 
 
-def _estimable(tasks, verbs, nouns):
-    """Return a function (verb, noun) -> whether V[verb] + N[noun] is fixed by ``tasks``.
+def _components(tasks):
+    """Return a function word -> its connected part of the bipartite graph of ``tasks``.
 
-    In a two-way additive model it is when verb and noun lie in one connected part of the
-    bipartite graph of the fitted cells (any verb joined to any noun it was fitted with).
+    A verb (``('v', verb)``) and a noun (``('n', noun)``) are joined by every task that has
+    both; in a two-way additive model ``V[verb] + N[noun]`` is fixed by ``tasks`` when the
+    two lie in one part, and contrasts between two verbs (or nouns) when they do.
     """
     parent = {}
 
@@ -34,24 +35,40 @@ def _estimable(tasks, verbs, nouns):
         return a
     for t in tasks:
         parent[root(('v', t.verb))] = root(('n', t.noun))
-    seen = {('v', t.verb) for t in tasks} | {('n', t.noun) for t in tasks}
-    return lambda verb, noun: (('v', verb) in seen and ('n', noun) in seen
-                               and root(('v', verb)) == root(('n', noun)))
+    return root
 
 
-def additive_fit(pbs, tasks, verbs, nouns):
+def additive_fit(pbs, tasks, verbs, nouns, noun_dims=0):
     """Fit ``PB ~ V[verb] + N[noun]`` by least squares; return a dict.
 
-    Keys: ``r2`` (1 - residual / total sum of squares around the mean PB), ``r2_chance`` (its
-    expected value for i.i.d. noise), ``predict(tasks)`` (the fitted sums; NaN rows for cells
-    the fit does not determine) and ``estimable(verb, noun)``.
+    ``noun_dims`` k > 0 (``cfg.pb_noun_dims``): the blocks' structure, PB = [V[verb], N[noun]],
+    the verb fitted on all dims but the last k and the noun on those.  Keys: ``r2`` (1 -
+    residual / total sum of squares around the mean PB), ``r2_chance`` (its expected value for
+    i.i.d. noise), ``predict(tasks)`` (the fitted sums; NaN rows for cells the fit does not
+    determine), ``estimable(verb, noun)``, ``parts`` (V (verbs, D), N (nouns, D); zero rows for
+    words the tasks lack) and ``component(word)`` (``_components``).
     """
     y = np.asarray(pbs, dtype=np.float64)
     x = design(tasks, verbs, nouns)
-    coef, _, rank, _ = np.linalg.lstsq(x, y, rcond=None)
+    nv, dim = len(verbs), y.shape[1]
+    v_part, n_part = np.zeros((nv, dim)), np.zeros((len(nouns), dim))
+    if noun_dims:
+        v_part[:, :-noun_dims] = np.linalg.lstsq(x[:, :nv], y[:, :-noun_dims], rcond=None)[0]
+        n_part[:, -noun_dims:] = np.linalg.lstsq(x[:, nv:], y[:, -noun_dims:], rcond=None)[0]
+    else:
+        coef = np.linalg.lstsq(x, y, rcond=None)[0]
+        v_part, n_part = coef[:nv], coef[nv:]
+    coef = np.concatenate([v_part, n_part])
+    rank = np.linalg.matrix_rank(x)
     res = float(((y - x @ coef) ** 2).sum())
     tot = float(((y - y.mean(0)) ** 2).sum())
-    estimable = _estimable(tasks, verbs, nouns)
+    root = _components(tasks)
+    seen = {('v', t.verb) for t in tasks} | {('n', t.noun) for t in tasks}
+
+    def estimable(verb, noun):
+        if ('v', verb) not in seen or ('n', noun) not in seen:
+            return False
+        return bool(noun_dims) or root(('v', verb)) == root(('n', noun))
 
     def predict(cells):
         out = design(cells, verbs, nouns) @ coef
@@ -60,27 +77,39 @@ def additive_fit(pbs, tasks, verbs, nouns):
     n = len(y)
     return {'r2': 1.0 - res / tot if tot > 0 else 1.0,
             'r2_chance': (rank - 1) / (n - 1) if n > 1 else 1.0,
-            'predict': predict, 'estimable': estimable}
+            'predict': predict, 'estimable': estimable, 'parts': (v_part, n_part),
+            'component': root}
 
 
-def noun_in_verb_span(pbs, tasks, verbs, nouns):
-    """Return how much of each noun contrast lies in the span of the verb contrasts, 0 to 1.
+def noun_in_verb_span(fit, tasks, verbs, nouns):
+    """Return how much of each noun's part lies in the span of the verbs' parts, and chance.
 
-    The parts of the least-squares fit ``V[verb] + N[noun]``: for each noun but the first that
-    the tasks hold, the length share of ``N[noun] - N[first]`` inside the span of the fitted
-    ``V[verb] - V[first verb]``.  0: the noun can be read from a PB whatever its verb (the
-    two lie on separate directions, as with ``pb_noun_dims``); near 1: a noun's change looks
-    like a change of verb.  A dict noun -> share.
+    On the parts of ``additive_fit`` (``fit``), within the largest connected part of the
+    trained cells (outside it the contrasts are not fixed by the data): each noun's centred
+    part ``N[noun] - mean N`` against the span of the centred verb parts, as the share of its
+    length inside that span.  0: the noun is on directions no verb uses (as with
+    ``pb_noun_dims``); 1: every change of noun is one a change of verb makes too.  Returns
+    ``(shares, chance)``: a dict noun -> share, and ``sqrt(r / D)`` (about the share of a
+    random direction in the D-dim PB inside a span of rank r).
     """
-    y = np.asarray(pbs, dtype=np.float64)
-    coef = np.linalg.lstsq(design(tasks, verbs, nouns), y, rcond=None)[0]
-    vs = [i for i, v in enumerate(verbs) if any(t.verb == v for t in tasks)]
-    ns = [j for j, n in enumerate(nouns) if any(t.noun == n for t in tasks)]
-    v_part, n_part = coef[:len(verbs)][vs], coef[len(verbs):][ns]
-    _, s, vt = np.linalg.svd(v_part[1:] - v_part[0], full_matrices=False)
-    span = vt[s > 1e-6 * max(s.max(initial=0.0), 1e-12)]
+    v_part, n_part = fit['parts']
+    root = fit['component']
+    sizes = {}
+    for t in tasks:
+        sizes[root(('n', t.noun))] = sizes.get(root(('n', t.noun)), 0) + 1
+    if not sizes:
+        return {}, 0.0
+    main = max(sizes, key=sizes.get)
+    vs = [i for i, v in enumerate(verbs) if any(t.verb == v for t in tasks)
+          and root(('v', v)) == main]
+    ns = [j for j, n in enumerate(nouns) if any(t.noun == n for t in tasks)
+          and root(('n', n)) == main]
+    scale = max(np.abs(v_part).max(initial=0.0), np.abs(n_part).max(initial=0.0), 1e-12)
+    _, s, vt = np.linalg.svd(v_part[vs] - v_part[vs].mean(0), full_matrices=False)
+    span = vt[s > 1e-6 * scale]
     shares = {}
-    for j, d in zip(ns[1:], n_part[1:] - n_part[0]):
-        norm = np.linalg.norm(d)
-        shares[nouns[j]] = float(np.linalg.norm(span @ d) / norm) if norm > 0 else 0.0
-    return shares
+    if len(ns) > 1:
+        for j, d in zip(ns, n_part[ns] - n_part[ns].mean(0)):
+            norm = np.linalg.norm(d)
+            shares[nouns[j]] = float(np.linalg.norm(span @ d) / norm) if norm > 0 else 0.0
+    return shares, float(np.sqrt(len(span) / v_part.shape[1]))

@@ -88,8 +88,9 @@ class Config:
     pb_additive: bool = False
     # pb_noun_dims: with pb_additive, k > 0 keeps the verb and the noun on separate dims, PB =
     # [V[verb], N[noun]] with the noun on the last k (training/table.py): additive PBs of 10
-    # dims cannot hold 8 verb parts and 5 noun parts apart (12 directions), and the shipped
-    # model's noun contrasts lie 77-95 % inside its verb parts' span.  0: both on every dim.
+    # dims cannot hold A1's 8 verb parts and 5 noun parts apart (7 + 4 contrasts), and the
+    # shipped model's nouns lie in its verbs' span as far as random parts would
+    # (`fep analyse pb`, noun_in_verb_span).  0: both on every dim.
     pb_noun_dims: int = 0
     # keypoints: each proprioceptive layer also reads the soft-argmax (x, y) of every channel of
     # its visual layer (model/keypoints.py), a smooth code of where things are.

@@ -19,11 +19,12 @@ import re
 import zipfile
 
 import torch
+import torch.nn.functional as F
 
 from fep_language_robot.core.atomic import atomic_path
 from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.language import VOCAB
-from fep_language_robot.model.config import from_dict
+from fep_language_robot.model.config import ConfigError, from_dict, parse_overrides
 from fep_language_robot.model.network import Model
 
 FORMAT = 1
@@ -65,6 +66,84 @@ def export_checkpoint(src, dst):
     os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
     atomic_save(ckpt, dst)
     return dst
+
+
+FRAME_KEYS = ('image_size', 'glimpse_size')
+
+
+def _resample(maps, size, scale=1.0):
+    """Resample maps (N, C, S, S) to (N, C, size, size) over one field of view, times scale."""
+    same = maps.shape[-1] == size
+    out = maps if same else F.interpolate(maps, size=(size, size), mode='bilinear',
+                                          align_corners=False, antialias=size < maps.shape[-1])
+    return out * scale
+
+
+def _frame_maps(old, new):
+    """Return {weight name: function(tensor, power) -> tensor} for the weights sized by frames.
+
+    A ConvLSTM layer's vector map (gates x S x S, vec) gives each pixel of each gate its own
+    row: resampled over the map, unscaled.  The associative input's columns of the flattened top
+    maps (C x S x S) are summed over the map: resampled and scaled by the ratio of pixel counts,
+    so that a map of the same scene at the new size gives the same input.  ``power`` 2 is for
+    Adam's second moments (of the squared gradients).
+    """
+    fns = {}
+    sizes = [(old.glimpse_size // 2 ** (i + 1), new.glimpse_size // 2 ** (i + 1))
+             for i in range(len(old.vision_channels))]
+    for i, (ch, (s0, s1)) in enumerate(zip(old.vision_channels, sizes)):
+        def vec(w, power, g=4 * ch, s0=s0, s1=s1):        # (g s0 s0, d) -> (g s1 s1, d)
+            d = w.shape[1]
+            maps = w.reshape(g, s0, s0, d).permute(3, 0, 1, 2)
+            return _resample(maps, s1).permute(1, 2, 3, 0).reshape(g * s1 * s1, d)
+        fns[f'vision.layers.{i}.vec.weight'] = vec
+    (s0, s1), ch = sizes[-1], old.vision_channels[-1]
+    lead = old.d_dim + old.z_dim                           # columns [a, z | v_top | m_top]
+
+    def assoc(w, power):
+        out = w.shape[0]
+        top = w[:, lead:lead + ch * s0 * s0].reshape(out, ch, s0, s0)
+        top = _resample(top, s1, (s0 * s0 / (s1 * s1)) ** power).reshape(out, ch * s1 * s1)
+        return torch.cat([w[:, :lead], top, w[:, lead + ch * s0 * s0:]], 1)
+    fns['associative.input.weight'] = assoc
+    return fns
+
+
+def resize_frames(ckpt, overrides):
+    """Return a copy of checkpoint dict ``ckpt`` for frames of another size (``overrides``).
+
+    The switch of a resolution curriculum: a run trained on small frames goes on with larger
+    ones (``fep resize``, then ``--resume``).  Only ``image_size`` and ``glimpse_size`` change;
+    the weights whose shape depends on them (the vector-to-map products of the ConvLSTM layers
+    and the associative input's top-map columns) are resampled over the same field of view, with
+    their Adam moments, and everything else is kept (convolutions, PBs, the step count).
+    """
+    values = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
+    other = sorted(set(values) - set(FRAME_KEYS))
+    if other:
+        raise ConfigError(f'--set {", ".join(other)}: fep resize changes only '
+                          f'{" and ".join(FRAME_KEYS)}')
+    old = from_dict(ckpt['config'], where='the checkpoint')
+    new = from_dict({**ckpt['config'], **values}, where='the checkpoint + --set overrides')
+    fns = _frame_maps(old, new)
+    want = Model(new).state_dict()
+    unknown = [k for k, v in ckpt['model'].items()
+               if want[k].shape != v.shape and k not in fns]
+    if unknown:                            # a part sized by frames that this code does not know
+        raise CheckpointError(f'fep resize cannot resample {", ".join(unknown)}')
+    out = dict(ckpt, config=new.to_dict(), model=dict(ckpt['model']))
+    for k, fn in fns.items():
+        out['model'][k] = fn(ckpt['model'][k], 1)
+    if ckpt.get('optimizer'):
+        names = [n for n, _ in Model(old).named_parameters()]   # Adam's order of the weights
+        index = [i for g in ckpt['optimizer']['param_groups'] for i in g['params']]
+        state = dict(ckpt['optimizer']['state'])
+        for i, name in zip(index, names):
+            if name in fns and i in state:
+                state[i] = dict(state[i], exp_avg=fns[name](state[i]['exp_avg'], 1),
+                                exp_avg_sq=fns[name](state[i]['exp_avg_sq'], 2))
+        out['optimizer'] = dict(ckpt['optimizer'], state=state)
+    return out
 
 
 def read_checkpoint(path, device='cpu'):

@@ -128,6 +128,23 @@ def cmd_export(args):
         raise CliError(str(e))
 
 
+def cmd_resize(args):
+    """Write a checkpoint for frames of another size (the switch of a resolution curriculum)."""
+    from fep_language_robot.checkpoint import (CheckpointError, atomic_save, read_checkpoint,
+                                               resize_frames)
+    from fep_language_robot.model.config import ConfigError
+    try:
+        ckpt = resize_frames(read_checkpoint(args.checkpoint), args.set)
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        atomic_save(ckpt, args.out)
+    except (CheckpointError, ConfigError) as e:
+        raise CliError(str(e))
+    cfg = ckpt['config']
+    print(f'{args.out}: epoch {ckpt["epoch"]}, frames {cfg["image_size"]} x {cfg["image_size"]}, '
+          f'glimpse {cfg["glimpse_size"]}' + ('' if ckpt.get('optimizer') else
+                                              ' (no optimiser states: plans, cannot resume)'))
+
+
 def cmd_train(args):
     """Train the model on bags (see fep_language_robot.train)."""
     from fep_language_robot.train import run_from_cli
@@ -633,6 +650,20 @@ def build_parser():
     p.add_argument('checkpoint', help='checkpoint file or run folder')
     p.add_argument('out', help='output file, e.g. fep_language_robot/pretrained/checkpoint.pt')
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser('resize', help='a checkpoint for frames of another size',
+                       description='Write CHECKPOINT (a file or run folder) for frames of '
+                                   'another size to OUT: the switch of a resolution curriculum '
+                                   '(train on small frames, resize, go on with --resume on '
+                                   'the larger ones). The weights sized by the frames and their '
+                                   'Adam moments are resampled over the same field of view; '
+                                   'the rest is kept.')
+    p.add_argument('checkpoint', help='checkpoint file or run folder')
+    p.add_argument('out', help='output file, e.g. runs/b/run/last.pt (may be the input)')
+    p.add_argument('--set', action='append', required=True, metavar='KEY=VALUE',
+                   help='image_size=N and/or glimpse_size=N (e.g. --set image_size=64 '
+                        '--set glimpse_size=40)')
+    p.set_defaults(func=cmd_resize)
 
     p = sub.add_parser('analyse', help='analyses of a trained checkpoint',
                        description='Analyses of a trained checkpoint.')

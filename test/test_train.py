@@ -1,5 +1,6 @@
 """Training: learning on a tiny set, checkpoints and resume, bad input, CLI, DDP."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -11,7 +12,8 @@ import torch
 
 from model_synth import make_data
 
-from fep_language_robot.checkpoint import export_checkpoint, load_checkpoint, read_checkpoint
+from fep_language_robot.checkpoint import (export_checkpoint, load_checkpoint, read_checkpoint,
+                                           resize_frames)
 from fep_language_robot.core.language import parse
 from fep_language_robot.model.config import ConfigError, load_config, resume_config
 from fep_language_robot.model.network import Model
@@ -243,6 +245,63 @@ def test_export_drops_optimiser_states_and_keeps_the_model(tmp_path):
     with pytest.raises(TrainError, match='no optimiser state'):
         train(data, load_config('cpu', TINY), str(tmp_path / 'r'), epochs=2, resume=True,
               progress=False)
+
+
+def smaller_frames(data, size):
+    """The same sequences with frames shrunk to ``size`` (the loader's area resize)."""
+    n, t = data.frames.shape[:2]
+    small = torch.nn.functional.interpolate(data.frames.flatten(0, 1).float(), size=(size, size),
+                                            mode='area').round().to(torch.uint8)
+    return dataclasses.replace(data, frames=small.view(n, t, 3, size, size))
+
+
+@pytest.mark.timeout(120)
+def test_resize_carries_a_run_on_small_frames_over_to_larger_ones(tmp_path):
+    """A run trained on 32 x 32 frames, resized, resumes on 64 x 64 with what it learned."""
+    data = make_data(6, 5, seed=1)
+    small = dict(TINY, image_size=32, glimpse_size=32, checkpoint_every=60)
+    train(smaller_frames(data, 32), load_config('cpu', small), str(tmp_path / 'a'), epochs=60,
+          progress=False)
+    big = tmp_path / 'b' / 'last.pt'
+    r = fep('resize', tmp_path / 'a', big, '--set', 'image_size=64', '--set', 'glimpse_size=40',
+            timeout=60)
+    assert r.returncode == 0 and 'epoch 60, frames 64 x 64, glimpse 40' in r.stdout, r.stderr
+    resumed = train(data, load_config('cpu', TINY), str(tmp_path / 'b'), epochs=61, resume=True,
+                    progress=False)
+    fresh = train(data, load_config('cpu', dict(TINY, glimpse_size=40)), str(tmp_path / 'c'),
+                  epochs=1, progress=False)
+    # The first epoch on the larger frames starts from what the small ones taught.
+    for k in ('vision', 'joints'):
+        assert resumed[k] < 0.5 * fresh[k], (k, resumed, fresh)
+    point = read_checkpoint(str(tmp_path / 'b'))
+    assert point['epoch'] == 61 and point['config']['image_size'] == 64
+
+    r = fep('resize', tmp_path / 'a', big, '--set', 'z_dim=4', timeout=60)
+    assert r.returncode == 2 and 'fep resize changes only image_size and glimpse_size' in r.stderr
+
+
+def test_resize_keeps_the_input_a_scene_gives_the_associative_cell():
+    """The top-map columns are resampled and scaled: a smooth map gives the same input."""
+    ckpt = {'config': load_config('cpu', dict(TINY, image_size=32, glimpse_size=32)).to_dict(),
+            'model': Model(load_config('cpu', dict(TINY, image_size=32, glimpse_size=32))
+                           ).state_dict()}
+    w = ckpt['model']['associative.input.weight']
+    lead, ch = TINY['d_dim'] + TINY['z_dim'], TINY['vision_channels'][-1]
+    y, x = torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing='ij')
+    ramps = torch.randn(w.shape[0], ch, 3, 1, 1)          # weights smooth over the map
+    w[:, lead:lead + ch * 16] = (ramps[:, :, 0] + ramps[:, :, 1] * x + ramps[:, :, 2] * y
+                                 ).flatten(1)
+    new = resize_frames(ckpt, ['image_size=64', 'glimpse_size=40'])
+    w2 = new['model']['associative.input.weight']
+    assert w2.shape == (w.shape[0], w.shape[1] + ch * 9)
+    maps = torch.randn(ch)                                 # a scene: one value a channel
+    old_in = w[:, lead:lead + ch * 16] @ maps.repeat_interleave(16)
+    new_in = w2[:, lead:lead + ch * 25] @ maps.repeat_interleave(25)
+    assert torch.allclose(new_in, old_in, rtol=1e-4, atol=1e-4), (old_in, new_in)
+    assert torch.equal(w2[:, :lead], w[:, :lead]) and torch.equal(w2[:, -8:], w[:, -8:])
+    Model(load_config('cpu', dict(TINY, glimpse_size=40))).load_state_dict(new['model'])
+    with pytest.raises(ConfigError, match='must stay even'):
+        resize_frames(ckpt, {'glimpse_size': 38})
 
 
 def test_bad_data_is_refused_before_writing(tmp_path):

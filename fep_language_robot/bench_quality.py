@@ -31,7 +31,7 @@ from fep_language_robot.core.atomic import atomic_path, write_text
 from fep_language_robot.core.language import parse
 from fep_language_robot.data import load_bags
 from fep_language_robot.evaluate import evaluate
-from fep_language_robot.model.config import load_config, resume_config
+from fep_language_robot.model.config import load_config
 from fep_language_robot.train import read_resume, train
 from fep_language_robot.training.checks import select_split
 from fep_language_robot.training.metrics import read_metrics
@@ -132,9 +132,9 @@ def time_to_quality(bags, out, preset='cpu', overrides=None, split='A1', split_s
     if not 0 < float(target) <= 1:
         raise ValueError(f'--target must be in (0, 1], got {target}')
     run = os.path.join(out, 'run')
-    resume = read_resume(run) if os.path.isfile(os.path.join(run, LAST)) else False
-    if resume:   # the run's checkpoint decides the configuration, but for its schedule
-        resume.cfg = resume_config(resume.cfg, dict(overrides or {}))
+    # the run's checkpoint decides the configuration, but for its schedule and frame size
+    resume = (read_resume(run, dict(overrides or {})) if os.path.isfile(os.path.join(run, LAST))
+              else False)
     cfg = resume.cfg if resume else load_config(preset, dict(overrides or {}))
     if resume:
         split, split_seed = ((resume.split['group'], resume.split['seed']) if resume.split

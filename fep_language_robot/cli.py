@@ -486,7 +486,8 @@ def build_parser():
     p.add_argument('--preset', default='cpu', help='paper or cpu (default cpu)')
     p.add_argument('--set', action='append', metavar='KEY=VALUE',
                    help='override a preset key; resuming, only the step sizes and their '
-                        'schedule may change (RESUME_KEYS in model/config.py)')
+                        'schedule may change (RESUME_KEYS in model/config.py), and '
+                        'image_size / glimpse_size, which resize the checkpoint (fep resize)')
     p.add_argument('--split', default='A1',
                    help='training cells of this group (default A1; "" for all cells)')
     p.add_argument('--split-seed', type=int, default=0, help='split seed (default 0)')
@@ -616,7 +617,8 @@ def build_parser():
     p.add_argument('--epochs', type=int, help='epochs (default: the preset\'s)')
     p.add_argument('--set', action='append', metavar='KEY=VALUE',
                    help='override a preset key; resuming, only the step sizes and their '
-                        'schedule may change (RESUME_KEYS in model/config.py)')
+                        'schedule may change (RESUME_KEYS in model/config.py), and '
+                        'image_size / glimpse_size, which resize the checkpoint (fep resize)')
     p.add_argument('--out', required=True, help='run folder, e.g. runs/cpu')
     p.add_argument('--resume', action='store_true', help='continue from --out/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')

@@ -35,13 +35,14 @@ from dataclasses import dataclass
 import torch
 from tqdm import tqdm
 
-from fep_language_robot.checkpoint import (LAST, CheckpointError, atomic_save, make_checkpoint,
-                                           read_checkpoint)
+from fep_language_robot.checkpoint import (FRAME_KEYS, LAST, CheckpointError, atomic_save,
+                                           make_checkpoint, read_checkpoint, resize_frames)
 from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.language import parse
 from fep_language_robot.data import DatasetError, load_bags
 from fep_language_robot.device import pick_device
-from fep_language_robot.model.config import ConfigError, from_dict, load_config, resume_config
+from fep_language_robot.model.config import (ConfigError, from_dict, load_config, parse_overrides,
+                                             resume_config)
 from fep_language_robot.model.loss import TERMS
 from fep_language_robot.model.network import Model
 from fep_language_robot.training.checks import (TrainError, check_data, check_epochs, check_out,
@@ -85,15 +86,25 @@ def trained_rows(sentences, verbs, per_sentence=None):
     return torch.tensor(rows)
 
 
-def read_resume(out):
-    """Read ``out/last.pt`` for ``--resume``; TrainError if it cannot be used."""
+def read_resume(out, overrides=None):
+    """Read ``out/last.pt`` for ``--resume``; TrainError if it cannot be used.
+
+    ``overrides`` (``key=value`` strings or a dict): the schedule may change (``resume_config``),
+    and a new ``image_size`` / ``glimpse_size`` resizes the checkpoint (``resize_frames``: the
+    switch of a resolution curriculum, the run going on with frames of the new size).
+    """
     path = os.path.join(out, LAST)
     try:
         ckpt = read_checkpoint(path)
+        values = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
+        frames = {k: values[k] for k in FRAME_KEYS
+                  if k in values and values[k] != ckpt['config'][k]}
+        if frames:
+            ckpt = resize_frames(ckpt, frames)
     except CheckpointError as e:
         raise TrainError(str(e)) from None
-    return Resume(ckpt, from_dict(ckpt['config'], where=path), ckpt['seed'], ckpt['split'],
-                  ckpt['epoch'])
+    cfg = resume_config(from_dict(ckpt['config'], where=path), values)
+    return Resume(ckpt, cfg, ckpt['seed'], ckpt['split'], ckpt['epoch'])
 
 
 def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progress=True,
@@ -226,8 +237,7 @@ def run_from_cli(args, error):
         check_epochs(args.epochs)
         ranges, resume = None, False
         if args.resume:
-            resume = read_resume(args.out)      # the run's checkpoint decides the configuration
-            resume.cfg = resume_config(resume.cfg, args.set or [])   # but for its schedule
+            resume = read_resume(args.out, args.set)    # the checkpoint's configuration
             cfg, ranges, split = resume.cfg, resume.joint_ranges, resume.split
             group, split_seed = (split['group'], split['seed']) if split else (None, 0)
             per_cell = (split or {}).get('demos_per_cell', args.demos_per_cell)

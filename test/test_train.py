@@ -257,27 +257,32 @@ def smaller_frames(data, size):
 
 @pytest.mark.timeout(120)
 def test_resize_carries_a_run_on_small_frames_over_to_larger_ones(tmp_path):
-    """A run trained on 32 x 32 frames, resized, resumes on 64 x 64 with what it learned."""
+    """A run trained on 32 x 32 frames resumes on 64 x 64 (resized) with what it learned."""
     data = make_data(6, 5, seed=1)
     small = dict(TINY, image_size=32, glimpse_size=32, checkpoint_every=60)
-    train(smaller_frames(data, 32), load_config('cpu', small), str(tmp_path / 'a'), epochs=60,
-          progress=False)
-    big = tmp_path / 'b' / 'last.pt'
-    r = fep('resize', tmp_path / 'a', big, '--set', 'image_size=64', '--set', 'glimpse_size=40',
-            timeout=60)
+    out = str(tmp_path / 'a')
+    train(smaller_frames(data, 32), load_config('cpu', small), out, epochs=60, progress=False)
+    r = fep('resize', out, tmp_path / 'b.pt', '--set', 'image_size=64', '--set',
+            'glimpse_size=40', timeout=60)
     assert r.returncode == 0 and 'epoch 60, frames 64 x 64, glimpse 40' in r.stdout, r.stderr
-    resumed = train(data, load_config('cpu', TINY), str(tmp_path / 'b'), epochs=61, resume=True,
-                    progress=False)
+    assert load_checkpoint(str(tmp_path / 'b.pt'))[1].glimpse_size == 40
+    # The curriculum's switch: --resume with the new frame size resizes the run's checkpoint.
+    point = read_resume(out, ['image_size=64', 'glimpse_size=40', 'lr=0.002'])
+    assert (point.cfg.image_size, point.cfg.glimpse_size, point.cfg.lr) == (64, 40, 0.002)
+    resumed = train(data, point.cfg, out, epochs=61, resume=point, progress=False)
     fresh = train(data, load_config('cpu', dict(TINY, glimpse_size=40)), str(tmp_path / 'c'),
                   epochs=1, progress=False)
     # The first epoch on the larger frames starts from what the small ones taught.
     for k in ('vision', 'joints'):
         assert resumed[k] < 0.5 * fresh[k], (k, resumed, fresh)
-    point = read_checkpoint(str(tmp_path / 'b'))
-    assert point['epoch'] == 61 and point['config']['image_size'] == 64
+    after = read_checkpoint(out)
+    assert after['epoch'] == 61 and after['config']['image_size'] == 64
+    assert [row['epoch'] for row in metrics(out)] == list(range(1, 62))
 
-    r = fep('resize', tmp_path / 'a', big, '--set', 'z_dim=4', timeout=60)
+    r = fep('resize', out, tmp_path / 'b.pt', '--set', 'z_dim=4', timeout=60)
     assert r.returncode == 2 and 'fep resize changes only image_size and glimpse_size' in r.stderr
+    with pytest.raises(ConfigError, match='--set z_dim: a resumed run keeps'):
+        read_resume(out, ['image_size=32', 'glimpse_size=32', 'z_dim=4'])
 
 
 def test_resize_keeps_the_input_a_scene_gives_the_associative_cell():

@@ -175,7 +175,8 @@ def heldout_scores(inferred, heldout, fit, cells, learned_pbs, learned):
     scale = median_distance(learned_pbs)
     rows = []
     for pb, task in zip(np.asarray(inferred, dtype=np.float64), heldout):
-        own = preds[cells.index(task)]
+        k = cells.index(task)
+        own = preds[k]
         d_all = np.where(ok, np.linalg.norm(np.nan_to_num(preds) - pb, axis=1), np.inf)
         d_learned = np.linalg.norm(np.asarray(learned_pbs) - pb, axis=1)
         row = {'sentence': task.sentence,
@@ -184,7 +185,9 @@ def heldout_scores(inferred, heldout, fit, cells, learned_pbs, learned):
         if np.isnan(own).any():
             row.update(distance=None, relative_distance=None, rank=None)
         else:
-            dist = float(np.linalg.norm(pb - own))
+            # d_all's own entry, not a norm of its own: the two can differ in the last bit
+            # (by CPU kind), and the own prediction must never count as nearer than itself
+            dist = float(d_all[k])
             row.update(distance=dist, relative_distance=dist / scale if scale > 0 else None,
                        rank=int((d_all < dist).sum()) + 1)
         rows.append(row)

@@ -14,6 +14,12 @@ class CliError(Exception):
     """A user error: printed as ``fep: error: ...`` with exit status 2."""
 
 
+# The planner's starts (``inference.STARTS``, ``DEFAULT_START``), here so that --help needs no
+# torch; test/test_cli_errors.py checks that they agree.
+STARTS = ('model', 'zero', 'compose', 'compose-only')
+DEFAULT_START = 'compose'
+
+
 def cmd_splits(args):
     """Print a data split of Experiment I as a grid or JSON."""
     from fep_language_robot.splits import make_split
@@ -320,12 +326,12 @@ def _planner_options(p):
 
     They set the planner only: the describer keeps its defaults, and ``--replay`` plans nothing.
     """
-    p.add_argument('--start', choices=('model', 'zero', 'compose', 'compose-only'),
-                   help='where A and PB start: compose (default; the prior and the trained PBs, '
-                        'an unlearned sentence\'s PB from the verb + noun structure of the '
-                        'trained PBs, then fitted), model (the same but an unlearned sentence\'s '
-                        'PB from zero), compose-only (the composed PB, not fitted) or zero '
-                        '(A = 0, PB = 0, the earlier planner)')
+    p.add_argument('--start', choices=STARTS,
+                   help='where A and PB start: compose (default; the prior and the trained '
+                        'PBs, an unlearned sentence\'s PB from the verb + noun structure of the '
+                        'trained PBs, then fitted by the language LSTM), compose-only (the same, '
+                        'not fitted), model (an unlearned sentence\'s PB from zero, then '
+                        'fitted) or zero (A = 0, PB = 0, the earlier planner)')
     p.add_argument('--patience', type=int, metavar='N',
                    help='stop a plan after N iterations without improvement (default 3; 0: '
                         'run every iteration)')
@@ -530,8 +536,7 @@ def build_parser():
     p.add_argument('--scenes', type=int, default=3,
                    help='new scenes per held-out cell and grid (default 3)')
     p.add_argument('--starts', nargs='+', default=['model', 'compose', 'compose-only'],
-                   choices=('model', 'zero', 'compose', 'compose-only'),
-                   help='planner starts to compare on the held-out cells')
+                   choices=STARTS, help='planner starts to compare on the held-out cells')
     p.add_argument('--no-describe', action='store_true', help='plans only, no descriptions')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench_compose)
@@ -570,10 +575,9 @@ def build_parser():
     p.add_argument('--bags', nargs='+', metavar='BAG',
                    help='evaluate on the scenes of these recorded demos instead of new ones '
                         '(with --replay: replay these demos)')
-    p.add_argument('--describe-start', default='compose',
-                   choices=('model', 'zero', 'compose', 'compose-only'),
+    p.add_argument('--describe-start', default=DEFAULT_START, choices=STARTS,
                    help='where the describer\'s candidate plans start (as --start; default '
-                        'compose)')
+                        f'{DEFAULT_START})')
     p.add_argument('--perturb', default='none', choices=('none', 'cube', 'arm'),
                    help='0.8 s into each execution, before the grasp: move the sentence\'s cube '
                         '3-5 cm (cube) or push the arm joints 0.15 rad (arm); default none')

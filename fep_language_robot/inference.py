@@ -94,8 +94,9 @@ DEFAULT_LR = 0.1
 # Where A and PB start and when the loop stops (see the module doc); the informed start and the
 # early stop measured by ``fep bench plan --quality`` (docs/benchmarks.md), the composed PB of
 # unlearned sentences chosen on ``fep bench compose`` (lower vp error and more descriptions of
-# its held-out sentences than 'model'; learned sentences start as with 'model';
-# docs/experiments.md).
+# its held-out sentences than 'model'; learned sentences start as with 'model'; with or without
+# the language fit after it, 'compose-only', measured alike within the counts' noise on
+# validation compositions and the shipped model; docs/experiments.md).
 DEFAULT_START = 'compose'
 STARTS = ('model', 'zero', 'compose', 'compose-only')
 DEFAULT_PATIENCE = 3

@@ -443,7 +443,7 @@ def test_auto_product_dtype_follows_the_cpu():
     """'auto' gives bf16 step products only where the CPU has bf16 matrix units."""
     from fep_language_robot.model.config import cpu_bf16_units, product_dtype
     flags = next((line for line in open('/proc/cpuinfo') if line.startswith('flags')), '')
-    has = 'amx_bf16' in flags.split() or 'avx512_bf16' in flags.split()
+    has = 'amx_bf16' in flags.split()     # AVX512-BF16 alone measured slower than float32
     assert cpu_bf16_units() == has
     assert product_dtype(load_config('cpu', {'product_dtype': 'auto'})) == (
         'bfloat16' if has else 'float32')

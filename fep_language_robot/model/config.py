@@ -175,8 +175,10 @@ class Config:
     # 'bfloat16' halves the weight traffic of the large maps on CPUs with bf16 matrix units;
     # the weight gradients stay float32 (planning and description are always float32; under
     # compile, whose steps are plain products, the setting has no effect).  'auto': bfloat16
-    # on a CPU with bf16 matrix units (AMX-BF16 or AVX512-BF16, read from /proc/cpuinfo),
-    # float32 elsewhere (emulated bf16 products are slower than float32 on AVX2 CPUs).
+    # on a CPU with bf16 matrix units (AMX-BF16, read from /proc/cpuinfo), float32 elsewhere:
+    # emulated bf16 products are slower than float32 on AVX2 CPUs, and AVX512-BF16 without AMX
+    # is too (`fep bench train --preset cpu --batch 20`, AMD EPYC: 0.140-0.145 s a sequence
+    # against 0.132-0.133, interleaved; docs/experiments.md).
     product_dtype: str = 'float32'
 
     def lr_scale(self, epoch):
@@ -429,14 +431,14 @@ def resume_config(cfg, overrides):
 
 
 def cpu_bf16_units():
-    """Return whether this CPU has bf16 matrix units (AMX-BF16 or AVX512-BF16 flags)."""
+    """Return whether this CPU has bf16 matrix units (the AMX-BF16 flag; see product_dtype)."""
     try:
         with open('/proc/cpuinfo') as f:
             flags = next((line.split(':', 1)[1].split() for line in f
                           if line.startswith('flags')), [])
     except OSError:
         return False
-    return 'amx_bf16' in flags or 'avx512_bf16' in flags
+    return 'amx_bf16' in flags
 
 
 def product_dtype(cfg):

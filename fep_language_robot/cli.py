@@ -15,7 +15,7 @@ class CliError(Exception):
 
 
 # The planner's starts (``inference.STARTS``, ``DEFAULT_START``), here so that --help needs no
-# torch; test/test_cli_errors.py checks that they agree.
+# torch; test/test_inference.py checks that they agree.
 STARTS = ('model', 'zero', 'compose', 'compose-only')
 DEFAULT_START = 'compose'
 

@@ -371,13 +371,13 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
     assert bad.returncode == 2 and 'unknown action "jump"' in bad.stderr
 
 
-@pytest.mark.timeout(120)
 def test_cli_starts_are_the_planners():
     """The CLI's copy of the starts (kept free of torch for --help) is the planner's."""
     from fep_language_robot import cli, inference
     assert cli.STARTS == inference.STARTS and cli.DEFAULT_START == inference.DEFAULT_START
 
 
+@pytest.mark.timeout(120)
 def test_fep_bench_plan_json():
     proc = subprocess.run(
         [sys.executable, '-m', 'fep_language_robot.cli', 'bench', 'plan', '--preset', 'cpu',

@@ -23,7 +23,9 @@ ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2':
              'paper_convs': {'conv_mode': 'paper'},
              'keypoints': {'keypoints': True, 'keypoints_only': False},
              'keypoints_only': {'keypoints': True, 'keypoints_only': True},
-             'scene_keypoints': {'keypoints': True, 'keypoints_only': True, 'scene_keypoints': 3}}
+             'scene_keypoints': {'keypoints': True, 'keypoints_only': True, 'scene_keypoints': 3},
+             'pointers': {'keypoints': True, 'keypoints_only': True, 'scene_keypoints': 2,
+                          'pointers': 2}}
 
 
 def inputs(cfg, b=2, k=None, seed=0):
@@ -437,6 +439,36 @@ def test_scene_keypoints_give_the_first_step_the_first_frame():
         load_config('cpu', dict(TINY, scene_keypoints=-1))
     with pytest.raises(ConfigError, match='scene_fixed needs scene_keypoints'):
         load_config('cpu', dict(TINY, scene_fixed=True))
+
+
+def test_pointers_find_the_cube_their_pb_names():
+    """A pointer is where the map its PB selects peaks: trained to name two cubes, each PB's
+    pointer lands on its own cube and follows it when the frame moves."""
+    from fep_language_robot.model.keypoints import Pointers
+    cfg = load_config('cpu', dict(TINY, pointers=1))
+    torch.manual_seed(0)
+    ptr = Pointers(cfg)
+    frame = torch.full((1, 3, 64, 64), -1.0)
+    frame[0, 0, 8:14, 8:14] = 1.0               # a red cube centred on pixel (10.5, 10.5)
+    frame[0, 1, 40:46, 48:54] = 1.0             # a green cube centred on (50.5, 42.5)
+    centre = torch.tensor([[10.5, 10.5], [50.5, 42.5]]) / 63 * 2 - 1     # (x, y) in [-1, 1]
+    pb = torch.randn(2, cfg.pb_dim, generator=torch.Generator().manual_seed(1))
+    opt = torch.optim.Adam(ptr.parameters(), lr=0.02)
+    for _ in range(150):
+        loss = (ptr(frame.expand(2, -1, -1, -1), pb) - centre).square().sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        where = ptr(frame.expand(2, -1, -1, -1), pb)
+        moved = ptr(frame.roll(8, -1).expand(2, -1, -1, -1), pb)   # both cubes 8 pixels right
+    assert (where - centre).abs().max() < 0.08
+    shift = moved - where
+    assert torch.allclose(shift[:, 0], torch.full((2,), 16 / 63), atol=0.06)
+    assert shift[:, 1].abs().max() < 0.06
+    assert Model(cfg).proprio.layers[0].split[1] == 2 * TINY['vision_channels'][0] + 2
+    with pytest.raises(ConfigError, match='pointers must be >= 0'):
+        load_config('cpu', dict(TINY, pointers=-1))
 
 
 def test_auto_product_dtype_follows_the_cpu():

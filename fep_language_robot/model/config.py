@@ -110,6 +110,11 @@ class Config:
     # values (random features that follow the scene from the start and cannot collapse onto
     # what is the same in every first frame, the arm at home)
     scene_fixed: bool = False
+    # pointers: P > 0 adds P soft-argmax positions of the first observed frame whose maps are
+    # selected by PB (model/keypoints.py, Pointers): where the cubes the sentence names are,
+    # read by every proprioceptive layer at every step; a noun's part of PB picks its cube's
+    # colour whatever the verb (0: off)
+    pointers: int = 0
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -300,7 +305,7 @@ RANGES = [(k, 0, True) for k in (
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs', 'T_epochs',
         'verbs_epochs', 'demos_start', 'demos_epochs',
-        'lr_warmup_epochs', 'scene_keypoints', 'pb_noun_dims')] + [
+        'lr_warmup_epochs', 'scene_keypoints', 'pb_noun_dims', 'pointers')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False),
     ('lr_decay_start', -1, False)]
 

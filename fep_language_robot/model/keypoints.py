@@ -81,9 +81,54 @@ class SceneKeypoints(nn.Module):
     def forward(self, frame):
         """Return the keypoints (B, 2C) of model frames (B, 3, N, N) in [-1, 1]."""
         h = self.conv2(F.relu(self.conv1(frame)))                   # (B, C, N, N)
-        # In standard deviations of each map, so that a map peaks where the frame stands out
-        # (a cube on the table) however small its weights: at the start most channels follow
-        # something of the scene (on tanh maps at the visual keypoints' temperature they sat
-        # near the image's centre).
-        h = (h - h.mean((2, 3), keepdim=True)) / (h.std((2, 3), keepdim=True) + 1e-5)
-        return soft_argmax(h, self.log_temp, self.grid)
+        return soft_argmax(standardise(h), self.log_temp, self.grid)
+
+
+def standardise(h):
+    """Return maps h (B, C, H, W) in standard deviations of each map.
+
+    So that a map peaks where the frame stands out (a cube on the table) however small its
+    weights: at the start most channels follow something of the scene (on tanh maps at the
+    visual keypoints' temperature they sat near the image's centre).
+    """
+    return (h - h.mean((2, 3), keepdim=True)) / (h.std((2, 3), keepdim=True) + 1e-5)
+
+
+# The pointers' colour features of the first frame, from which PB picks each pointer's map.
+POINTER_FEATURES = 8
+
+
+class Pointers(nn.Module):
+    """Where the cubes a sentence names are: soft-argmax positions of PB-selected frame maps.
+
+    Beyond the paper (``cfg.pointers``).  Each of P pointers is a map of the first frame, a
+    PB-weighted sum of a few colour features, and its soft-argmax (x, y).  With additive PBs
+    the map is linear in the verb's and the noun's part, so a noun's part can pick its cube's
+    colour whatever the verb; the proprioceptive layers then get the named cube's position as
+    two numbers, the same for a composition never learned as for a learned one, where the
+    visual layers' keypoints find it only through gates the whole sentence biases.  With two,
+    one can follow the object and one a put's base.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        p, f = cfg.pointers, POINTER_FEATURES
+        # Replicated borders: a zero border would be an edge in every frame, a peak to point to.
+        self.conv1 = nn.Conv2d(3, 2 * f, 5, padding=2, padding_mode='replicate')
+        self.conv2 = nn.Conv2d(2 * f, f, 3, padding=1, padding_mode='replicate')
+        self.query = nn.Linear(cfg.pb_dim, p * f)
+        self.log_temp = nn.Parameter(torch.full((p,), math.log(SCENE_TEMP)))
+        self.register_buffer('grid', pixel_grid(cfg.image_size, cfg.image_size),
+                             persistent=False)
+
+    def dims(self):
+        """Return the number of pointer values (2 per pointer)."""
+        return 2 * self.log_temp.shape[0]
+
+    def forward(self, frame, pb):
+        """Return the positions (B, 2P) in [-1, 1] the PBs (B, pb_dim) point to in frame."""
+        b, n = frame.shape[0], frame.shape[-1]
+        h = self.conv2(F.relu(self.conv1(frame)))                   # (B, F, N, N)
+        q = self.query(pb).view(b, -1, h.shape[1])                  # (B, P, F)
+        maps = (q @ h.flatten(2)).view(b, -1, n, n)                 # (B, P, N, N)
+        return soft_argmax(standardise(maps), self.log_temp, self.grid)

@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from fep_language_robot.model.associative import Associative
 from fep_language_robot.model.attention import Attention, FixedWindow, VWM2Transform, fuse, n_masks
 from fep_language_robot.model.config import product_dtype
-from fep_language_robot.model.keypoints import Keypoints, SceneKeypoints
+from fep_language_robot.model.keypoints import Keypoints, Pointers, SceneKeypoints
 from fep_language_robot.model.linguistic import Linguistic
 from fep_language_robot.model.proprio import ProprioPathway
 from fep_language_robot.model.shared import StepLinear
@@ -102,6 +102,9 @@ class Model(nn.Module):
             self.scene.requires_grad_(False)
         if self.scene is not None:
             lateral = [n + self.scene.dims() for n in lateral]
+        self.pointers = Pointers(cfg) if cfg.pointers else None
+        if self.pointers is not None:
+            lateral = [n + self.pointers.dims() for n in lateral]
         self.att = Attention(cfg) if cfg.use_attention else FixedWindow(cfg)
         self.proprio = ProprioPathway(cfg, lateral,
                                       self.att.init_bias if cfg.use_attention else None)
@@ -125,7 +128,8 @@ class Model(nn.Module):
         """Advance every pathway by one step; return the new state and this step's outputs.
 
         ``drive``: the task drive's gate biases per layer (``model.task``), or None; ``scene``:
-        the first frame's keypoints (``cfg.scene_keypoints``), or None.
+        the first frame's keypoints (``cfg.scene_keypoints``) and pointers (``cfg.pointers``),
+        or None.
         """
         cfg, n_layers = self.cfg, len(vh)
         v_bias, m_bias = drive if drive is not None else ([None] * n_layers, [None] * n_layers)
@@ -230,6 +234,9 @@ class Model(nn.Module):
         zs = z.unbind(1)
         drive = self.task(pb) if cfg.pb_drive else None
         scene = self.scene(frames[:, 0]) if self.scene is not None else None   # (B, 2C)
+        if self.pointers is not None:   # read beside the scene keypoints: (B, 2C + 2P)
+            where = self.pointers(frames[:, 0], pb)
+            scene = where if scene is None else torch.cat([scene, where], 1)
         for t in range(steps):  # step t + 1 predicts frame t + 1
             # Step 1 runs eagerly: its zero state needs no gradient, and a compiled variant of
             # its own would take two of dynamo's eight recompiles (one with, one without grad).

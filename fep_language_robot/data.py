@@ -46,6 +46,7 @@ from fep_sim_bridge.bag_inspect import overlaps
 from fep_sim_bridge.bags import (EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC, BagError, deserialize,
                                  frame_times, header_stamp_ns, pair_episodes, read_raw, stamped,
                                  storage_files)
+from fep_sim_bridge.sim import CUBE_SIZE, IMAGE_SIZE, camera_pixel, grid_positions
 
 DEFAULT_JOINT_TOPIC, DEFAULT_IMAGE_TOPIC, DEFAULT_EPISODE_TOPIC = (JOINT_TOPIC, IMAGE_TOPIC,
                                                                    EPISODE_TOPIC)
@@ -373,3 +374,36 @@ def load_bags(paths, T=50, image_size=64, joint_ranges=None, require_success=Tru
                         joint_ranges=torch.from_numpy(ranges.astype(np.float32)),
                         words=torch.from_numpy(np.stack(words)), sentences=sentences,
                         meta=meta)
+
+
+def named_cube_points(data, image_size):
+    """Return where each sequence's named cubes are in its first frame, in model coordinates.
+
+    ``targets`` float32 (N, 2, 2): the (x, y) in [-1, 1] (the soft-argmax grid of a model frame
+    of ``image_size`` pixels, ``model.keypoints.pixel_grid``) of the sentence's object and of a
+    put's base, from the scene cells the demo's start marker records (the cubes rest on the
+    table until the arm moves them); ``mask`` float32 (N, 2): 0 where a sentence names no base.
+    The targets of the pointers' training term (``cfg.pointer_weight``).
+    """
+    targets = np.zeros((len(data), 2, 2), np.float32)
+    mask = np.zeros((len(data), 2), np.float32)
+    for i, (sentence, m) in enumerate(zip(data.sentences, data.meta or [{}] * len(data))):
+        if 'cells' not in m or m.get('grid') not in ('train', 'test'):
+            raise DatasetError(f'{m.get("bag", "sequence")} episode {m.get("episode", i)}: its '
+                               'start marker records no scene cells and grid, so where its '
+                               'cubes are is unknown (pointer_weight needs them)')
+        task = parse(sentence)
+        names = [task.noun] + ([task.base + '2' if task.base == task.noun else task.base]
+                               if task.action == 'put' else [])
+        pos = grid_positions(m['grid'])
+        for k, name in enumerate(names):
+            if name not in m['cells']:
+                raise DatasetError(f'{m.get("bag", "sequence")} episode {m.get("episode", i)}: '
+                                   f'"{sentence}" names a {name} cube its scene lacks')
+            xy = pos[tuple(m['cells'][name])]
+            col, row = camera_pixel((float(xy[0]), float(xy[1]), CUBE_SIZE / 2))
+            # Continuous camera pixels -> the index on the model's grid -> [-1, 1].
+            idx = np.array([col, row]) * image_size / IMAGE_SIZE - 0.5
+            targets[i, k] = idx / (image_size - 1) * 2 - 1
+            mask[i, k] = 1.0
+    return torch.from_numpy(targets), torch.from_numpy(mask)

@@ -39,7 +39,7 @@ from fep_language_robot.checkpoint import (FRAME_KEYS, LAST, CheckpointError, at
                                            make_checkpoint, read_checkpoint, resize_frames)
 from fep_language_robot.core.atomic import write_text
 from fep_language_robot.core.language import parse
-from fep_language_robot.data import DatasetError, load_bags
+from fep_language_robot.data import DatasetError, load_bags, named_cube_points
 from fep_language_robot.device import pick_device
 from fep_language_robot.model.config import (ConfigError, from_dict, load_config, parse_overrides,
                                              resume_config)
@@ -165,7 +165,9 @@ def train(data, cfg, out, seed=0, epochs=None, resume=False, split=None, progres
                        optimizer=optimizer, table_opt=table_opt, table=table,
                        frames=data.frames.to(device), joints=joints,
                        codes=model.proprio.code.encode(joints), words=data.words.to(device),
-                       seed=seed, groups=groups, pb_basis=basis, rank=rank, world=world)
+                       seed=seed, groups=groups, pb_basis=basis, rank=rank, world=world,
+                       cubes=(tuple(c.to(device) for c in named_cube_points(data, cfg.image_size))
+                              if cfg.pointer_weight else None))
     writer = rank == 0
     if writer:
         os.makedirs(out, exist_ok=True)

@@ -175,6 +175,20 @@ def panda_urdf():
     return str(path)
 
 
+def camera_matrices():
+    """Return the fixed camera's (view, projection) matrices, as PyBullet's flat 16-tuples."""
+    return (pybullet.computeViewMatrix(CAMERA_EYE, CAMERA_TARGET, CAMERA_UP),
+            pybullet.computeProjectionMatrixFOV(CAMERA_FOV_DEG, 1.0, CAMERA_NEAR, CAMERA_FAR))
+
+
+def camera_pixel(xyz):
+    """Return the camera image's continuous (column, row) of a world point, in pixels."""
+    view, proj = (np.array(m).reshape(4, 4).T for m in camera_matrices())
+    p = proj @ view @ np.array([*xyz, 1.0])
+    ndc = p[:3] / p[3]
+    return ((ndc[0] + 1) / 2 * IMAGE_SIZE, (1 - ndc[1]) / 2 * IMAGE_SIZE)
+
+
 def grid_axis(n, lo, hi):
     """Cell centres of an n-cell grid axis over [lo, hi]."""
     return lo + (np.arange(n) + 0.5) * (hi - lo) / n
@@ -375,9 +389,7 @@ class ArmSim:
             self.client = None
 
     def _build_camera(self):
-        c = self.client
-        self.view = c.computeViewMatrix(CAMERA_EYE, CAMERA_TARGET, CAMERA_UP)
-        self.proj = c.computeProjectionMatrixFOV(CAMERA_FOV_DEG, 1.0, CAMERA_NEAR, CAMERA_FAR)
+        self.view, self.proj = camera_matrices()
 
     # -- scene --------------------------------------------------------------------------------
 
@@ -489,11 +501,7 @@ class ArmSim:
 
     def project(self, xyz):
         """Return the image (column, row) of a world point, in pixels."""
-        view = np.array(self.view).reshape(4, 4).T
-        proj = np.array(self.proj).reshape(4, 4).T
-        p = proj @ view @ np.array([*xyz, 1.0])
-        ndc = p[:3] / p[3]
-        return ((ndc[0] + 1) / 2 * IMAGE_SIZE, (1 - ndc[1]) / 2 * IMAGE_SIZE)
+        return camera_pixel(xyz)
 
     def link_position(self, name):
         """Return the world position of a robot link by name."""

@@ -115,6 +115,11 @@ class Config:
     # read by every proprioceptive layer at every step; a noun's part of PB picks its cube's
     # colour whatever the verb (0: off)
     pointers: int = 0
+    # pointer_weight: with pointers, the weight of a training term that teaches pointer 0 where
+    # the sentence's object is in the first frame and pointer 1 a put's base (the scene cells
+    # of the training demos' start markers, data.named_cube_points): squared error of (x, y)
+    # in [-1, 1].  0: the pointers learn from the joints alone
+    pointer_weight: float = 0.0
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -264,6 +269,8 @@ class Config:
         if self.pb_noun_dims and not (self.pb_additive and self.pb_noun_dims < self.pb_dim):
             raise ConfigError(f'pb_noun_dims {self.pb_noun_dims} needs pb_additive: true and '
                               f'fewer dims than pb_dim ({self.pb_dim}), one left for the verb')
+        if self.pointer_weight and not self.pointers:
+            raise ConfigError('pointer_weight needs pointers > 0')
         if self.scene_fixed and not self.scene_keypoints:
             raise ConfigError('scene_fixed needs scene_keypoints > 0')
         if self.T < 2:
@@ -305,7 +312,7 @@ RANGES = [(k, 0, True) for k in (
         'k', 'vision_weight', 'joint_weight', 'language_weight', 'focal_alpha', 'focal_base',
         'weight_decay', 'pb_init_std', 'num_threads', 'obs_ratio_epochs', 'T_epochs',
         'verbs_epochs', 'demos_start', 'demos_epochs',
-        'lr_warmup_epochs', 'scene_keypoints', 'pb_noun_dims', 'pointers')] + [
+        'lr_warmup_epochs', 'scene_keypoints', 'pb_noun_dims', 'pointers', 'pointer_weight')] + [
     ('tau', 1, False), ('closed_loop_from', 1, False), ('focal_epochs', -1, False),
     ('lr_decay_start', -1, False)]
 

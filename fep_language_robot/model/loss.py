@@ -30,7 +30,7 @@ the rollout steps and averaged over the batch):
 import torch
 import torch.nn.functional as F
 
-TERMS = ('vision', 'joints', 'language', 'binding', 'kl')
+TERMS = ('vision', 'joints', 'language', 'binding', 'kl', 'pointers')
 
 
 def gaussian_kl(mu_q, sigma_q, mu_p, sigma_p):
@@ -106,13 +106,27 @@ def kl_term(out, w, w_first):
     return (kl * weights).sum(1)
 
 
-def free_energy(cfg, out, frames, codes, words, pb, focal=True, batch_total=None):
+def pointer_error(pointers, targets, mask):
+    """Return sum over the named cubes of the squared (x, y) error of its pointer, per sequence.
+
+    ``pointers`` (B, P, 2), ``targets`` (B, 2, 2) and ``mask`` (B, 2) as
+    ``data.named_cube_points``: pointer 0 the object, pointer 1 a put's base (when P > 1).
+    """
+    k = min(pointers.shape[1], targets.shape[1])
+    sq = (pointers[:, :k] - targets[:, :k]).square().sum(-1)      # (B, k)
+    return (sq * mask[:, :k]).sum(-1)
+
+
+def free_energy(cfg, out, frames, codes, words, pb, focal=True, batch_total=None,
+                cubes=None):
     """Return a dict of the loss terms (batch means) and their weighted ``total``.
 
     ``out``: a ``Rollout`` of S steps; ``frames`` (B, S, 3, N, N) the observed frames 1..S in
     [-1, 1]; ``codes`` (B, S, J, R) the observed joint codes of frames 1..S; ``words`` (B, 5);
     ``pb`` (B, pb_dim).  ``batch_total``: divide the batch sums by this instead of B (a shard
-    of a larger batch, as in distributed training).
+    of a larger batch, as in distributed training).  ``cubes``: (targets (B, 2, 2), mask
+    (B, 2)) of ``data.named_cube_points`` for the pointers' term (beyond eq. 31, weighted by
+    ``cfg.pointer_weight``; 0 without them).
     """
     focus = (out.attention[..., 1:] + 1.0) * 0.5 if focal else None
     terms = {
@@ -121,11 +135,14 @@ def free_energy(cfg, out, frames, codes, words, pb, focal=True, batch_total=None
         'language': language_error(out.word_logits, words),
         'binding': cfg.k * binding_error(out.pb_tilde, pb),
         'kl': kl_term(out, cfg.w, cfg.w_first),
+        'pointers': (pointer_error(out.pointers, *cubes) if cubes is not None
+                     else out.frames.new_zeros(())),
     }
     n = out.frames.shape[0] if batch_total is None else batch_total
     terms = {k: v.sum() / n for k, v in terms.items()}
     terms['total'] = (cfg.vision_weight * terms['vision'] + cfg.joint_weight * terms['joints']
-                      + cfg.language_weight * terms['language'] + terms['binding'] + terms['kl'])
+                      + cfg.language_weight * terms['language'] + terms['binding'] + terms['kl']
+                      + cfg.pointer_weight * terms['pointers'])
     return terms
 
 

@@ -80,6 +80,7 @@ class Rollout:
     sigma_p: torch.Tensor      # (B, S, z) prior std
     word_logits: torch.Tensor  # (B, n_words, n_vocab)
     attention: torch.Tensor    # (B, S, 3) attention (scale, x, y) that wrote frame t
+    pointers: torch.Tensor = None   # (B, P, 2) where the pointers point in frame 0 (cfg.pointers)
 
 
 class Model(nn.Module):
@@ -234,6 +235,7 @@ class Model(nn.Module):
         zs = z.unbind(1)
         drive = self.task(pb) if cfg.pb_drive else None
         scene = self.scene(frames[:, 0]) if self.scene is not None else None   # (B, 2C)
+        where = None
         if self.pointers is not None:   # read beside the scene keypoints: (B, 2C + 2P)
             where = self.pointers(frames[:, 0], pb)
             scene = where if scene is None else torch.cat([scene, where], 1)
@@ -267,4 +269,5 @@ class Model(nn.Module):
                        joints=self.proprio.code.decode(logp.exp()), d=d,
                        pb_tilde=self.associative.pb_tilde(d), mu_q=mu_q, sigma_q=sigma_q,
                        mu_p=mu_p, sigma_p=sigma_p, word_logits=self.language(pb),
-                       attention=torch.stack(atts, 1))
+                       attention=torch.stack(atts, 1),
+                       pointers=None if where is None else where.view(b, -1, 2))

@@ -45,7 +45,7 @@ def plot_curves(rows, path):
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ep = [r['epoch'] for r in rows]
     for k in TERMS + ('total',):
-        vals = [max(r[k], 1e-8) for r in rows]
+        vals = [max(r.get(k, 0.0), 1e-8) for r in rows]     # rows of older runs lack new terms
         ax.plot(ep, vals, label=k, lw=2 if k == 'total' else 1)
     ax.set_yscale('log')
     ax.set_xlabel('epoch')

@@ -17,8 +17,9 @@ class TrainState:
 
     ``ddp_model`` is ``model`` itself, or its DDP wrapper in a distributed run; ``groups`` the
     sentence index of every sequence (tied PBs); ``pb_basis`` the verb-noun structure the PBs
-    are kept on (``cfg.pb_additive``, ``table.additive_basis``); ``rank`` and ``world`` the
-    process's place.
+    are kept on (``cfg.pb_additive``, ``table.additive_basis``); ``cubes`` the (targets, mask)
+    of ``data.named_cube_points`` for the pointers' term (``cfg.pointer_weight``), or None;
+    ``rank`` and ``world`` the process's place.
     """
 
     cfg: object
@@ -34,6 +35,7 @@ class TrainState:
     seed: int = 0
     groups: torch.Tensor = None
     pb_basis: list = None
+    cubes: tuple = None
     rank: int = 0
     world: int = 1
 
@@ -58,8 +60,9 @@ def train_step(s, batch, epoch, step, focal):
     j = s.joints[local, :n]
     out = s.ddp_model(rows['a_mu'][:, :n - 1], rows['a_sigma'][:, :n - 1], rows['pb'], x, j,
                       eps=eps, obs_ratio=cfg.obs_ratio_at(epoch))
+    cubes = None if s.cubes is None else tuple(c[local] for c in s.cubes)
     terms = free_energy(cfg, out, x[:, 1:], s.codes[local][:, 1:n], s.words[local], rows['pb'],
-                        focal=focal, batch_total=len(batch) / world)
+                        focal=focal, batch_total=len(batch) / world, cubes=cubes)
     s.optimizer.zero_grad(set_to_none=True)
     terms['total'].backward()
     # Table gradients of the whole global batch, identical on every rank.

@@ -471,6 +471,31 @@ def test_pointers_find_the_cube_their_pb_names():
         load_config('cpu', dict(TINY, pointers=-1))
 
 
+def test_the_pointers_term_counts_the_named_cubes_only():
+    """Pointer 0 is held to the object, pointer 1 to a put's base; a move's base is masked."""
+    from fep_language_robot.model.loss import pointer_error
+    cfg = load_config('cpu', dict(TINY, pointers=2, pointer_weight=3.0))
+    torch.manual_seed(0)
+    model = Model(cfg)
+    frames, joints, a_mu, a_sigma, pb, words = inputs(cfg)
+    out = model(a_mu, a_sigma, pb, frames, joints)
+    assert out.pointers.shape == (2, 2, 2)
+    targets = torch.tensor([[[0.5, -0.5], [0.0, 0.0]], [[-0.5, 0.5], [0.9, 0.9]]])
+    mask = torch.tensor([[1.0, 0.0], [1.0, 1.0]])
+    per_seq = pointer_error(out.pointers, targets, mask)
+    sq = (out.pointers - targets).square().sum(-1)
+    assert torch.allclose(per_seq, torch.stack([sq[0, 0], sq[1, 0] + sq[1, 1]]))
+    codes = model.proprio.code.encode(joints[:, 1:])
+    with_term = free_energy(cfg, out, frames[:, 1:], codes, words, pb, cubes=(targets, mask))
+    without = free_energy(cfg, out, frames[:, 1:], codes, words, pb)
+    assert float(without['pointers']) == 0.0
+    assert torch.allclose(with_term['total'] - without['total'], 3.0 * per_seq.mean())
+    with_term['pointers'].backward()            # the term trains the pointers and the PB
+    assert model.pointers.query.weight.grad.abs().sum() > 0 and pb.grad.abs().sum() > 0
+    with pytest.raises(ConfigError, match='pointer_weight needs pointers'):
+        load_config('cpu', dict(TINY, pointer_weight=1.0))
+
+
 def test_auto_product_dtype_follows_the_cpu():
     """'auto' gives bf16 step products only where the CPU has bf16 matrix units."""
     from fep_language_robot.model.config import cpu_bf16_units, product_dtype

@@ -225,3 +225,30 @@ def test_unknown_sentence_in_reset_names_the_word(sim):
     with pytest.raises(ValueError, match='unknown colour "pink"'):
         sim.reset(0, 'train', 'grasp pink')
     assert parse('grasp red').sentence == 'grasp red .'
+
+
+def test_named_cube_points_land_on_their_cubes_in_the_camera_image(sim):
+    """The pointers' targets (``data.named_cube_points``, from a demo's recorded cells through
+    the camera) are pixels of the object and base cubes in the simulator's own segmentation."""
+    import torch
+    from fep_language_robot.data import DatasetError, SequenceData, named_cube_points
+    sentences = ['put red on green .', 'put yellow on yellow .', 'move blue left .']
+    for grid in sorted(GRIDS):
+        for seed in range(4):
+            for sentence in sentences:
+                cells = sim.reset(seed, grid, sentence)
+                seg = sim.segmentation()
+                meta = [{'cells': {k: list(v) for k, v in cells.items()}, 'grid': grid}]
+                data = SequenceData(torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1),
+                                    torch.zeros(1, 5), [sentence], meta)
+                targets, mask = named_cube_points(data, IMAGE_SIZE)
+                task = parse(sentence)
+                names = [task.noun] + ([task.base + '2' if task.base == task.noun
+                                        else task.base] if task.action == 'put' else [])
+                assert mask[0].tolist() == [1.0, float(len(names) == 2)]
+                for k, name in enumerate(names):
+                    col, row = ((targets[0, k] + 1) / 2 * (IMAGE_SIZE - 1)).round().long()
+                    assert seg[row, col] == sim.cubes[name], (sentence, seed, grid, name)
+    with pytest.raises(DatasetError, match='records no scene cells'):
+        named_cube_points(SequenceData(torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1),
+                                       torch.zeros(1, 5), ['grasp red .'], [{'bag': 'b'}]), 32)

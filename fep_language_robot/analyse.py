@@ -57,7 +57,7 @@ from fep_language_robot.evaluate import observe_start
 from fep_language_robot.inference import Planner, default_checkpoint
 from fep_language_robot.model.compose import additive_fit, noun_in_verb_span
 from fep_language_robot.splits import GROUPS, make_split
-from fep_sim_bridge.sim import ArmSim
+from fep_sim_bridge.sim import ArmSim, camera_pixel
 
 KERNELS = ('linear', 'rbf')
 DEFAULT_KERNEL = 'linear'      # the paper's
@@ -243,9 +243,13 @@ def decode_pbs(model, pbs):
 
 
 def first_observations(tasks, scenes, seed, grid, log):
-    """Return frames (n * scenes, H, W, 3) and joints of each task's first ``scenes`` scenes."""
+    """Return the first observation of each task's first ``scenes`` scenes.
+
+    (frames (n * scenes, H, W, 3), joints (n * scenes, J), cubes): ``cubes`` one dict per scene,
+    {cube id: its (column, row) in the camera image, in pixels}.
+    """
     sim = ArmSim()
-    frames, joints = [], []
+    frames, joints, cubes = [], [], []
     try:
         for i, task in enumerate(tasks):
             log(f'scenes of {task.sentence} ({i + 1}/{len(tasks)})')
@@ -253,9 +257,11 @@ def first_observations(tasks, scenes, seed, grid, log):
                 f, q = observe_start(sim, task.sentence, seed + s, grid)
                 frames.append(f)
                 joints.append(q)
+                cubes.append({c['id']: camera_pixel(c['position'])
+                              for c in sim.scene()['cubes']})
     finally:
         sim.close()
-    return np.stack(frames), np.stack(joints)
+    return np.stack(frames), np.stack(joints), cubes
 
 
 def inferred_pbs(planner, tasks, scenes=DEFAULT_SCENES, seed=0, grid=DEFAULT_GRID, log=None):
@@ -267,7 +273,7 @@ def inferred_pbs(planner, tasks, scenes=DEFAULT_SCENES, seed=0, grid=DEFAULT_GRI
     log = log or (lambda text: None)
     if not tasks:
         return np.zeros((0, planner.cfg.pb_dim))
-    frames, joints = first_observations(tasks, scenes, seed, grid, log)
+    frames, joints, _ = first_observations(tasks, scenes, seed, grid, log)
     goals = [t for t in tasks for _ in range(scenes)]
     log(f'inferring the PBs of {len(tasks)} held-out sentence(s) x {scenes} scene(s)')
     _, x0 = planner._frames(frames)

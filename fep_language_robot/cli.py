@@ -297,6 +297,24 @@ def cmd_analyse_pb(args):
     print(json.dumps(r) if args.json else format_report(r))
 
 
+def cmd_analyse_pointers(args):
+    """Print which cube each pointer of a checkpoint finds, per sentence; draw them."""
+    from fep_language_robot.analyse import AnalyseError
+    from fep_language_robot.analyse_pointers import analyse_pointers, format_report
+    from fep_language_robot.checkpoint import CheckpointError
+    if args.scenes < 1:
+        raise CliError(f'--scenes must be at least 1, got {args.scenes}')
+    if args.checkpoint is not None and not os.path.exists(args.checkpoint):
+        raise CliError(f'no checkpoint at {args.checkpoint}')
+    try:
+        r = analyse_pointers(args.checkpoint, out=args.out or None, scenes=args.scenes,
+                             seed=args.seed, grid=args.grid, device=args.device,
+                             log=lambda text: print(text, file=sys.stderr, flush=True))
+    except (CheckpointError, AnalyseError) as e:
+        raise CliError(str(e))
+    print(json.dumps(r) if args.json else format_report(r))
+
+
 def cmd_demo(args):
     """Run the closed loop: simulator, planner and describer nodes, a few goals, a table."""
     from fep_language_robot.demo import DemoError, run_demo
@@ -705,6 +723,27 @@ def build_parser():
     p.add_argument('--json', action='store_true',
                    help='print the report as one JSON object (progress stays on stderr)')
     p.set_defaults(func=cmd_analyse_pb)
+    p = analyse.add_parser('pointers', help='which cube each pointer of a checkpoint finds',
+                           description='For a checkpoint trained with pointers (--set '
+                                       'pointers=P): in new simulator scenes of each learned and '
+                                       'held-out sentence of its split, which cube each pointer '
+                                       'lands on from the PB the planner starts from (pointer '
+                                       '0: the object, pointer 1: a put\'s base); per sentence '
+                                       'and per group, with a picture of the pointers.')
+    p.add_argument('--checkpoint', help='checkpoint file or run folder, trained with --split '
+                                        'and pointers (default: the one shipped)')
+    p.add_argument('--out', default='pointers.png', metavar='PNG',
+                   help='the picture (default pointers.png; "" for none)')
+    p.add_argument('--scenes', type=int, default=3, metavar='N',
+                   help='scenes per sentence (default 3)')
+    p.add_argument('--grid', default='test', choices=('train', 'test'),
+                   help='object positions of those scenes (default test, as fep evaluate)')
+    p.add_argument('--seed', type=int, default=0,
+                   help='first scene seed; scenes use seed, seed+1, ... (default 0)')
+    p.add_argument('--device', default='cpu', help='torch device: cpu (default), cuda, auto')
+    p.add_argument('--json', action='store_true',
+                   help='print the report as one JSON object (progress stays on stderr)')
+    p.set_defaults(func=cmd_analyse_pointers)
 
     p = sub.add_parser('demo', help='plan, execute and describe a few goals in the simulator',
                        description='Start sim_node, planner_node and describer_node, send goal '

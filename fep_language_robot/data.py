@@ -401,9 +401,24 @@ def named_cube_points(data, image_size):
                 raise DatasetError(f'{m.get("bag", "sequence")} episode {m.get("episode", i)}: '
                                    f'"{sentence}" names a {name} cube its scene lacks')
             xy = pos[tuple(m['cells'][name])]
-            col, row = camera_pixel((float(xy[0]), float(xy[1]), CUBE_SIZE / 2))
-            # Continuous camera pixels -> the index on the model's grid -> [-1, 1].
-            idx = np.array([col, row]) * image_size / IMAGE_SIZE - 0.5
-            targets[i, k] = idx / (image_size - 1) * 2 - 1
+            targets[i, k] = camera_to_model(
+                camera_pixel((float(xy[0]), float(xy[1]), CUBE_SIZE / 2)), image_size)
             mask[i, k] = 1.0
     return torch.from_numpy(targets), torch.from_numpy(mask)
+
+
+def camera_to_model(pixel, image_size):
+    """Return camera image (column, row) in pixels as (x, y) in [-1, 1] of a model frame.
+
+    The model's soft-argmax grid (``model.keypoints.pixel_grid``) puts -1 and 1 on the centres
+    of the first and last of ``image_size`` pixels; the camera's pixels are ``IMAGE_SIZE``
+    across, continuous (pixel i spans [i, i + 1]).
+    """
+    idx = np.asarray(pixel, dtype=np.float64) * image_size / IMAGE_SIZE - 0.5
+    return idx / (image_size - 1) * 2 - 1
+
+
+def model_to_camera(xy, image_size):
+    """Return (x, y) in [-1, 1] of a model frame as camera (column, row) in pixels."""
+    idx = (np.asarray(xy, dtype=np.float64) + 1) / 2 * (image_size - 1)
+    return (idx + 0.5) * IMAGE_SIZE / image_size

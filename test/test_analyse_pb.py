@@ -44,9 +44,9 @@ def pb_rows(tasks, compositional, dim, seed=0):
                      + rng.normal(0.0, NOISE, dim) for t in tasks])
 
 
-def checkpoint(path, compositional, split=True, pb=True):
+def checkpoint(path, compositional, split=True, pb=True, **cfg_keys):
     """Write a tiny checkpoint of the A1 split's training cells with hand-set PB rows."""
-    cfg = load_config('cpu', TINY)
+    cfg = load_config('cpu', dict(TINY, **cfg_keys))
     torch.manual_seed(0)
     model = Model(cfg)
     sentences = [t.sentence for t in SPLIT.train for _ in range(2)]
@@ -241,3 +241,44 @@ def test_planner_composes_the_pb_of_a_sentence_never_learned(tmp_path):
             np.testing.assert_allclose(pb[0].numpy(), planner.composed(SPLIT.test[0]).numpy())
     assert dist['compose-only'].max() < 0.3, dist
     assert dist['model'].min() > 1.0, dist
+
+
+def test_pointer_scores_count_the_named_cubes():
+    """A pointer is on a named cube when the cube nearest it has that cube's colour."""
+    from fep_language_robot.analyse_pointers import score, summary
+    cubes = [{'red': (10.0, 10.0), 'green': (40.0, 40.0), 'blue': (10.0, 40.0)},
+             {'red': (50.0, 10.0), 'green': (20.0, 20.0), 'blue': (30.0, 50.0)},
+             {'green': (10.0, 10.0), 'green2': (40.0, 40.0), 'red': (25.0, 50.0)}]
+    tasks = [Task('red', 'put on green'), Task('green', 'put on green')]
+    # Scene 0: both on target; scene 1: object on green (wrong), base 3 px from green.
+    pixels = np.array([[[11.0, 10.0], [40.0, 43.0]], [[20.0, 21.0], [22.0, 20.0]],
+                       [[39.0, 40.0], [10.0, 12.0]], [[39.0, 40.0], [10.0, 12.0]]])
+    rows = score(tasks, 2, pixels, cubes[:2] + [cubes[2], cubes[2]])
+    assert rows[0]['object'] == 0.5 and rows[0]['base'] == 1.0
+    assert rows[0]['object_px'] == pytest.approx((1.0 + np.hypot(30.0, 11.0)) / 2)
+    assert rows[0]['pointer0_nearest'] in ('red', 'green')
+    # Put green on green: either green cube counts for either pointer.
+    assert rows[1]['object'] == 1.0 and rows[1]['base'] == 1.0
+    moves = score([Task('blue', 'move left')], 1, pixels[:1, :1], cubes[:1])
+    assert moves[0]['object'] == 0.0 and moves[0]['base'] is None
+    assert summary(rows + moves)['base'] == 1.0 and summary([])['object'] is None
+
+
+def test_analyse_pointers_reports_every_cell_and_draws_them(tmp_path, capsys):
+    path = checkpoint(tmp_path / 'ptr.pt', True, pointers=2)
+    png = tmp_path / 'ptr.png'
+    rc, out, err = run_cli(['analyse', 'pointers', '--checkpoint', str(path), '--out', str(png),
+                            '--scenes', '1', '--json'], capsys)
+    assert rc == 0, err
+    r = json.loads(out)
+    assert r['learned']['cells'] == 32 and r['heldout']['cells'] == 8
+    assert all(0.0 <= c['object'] <= 1.0 for c in r['cells'])
+    assert {c['sentence'] for c in r['cells'] if c['tag'] == 'held-out'} == {
+        t.sentence for t in SPLIT.test}
+    assert all((c['base'] is None) == (not c['sentence'].startswith('put')) for c in r['cells'])
+    import matplotlib.image
+    image = matplotlib.image.imread(png)       # 8 tiles of 192 pixels a row, 5 rows
+    assert image.shape[:2] == (5 * (192 + 16), 8 * 192)
+    rc, _, err = run_cli(['analyse', 'pointers', '--checkpoint',
+                          str(checkpoint(tmp_path / 'none.pt', True)), '--out', ''], capsys)
+    assert rc == 2 and 'has no pointers' in err, err

@@ -288,6 +288,17 @@ def inferred_pbs(planner, tasks, scenes=DEFAULT_SCENES, seed=0, grid=DEFAULT_GRI
     return pb.detach().cpu().double().numpy().reshape(len(tasks), scenes, -1).mean(1)
 
 
+def load_for_scenes(checkpoint, scenes, grid, device, log, **planner_keys):
+    """Check an analysis' scene options and return (path, Planner) of ``checkpoint``."""
+    if int(scenes) < 1:
+        raise AnalyseError(f'scenes must be at least 1, got {scenes}')
+    if grid not in ('train', 'test'):
+        raise AnalyseError(f'unknown grid "{grid}", expected train or test')
+    path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
+    log(f'loading {path}')
+    return path, Planner(path, device=device, **planner_keys)
+
+
 def analyse(checkpoint=None, out=DEFAULT_OUT, kernel=DEFAULT_KERNEL, gamma=None,
             scenes=DEFAULT_SCENES, seed=0, grid=DEFAULT_GRID, device='cpu', log=None):
     """Analyse the PB space of ``checkpoint`` (see the module doc); return the report dict.
@@ -297,15 +308,9 @@ def analyse(checkpoint=None, out=DEFAULT_OUT, kernel=DEFAULT_KERNEL, gamma=None,
     """
     if kernel not in KERNELS:
         raise AnalyseError(f'unknown kernel "{kernel}", expected one of {", ".join(KERNELS)}')
-    if int(scenes) < 1:
-        raise AnalyseError(f'scenes must be at least 1, got {scenes}')
-    if grid not in ('train', 'test'):
-        raise AnalyseError(f'unknown grid "{grid}", expected train or test')
     log = log or (lambda text: None)
     started = time.perf_counter()
-    path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
-    log(f'loading {path}')
-    planner = Planner(path, device=device, start='model')
+    path, planner = load_for_scenes(checkpoint, scenes, grid, device, log, start='model')
     if not planner.trained_pb:
         raise AnalyseError(f'{path} holds no PBs of its training sequences (its table has no '
                            f'"pb" rows matching its sentences)')

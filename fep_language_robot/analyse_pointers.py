@@ -20,11 +20,10 @@ import time
 import numpy as np
 import torch
 
-from fep_language_robot.analyse import DEFAULT_GRID, DEFAULT_SCENES, AnalyseError, cells_of
-from fep_language_robot.analyse import first_observations
+from fep_language_robot.analyse import (DEFAULT_GRID, DEFAULT_SCENES, AnalyseError, cells_of,
+                                        first_observations, load_for_scenes)
 from fep_language_robot.core.language import encode
 from fep_language_robot.data import model_to_camera
-from fep_language_robot.inference import Planner, default_checkpoint
 from fep_language_robot.montage import write_png
 from fep_sim_bridge.sim import colour_of
 
@@ -107,15 +106,9 @@ def analyse_pointers(checkpoint=None, out=DEFAULT_OUT, scenes=DEFAULT_SCENES, se
     ``out``: the PNG's path (None: none).  Raises ``CheckpointError`` for a checkpoint that
     cannot be read, ``AnalyseError`` for one without pointers or without a split.
     """
-    if int(scenes) < 1:
-        raise AnalyseError(f'scenes must be at least 1, got {scenes}')
-    if grid not in ('train', 'test'):
-        raise AnalyseError(f'unknown grid "{grid}", expected train or test')
     log = log or (lambda text: None)
     started = time.perf_counter()
-    path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
-    log(f'loading {path}')
-    planner = Planner(path, device=device)
+    path, planner = load_for_scenes(checkpoint, scenes, grid, device, log)
     if not planner.cfg.pointers:
         raise AnalyseError(f'{path} has no pointers (trained without --set pointers=P)')
     _, _, learned, heldout = cells_of(planner.split, planner.trained_pb)

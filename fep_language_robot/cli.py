@@ -356,6 +356,17 @@ def _planner_options(p):
     p.add_argument('--lr', type=float, help='Adam step size of A and PB (default 0.1)')
 
 
+def add_scene_options(p):
+    """Add the options of the analyses that lay out simulator scenes (grid, seed, device, json)."""
+    p.add_argument('--grid', default='test', choices=('train', 'test'),
+                   help='object positions of those scenes (default test, as fep evaluate)')
+    p.add_argument('--seed', type=int, default=0,
+                   help='first scene seed; scenes use seed, seed+1, ... (default 0)')
+    p.add_argument('--device', default='cpu', help='torch device: cpu (default), cuda, auto')
+    p.add_argument('--json', action='store_true',
+                   help='print the report as one JSON object (progress stays on stderr)')
+
+
 def build_parser():
     """Build the argument parser of ``fep`` and all its subcommands."""
     parser = argparse.ArgumentParser(
@@ -715,13 +726,7 @@ def build_parser():
     p.add_argument('--scenes', type=int, default=3, metavar='N',
                    help='simulator scenes whose first observation the planner infers each '
                         'held-out PB from; the point is their mean (default 3)')
-    p.add_argument('--grid', default='test', choices=('train', 'test'),
-                   help='object positions of those scenes (default test, as fep evaluate)')
-    p.add_argument('--seed', type=int, default=0,
-                   help='first scene seed; scenes use seed, seed+1, ... (default 0)')
-    p.add_argument('--device', default='cpu', help='torch device: cpu (default), cuda, auto')
-    p.add_argument('--json', action='store_true',
-                   help='print the report as one JSON object (progress stays on stderr)')
+    add_scene_options(p)
     p.set_defaults(func=cmd_analyse_pb)
     p = analyse.add_parser('pointers', help='which cube each pointer of a checkpoint finds',
                            description='For a checkpoint trained with pointers (--set '
@@ -736,13 +741,7 @@ def build_parser():
                    help='the picture (default pointers.png; "" for none)')
     p.add_argument('--scenes', type=int, default=3, metavar='N',
                    help='scenes per sentence (default 3)')
-    p.add_argument('--grid', default='test', choices=('train', 'test'),
-                   help='object positions of those scenes (default test, as fep evaluate)')
-    p.add_argument('--seed', type=int, default=0,
-                   help='first scene seed; scenes use seed, seed+1, ... (default 0)')
-    p.add_argument('--device', default='cpu', help='torch device: cpu (default), cuda, auto')
-    p.add_argument('--json', action='store_true',
-                   help='print the report as one JSON object (progress stays on stderr)')
+    add_scene_options(p)
     p.set_defaults(func=cmd_analyse_pointers)
 
     p = sub.add_parser('demo', help='plan, execute and describe a few goals in the simulator',

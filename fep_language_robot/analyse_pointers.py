@@ -25,18 +25,11 @@ from fep_language_robot.analyse import (DEFAULT_GRID, DEFAULT_SCENES, AnalyseErr
 from fep_language_robot.core.language import encode
 from fep_language_robot.data import model_to_camera
 from fep_language_robot.montage import write_png
-from fep_sim_bridge.sim import colour_of
+from fep_sim_bridge.sim import colour_of, named_cubes
 
 DEFAULT_OUT = 'pointers.png'
 UPSCALE = 3
 COLUMNS = 8
-
-
-def named_cubes(task):
-    """Return the cube ids a sentence names: its object, then a put's base."""
-    if task.action != 'put':
-        return [task.noun]
-    return [task.noun, task.base + '2' if task.base == task.noun else task.base]
 
 
 def score(tasks, scenes, pixels, cubes):
@@ -116,7 +109,7 @@ def analyse_pointers(checkpoint=None, out=DEFAULT_OUT, scenes=DEFAULT_SCENES, se
     frames, joints, cubes = first_observations(tasks, scenes, int(seed), grid, log)
     log(f'pointers of {len(tasks)} sentence(s) x {scenes} scene(s)')
     goals = [t for t in tasks for _ in range(scenes)]
-    rgb, x0 = planner._frames(frames)
+    _, x0 = planner._frames(frames)
     _, j0 = planner._joints(joints)
     words = torch.as_tensor(np.stack([encode(t) for t in goals]), device=planner.device)
     pb = planner._goal_start(goals, x0, j0, words)[2]

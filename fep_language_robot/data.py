@@ -46,7 +46,8 @@ from fep_sim_bridge.bag_inspect import overlaps
 from fep_sim_bridge.bags import (EPISODE_TOPIC, IMAGE_TOPIC, JOINT_TOPIC, BagError, deserialize,
                                  frame_times, header_stamp_ns, pair_episodes, read_raw, stamped,
                                  storage_files)
-from fep_sim_bridge.sim import CUBE_SIZE, IMAGE_SIZE, camera_pixel, grid_positions
+from fep_sim_bridge.sim import (CUBE_SIZE, IMAGE_SIZE, camera_pixel, grid_positions,
+                                named_cubes)
 
 DEFAULT_JOINT_TOPIC, DEFAULT_IMAGE_TOPIC, DEFAULT_EPISODE_TOPIC = (JOINT_TOPIC, IMAGE_TOPIC,
                                                                    EPISODE_TOPIC)
@@ -392,9 +393,7 @@ def named_cube_points(data, image_size):
             raise DatasetError(f'{m.get("bag", "sequence")} episode {m.get("episode", i)}: its '
                                'start marker records no scene cells and grid, so where its '
                                'cubes are is unknown (pointer_weight needs them)')
-        task = parse(sentence)
-        names = [task.noun] + ([task.base + '2' if task.base == task.noun else task.base]
-                               if task.action == 'put' else [])
+        names = named_cubes(parse(sentence))
         pos = grid_positions(m['grid'])
         for k, name in enumerate(names):
             if name not in m['cells']:

@@ -229,6 +229,13 @@ def cube_ids(task):
     return ids
 
 
+def named_cubes(task):
+    """Return the ids of the cubes a task names: its object, then a put's base (``Y2``: Y on Y)."""
+    if task.action != 'put':
+        return [task.noun]
+    return [task.noun, task.base + '2' if task.base == task.noun else task.base]
+
+
 def _place(rng, ids, pos, placed=None):
     """Place ``ids`` one by one on random cells ``MIN_SPACING`` from the cubes placed so far.
 

@@ -44,7 +44,7 @@ import numpy as np
 from fep_language_robot.core.episode import cube
 from fep_language_robot.core.language import parse
 from fep_sim_bridge.sim import (CUBE_SIZE, DIRECTION_VECTORS, HAND_LINKS, move_target,
-                                tilt_deg)
+                                named_cubes, tilt_deg)
 
 GRASP_MIN_Z = 0.10
 MOVE_TOL = 0.02
@@ -76,7 +76,7 @@ def task_goal(task, scene):
     if task.action == 'move':
         target = move_target(src[:2], task.direction)
     elif task.action == 'put':
-        base = task.base + '2' if task.base == task.noun else task.base
+        base = named_cubes(task)[1]
         cube(scene, base)
     return Goal(sentence=task.sentence, moved=task.noun, target=target, base=base)
 

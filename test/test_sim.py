@@ -243,8 +243,9 @@ def test_named_cube_points_land_on_their_cubes_in_the_camera_image(sim):
                                     torch.zeros(1, 5), [sentence], meta)
                 targets, mask = named_cube_points(data, IMAGE_SIZE)
                 task = parse(sentence)
-                names = [task.noun] + ([task.base + '2' if task.base == task.noun
-                                        else task.base] if task.action == 'put' else [])
+                names = [task.noun] + ([{'put red on green .': 'green',
+                                         'put yellow on yellow .': 'yellow2'}[sentence]]
+                                       if task.action == 'put' else [])
                 assert mask[0].tolist() == [1.0, float(len(names) == 2)]
                 for k, name in enumerate(names):
                     col, row = ((targets[0, k] + 1) / 2 * (IMAGE_SIZE - 1)).round().long()

@@ -496,6 +496,22 @@ def test_the_pointers_term_counts_the_named_cubes_only():
         load_config('cpu', dict(TINY, pointer_weight=1.0))
 
 
+def test_replanning_pointers_read_the_latest_observed_frame():
+    """Planning reads frame 0; with an observed past (replanning) the pointers read its last
+    frame, where a cube moved since frame 0 now is."""
+    cfg = load_config('cpu', dict(TINY, pointers=2))
+    torch.manual_seed(0)
+    model = Model(cfg).eval()
+    frames, joints, a_mu, a_sigma, pb, _ = inputs(cfg, k=3)
+    with torch.no_grad():
+        past = model(a_mu, a_sigma, pb, frames, joints, sample=False).pointers
+        first = model(a_mu, a_sigma, pb, frames[:, :1], joints[:, :1], sample=False).pointers
+        expect = model.pointers(frames[:, 2], pb).view_as(past)
+        assert torch.allclose(past, expect, atol=1e-6)
+        assert torch.allclose(first, model.pointers(frames[:, 0], pb).view_as(first), atol=1e-6)
+        assert (past - first).abs().max() > 1e-3
+
+
 def test_auto_product_dtype_follows_the_cpu():
     """'auto' gives bf16 step products only where the CPU has bf16 matrix units."""
     from fep_language_robot.model.config import cpu_bf16_units, product_dtype

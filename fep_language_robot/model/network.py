@@ -22,7 +22,8 @@ API (stable; the planner and the training loop build on it)::
   ``cfg.closed_loop_from`` on (``obs_ratio`` defaults to ``cfg.obs_ratio``; 1 = teacher forcing).
   1 < K < S: an observed past (replanning during execution): steps 2..K take the observed
   frames 1..K-1 as they are (the world as it was seen, whatever ``obs_ratio``), the steps after
-  generate from their own predictions.
+  generate from their own predictions, and the pointers (``cfg.pointers``) read frame K-1, not
+  frame 0.
 - ``eps``: (B, S, z) posterior noise; drawn from ``generator`` when None and ``sample`` is True;
   ``sample=False`` uses the posterior means.
 
@@ -80,7 +81,7 @@ class Rollout:
     sigma_p: torch.Tensor      # (B, S, z) prior std
     word_logits: torch.Tensor  # (B, n_words, n_vocab)
     attention: torch.Tensor    # (B, S, 3) attention (scale, x, y) that wrote frame t
-    pointers: torch.Tensor = None   # (B, P, 2) where the pointers point in frame 0 (cfg.pointers)
+    pointers: torch.Tensor = None   # (B, P, 2) where the pointers point (cfg.pointers)
 
 
 class Model(nn.Module):
@@ -237,7 +238,8 @@ class Model(nn.Module):
         scene = self.scene(frames[:, 0]) if self.scene is not None else None   # (B, 2C)
         where = None
         if self.pointers is not None:   # read beside the scene keypoints: (B, 2C + 2P)
-            where = self.pointers(frames[:, 0], pb)
+            # With an observed past, the latest frame: a cube moved since frame 0 is where it is.
+            where = self.pointers(frames[:, k_obs - 1 if past else 0], pb)
             scene = where if scene is None else torch.cat([scene, where], 1)
         for t in range(steps):  # step t + 1 predicts frame t + 1
             # Step 1 runs eagerly: its zero state needs no gradient, and a compiled variant of

@@ -1,5 +1,6 @@
 """The free-energy model: shapes, gradients, ablations, rollout modes and configuration."""
 
+import math
 from pathlib import Path
 
 import pytest
@@ -469,6 +470,35 @@ def test_pointers_find_the_cube_their_pb_names():
     assert Model(cfg).proprio.layers[0].split[1] == 2 * TINY['vision_channels'][0] + 2
     with pytest.raises(ConfigError, match='pointers must be >= 0'):
         load_config('cpu', dict(TINY, pointers=-1))
+
+
+def test_outside_training_each_pointer_reads_its_own_peak():
+    """Two cubes of one colour (put Y on Y): the whole map's soft-argmax lies between them,
+    the peak rule puts pointer 0 on the cube its map prefers and pointer 1 on the other; with
+    one cube both rules agree.  Pointers use the peak rule in eval mode only."""
+    from fep_language_robot.model.keypoints import Pointers, peak_argmax, pixel_grid, \
+        soft_argmax
+    grid, temp = pixel_grid(64, 64), torch.full((2,), math.log(0.25))
+    h = torch.zeros(1, 2, 64, 64)
+    h[0, :, 8:14, 8:14] = 4.0                   # both maps: a cube at (10.5, 10.5) ...
+    h[0, :, 40:46, 48:54] = 4.0                 # ... and one of its colour at (50.5, 42.5)
+    h[0, 0, 10, 10] += 0.5                      # pointer 0's map prefers the first
+    a, b = torch.tensor([10.5, 10.5]) / 63 * 2 - 1, torch.tensor([50.5, 42.5]) / 63 * 2 - 1
+    whole, peaks = soft_argmax(h, temp, grid).view(2, 2), peak_argmax(h, temp, grid).view(2, 2)
+    assert (whole[1] - (a + b) / 2).abs().max() < 0.05
+    assert (peaks[0] - a).abs().max() < 0.05 and (peaks[1] - b).abs().max() < 0.05
+    one = h.clone()
+    one[0, :, 40:46, 48:54] = 0.0
+    assert torch.allclose(peak_argmax(one, temp, grid), soft_argmax(one, temp, grid), atol=0.02)
+    cfg = load_config('cpu', dict(TINY, pointers=2))
+    ptr, frame, pb = Pointers(cfg), torch.rand(2, 3, 64, 64) * 2 - 1, torch.randn(2, cfg.pb_dim)
+    with torch.no_grad():
+        trained = ptr(frame, pb)
+        ptr.eval()
+        assert torch.allclose(ptr(frame, pb),
+                              peak_argmax(ptr.maps(frame, pb), ptr.log_temp, ptr.grid))
+        assert not torch.allclose(ptr(frame, pb), trained)
+
 
 
 def test_the_pointers_term_counts_the_named_cubes_only():

@@ -29,6 +29,41 @@ def soft_argmax(h, log_temp, grid):
     return (torch.softmax(logits, -1) @ grid).flatten(1)
 
 
+# Outside training the pointers read a window around their map's peak, each skipping what the
+# pointers before it took where its map has a second peak at least half as high as its first;
+# in [-1, 1] units a cube is about 0.2 across, two cubes' centres at least 0.27 apart
+# (sim.MIN_SPACING seen by the camera).
+PEAK_WINDOW = 0.12
+PEAK_SKIP = 0.15
+PEAK_SECOND = 0.5
+
+
+def peak_argmax(h, log_temp, grid):
+    """Return the expected (x, y) of each channel of h (B, C, H, W) near its peak, as (B, 2C).
+
+    Channel c's softmax is cut to ``PEAK_WINDOW`` around its largest value (then around that
+    window's mean).  Where the map
+    has a second peak (at least ``PEAK_SECOND`` of the first) outside ``PEAK_SKIP`` of the
+    positions of channels 0..c-1, it goes there instead: with two equal peaks (put Y on Y: two
+    cubes of one colour) the channels land one on each cube, not between them; with one peak
+    it is ``soft_argmax`` but for the tails.
+    """
+    temp = log_temp.exp()
+    taken = torch.zeros_like(h[:, 0].flatten(1), dtype=torch.bool)   # (B, HW)
+    out = []
+    for m, t in zip(h.flatten(2).unbind(1), temp):                   # m: (B, HW)
+        rest = m.masked_fill(taken, float('-inf'))
+        second = rest.amax(-1, keepdim=True) >= PEAK_SECOND * m.amax(-1, keepdim=True)
+        m = torch.where(second, rest, m)
+        xy = grid[m.argmax(-1)]                                       # (B, 2)
+        for _ in range(2):      # the window, then again around its mean (a flat peak's corner)
+            near = (grid - xy[:, None]).norm(dim=-1) <= PEAK_WINDOW
+            xy = torch.softmax(m.masked_fill(~near, float('-inf')) / t, -1) @ grid
+        taken = taken | ((grid - xy[:, None]).norm(dim=-1) < PEAK_SKIP)
+        out.append(xy)
+    return torch.cat(out, 1)
+
+
 class Keypoints(nn.Module):
     """Soft-argmax (x, y) in [-1, 1] of every channel of each visual layer."""
 
@@ -107,7 +142,9 @@ class Pointers(nn.Module):
     colour whatever the verb; the proprioceptive layers then get the named cube's position as
     two numbers, the same for a composition never learned as for a learned one, where the
     visual layers' keypoints find it only through gates the whole sentence biases.  With two,
-    one can follow the object and one a put's base.
+    one can follow the object and one a put's base.  Trained on the whole map (its training
+    term pulls each pointer to its cube); outside training each reads its own peak
+    (``peak_argmax``), so that put Y on Y points at two cubes, not between them.
     """
 
     def __init__(self, cfg):
@@ -125,10 +162,14 @@ class Pointers(nn.Module):
         """Return the number of pointer values (2 per pointer)."""
         return 2 * self.log_temp.shape[0]
 
-    def forward(self, frame, pb):
-        """Return the positions (B, 2P) in [-1, 1] the PBs (B, pb_dim) point to in frame."""
+    def maps(self, frame, pb):
+        """Return the pointers' maps (B, P, N, N), in standard deviations, of frame for pb."""
         b, n = frame.shape[0], frame.shape[-1]
         h = self.conv2(F.relu(self.conv1(frame)))                   # (B, F, N, N)
         q = self.query(pb).view(b, -1, h.shape[1])                  # (B, P, F)
-        maps = (q @ h.flatten(2)).view(b, -1, n, n)                 # (B, P, N, N)
-        return soft_argmax(standardise(maps), self.log_temp, self.grid)
+        return standardise((q @ h.flatten(2)).view(b, -1, n, n))    # (B, P, N, N)
+
+    def forward(self, frame, pb):
+        """Return the positions (B, 2P) in [-1, 1] the PBs (B, pb_dim) point to in frame."""
+        place = soft_argmax if self.training else peak_argmax
+        return place(self.maps(frame, pb), self.log_temp, self.grid)

@@ -500,7 +500,6 @@ def test_outside_training_each_pointer_reads_its_own_peak():
         assert not torch.allclose(ptr(frame, pb), trained)
 
 
-
 def test_the_pointers_term_counts_the_named_cubes_only():
     """Pointer 0 is held to the object, pointer 1 to a put's base; a move's base is masked."""
     from fep_language_robot.model.loss import pointer_error

@@ -163,7 +163,7 @@ class Pointers(nn.Module):
         return 2 * self.log_temp.shape[0]
 
     def maps(self, frame, pb):
-        """Return the PB-selected maps (B, P, N, N) of a frame, in standard deviations."""
+        """Return the maps that PB selects in a frame: (B, P, N, N), in standard deviations."""
         b, n = frame.shape[0], frame.shape[-1]
         h = self.conv2(F.relu(self.conv1(frame)))                   # (B, F, N, N)
         q = self.query(pb).view(b, -1, h.shape[1])                  # (B, P, F)

@@ -9,14 +9,14 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from model_synth import make_data  # noqa: E402
+from model_synth import NO_POINTERS, make_data  # noqa: E402
 
 from fep_language_robot.model.config import load_config  # noqa: E402
 from fep_language_robot.train import train  # noqa: E402
 
 TINY = {'T': 5, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 4,
-        'checkpoint_every': 100, 'num_threads': 1}
+        'checkpoint_every': 100, 'num_threads': 1, **NO_POINTERS}
 
 if __name__ == '__main__':
     cfg = load_config('cpu', TINY)

@@ -19,14 +19,14 @@ from fep_language_robot.model.config import load_config
 from fep_language_robot.train import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from model_synth import make_data  # noqa: E402
+from model_synth import NO_POINTERS, make_data  # noqa: E402
 
 T = 10
 SENTENCES = ('grasp red .', 'move green left .')
 TINY = {'T': T, 'vision_channels': [4, 8, 8], 'proprio_units': [16, 16, 8],
         'readout_hidden': 16, 'd_dim': 16, 'z_dim': 2, 'lang_units': 8, 'pb_dim': 2,
         'batch_size': 2, 'checkpoint_every': 1000, 'lr': 1e-2, 'lr_table': 1e-1,
-        'num_threads': 1, 'image_size': 32, 'glimpse_size': 32}
+        'num_threads': 1, 'image_size': 32, 'glimpse_size': 32, **NO_POINTERS}
 
 
 @pytest.fixture(scope='module')

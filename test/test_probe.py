@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from model_synth import make_data
+from model_synth import NO_POINTERS, make_data
 
 from fep_language_robot.checkpoint import atomic_save, make_checkpoint
 from fep_language_robot.model.config import load_config
@@ -11,11 +11,10 @@ from fep_language_robot.model.network import Model
 from fep_language_robot.probe import format_report, probe
 from fep_language_robot.training.table import init_table
 
-TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
-        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'num_threads': 1,
-        'pb_drive': True, 'obs_ratio': 0.0, 'use_attention': True, 'keypoints': False,
-        'keypoints_only': False,
-        'pb_init_std': 0.1}
+TINY = {**NO_POINTERS, 'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8],
+        'd_dim': 8, 'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4,
+        'num_threads': 1, 'pb_drive': True, 'obs_ratio': 0.0, 'use_attention': True,
+        'keypoints': False, 'keypoints_only': False, 'pb_init_std': 0.1}
 
 
 def shared_data():

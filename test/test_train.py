@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from model_synth import make_data
+from model_synth import NO_POINTERS, make_data
 
 from fep_language_robot.checkpoint import (export_checkpoint, load_checkpoint, read_checkpoint,
                                            resize_frames)
@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / 'bags' / 'sample'
 TINY = {'T': 5, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 3,
-        'num_threads': 1}
+        'num_threads': 1, **NO_POINTERS}
 
 
 def metrics(out):
@@ -42,7 +42,8 @@ def fep(*args, timeout=300):
 @pytest.mark.timeout(300)
 def test_cpu_preset_overfits_four_sequences_and_separates_pbs(tmp_path):
     """The cpu preset learns 4 short sequences: errors fall 10x, each PB decodes its sentence."""
-    cfg = load_config('cpu', {'T': 10, 'batch_size': 4, 'checkpoint_every': 1000})
+    cfg = load_config('cpu', {'T': 10, 'batch_size': 4, 'checkpoint_every': 1000,
+                              'pointer_weight': 0.0})      # no scene cells in synthetic demos
     data = make_data(4, cfg.T)
     out = tmp_path / 'run'
     train(data, cfg, str(out), epochs=200, progress=False)

@@ -11,6 +11,8 @@ evaluation and the demonstrator judge a result the same way whoever moved the ar
   tilted less than ``TILT_MAX_DEG``, not touching the hand or fingers.
 - put X on Y: X within ``MOVE_TOL`` (horizontal) of Y, its centre one cube size above Y's
   (within ``REST_TOL``), tilted less than ``TILT_MAX_DEG``, released (not touching the hand).
+  In put Y on Y either cube of colour Y on the other: the two look the same, and the
+  sentence names only their colour.
 
 ``failure_tag(goal, scene_before, scene_after)`` says how a failed attempt failed, one of
 ``FAILURE_TAGS``, from the start and final scenes alone, with the judge's geometry: a cube
@@ -33,8 +35,7 @@ action confused, the motion itself well formed), the next two are failures of th
 - ``nothing moved``: no cube moved and none is held.
 - ``swapped``: put: the base was put on the cube to move, what the sentence says with the
   roles of its two cubes swapped (``put yellow on green``: green put on yellow; in ``put Y on
-  Y`` the base ``Y2`` put on ``Y``, the task naming the cube of the five-cube layout as the one
-  to move).
+  Y`` the swap is a success).
 """
 
 from dataclasses import dataclass
@@ -43,8 +44,8 @@ import numpy as np
 
 from fep_language_robot.core.episode import cube
 from fep_language_robot.core.language import parse
-from fep_sim_bridge.sim import (CUBE_SIZE, DIRECTION_VECTORS, HAND_LINKS, move_target,
-                                named_cubes, tilt_deg)
+from fep_sim_bridge.sim import (CUBE_SIZE, DIRECTION_VECTORS, HAND_LINKS, colour_of,
+                                move_target, named_cubes, tilt_deg)
 
 GRASP_MIN_Z = 0.10
 MOVE_TOL = 0.02
@@ -83,6 +84,15 @@ def task_goal(task, scene):
 
 def judge(goal, final_scene):
     """Return (success, reason) for a ``Goal`` on the final scene dict."""
+    ok, reason = _judge(goal, final_scene)
+    if not ok and goal.base is not None and colour_of(goal.base) == goal.moved:
+        # put Y on Y: Y2 on Y is the sentence too (the cubes look the same).
+        if _judge(Goal(goal.sentence, goal.base, None, goal.moved), final_scene)[0]:
+            return True, f'stacked ({goal.base} on {goal.moved})'
+    return ok, reason
+
+
+def _judge(goal, final_scene):
     task = parse(goal.sentence)
     c = cube(final_scene, goal.moved)
     p = np.array(c['position'])

@@ -5,8 +5,8 @@
 # Sized by measurement on the shared 2-core CPU (torch 2.13 CPU build, 1 thread, load 2-3 from
 # other jobs), `fep bench train --preset cpu --batch 20`:
 #   training: ~0.11-0.14 s per sequence at batch 20 at load 2-3 (0.21 s at load 5; batch 5:
-#   0.19-0.33 s, per-op overhead), so a 400-sequence epoch takes ~45-85 s and the 50 epochs
-#   below 36-70 minutes;
+#   0.19-0.33 s, per-op overhead); an epoch of the shipped data (960 sequences, batch 10,
+#   compile) took 85-190 s on the 2-core AMD EPYCs of 2026-12, so the 52 epochs below 1.2-2.7 h;
 #   1.5 M parameters.
 #   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): ~0.5 s (min
 #   of 6 at load 2; up to 1 s under load), 5-10x the planner goal of 0.1 s: the floor is set by the image-size work of every step
@@ -45,6 +45,13 @@
 #   succeeded 19 of 60 times over epochs 40-80 against 2 of 60 with free PBs, the learned
 #   sentences' 44 of 80 against 32 of 80 (docs/experiments.md, "Validation compositions on the
 #   full problem"; one seed).
+#   pointers 2, pointer_weight 10: two positions of the first frame on maps PB selects (the
+#   sentence's object and a put's base), taught by a term from the demos' scene cells: on 8
+#   validation compositions plans of new scenes succeeded 34 of 48 times against 6 of 48, and
+#   the plateau at the mean trajectory was gone (docs/experiments.md, "Pointers").
+#   epochs 52, the step size on a cosine from epoch 44: at the constant step a loss spike at
+#   epoch 48 took the puts (T 20/32 after 29/32 at 44); from 44 on a cosine, T 32/32 at 48
+#   (docs/shipped.md).
 base: paper
 obs_ratio: 0.0
 pb_drive: true
@@ -63,10 +70,14 @@ d_dim: 64
 z_dim: 10
 tau: 10.0
 k: 1.0
-epochs: 50
+epochs: 52
+lr_schedule: cosine
+lr_decay_start: 44
 batch_size: 10
 lr: 3.0e-3
 lr_table: 3.0e-2
 checkpoint_every: 5
 num_threads: 1
 pb_additive: true
+pointers: 2
+pointer_weight: 10.0

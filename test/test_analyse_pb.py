@@ -28,7 +28,8 @@ from fep_language_robot.training.table import init_table, sentence_groups
 TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'num_threads': 1,
         'pb_drive': True, 'obs_ratio': 0.0, 'use_attention': False, 'keypoints': False,
-        'keypoints_only': False, 'pb_per_sentence': True, 'compile': False}
+        'keypoints_only': False, 'pb_per_sentence': True, 'compile': False,
+        'pointers': 0, 'pointer_weight': 0.0}          # pointers where a test says so
 SPLIT = make_split('A1', 0)
 NOISE = 0.05    # of the compositional PBs, against verb and noun parts of scale 1
 

@@ -17,7 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 T = 6
 TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4,
-        'use_attention': True, 'obs_ratio': 0.1}  # the paper's window and mixing, tested here
+        'use_attention': True, 'obs_ratio': 0.1,  # the paper's window and mixing, tested here
+        'pointers': 0, 'pointer_weight': 0.0}       # on where a test says so
 ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2': False},
              'no_attention': {'use_attention': False},
              'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False},
@@ -580,12 +581,12 @@ def test_forget_bias_shifts_only_the_forget_gates_and_the_curriculum_moves_to_ob
 
 def test_lr_schedule_warms_up_then_decays_to_its_floor():
     cfg = load_config('cpu', dict(TINY, lr_schedule='cosine', lr_warmup_epochs=2,
-                                  lr_min_ratio=0.1, epochs=7))
+                                  lr_min_ratio=0.1, epochs=7, lr_decay_start=-1))
     scales = [cfg.lr_scale(e) for e in range(7)]
     assert scales[:3] == pytest.approx([1 / 3, 2 / 3, 1.0])
     assert scales[-1] == pytest.approx(0.1) and scales[4] == pytest.approx(0.55)
     assert all(a > b for a, b in zip(scales[2:], scales[3:]))
-    assert load_config('cpu', TINY).lr_scale(100) == 1.0
+    assert load_config('cpu', dict(TINY, lr_schedule='constant')).lr_scale(100) == 1.0
     late = load_config('cpu', dict(TINY, lr_schedule='cosine', lr_decay_start=4, epochs=7))
     assert [late.lr_scale(e) for e in range(4)] == [1.0] * 4 and late.lr_scale(6) == \
         pytest.approx(late.lr_min_ratio)

@@ -42,11 +42,10 @@ def peak_argmax(h, log_temp, grid):
     """Return the expected (x, y) of each channel of h (B, C, H, W) near its peak, as (B, 2C).
 
     Channel c's softmax is cut to ``PEAK_WINDOW`` around its largest value (then around that
-    window's mean).  Where the map
-    has a second peak (at least ``PEAK_SECOND`` of the first) outside ``PEAK_SKIP`` of the
-    positions of channels 0..c-1, it goes there instead: with two equal peaks (put Y on Y: two
-    cubes of one colour) the channels land one on each cube, not between them; with one peak
-    it is ``soft_argmax`` but for the tails.
+    window's mean).  Where the map has a second peak (at least ``PEAK_SECOND`` of the first)
+    outside ``PEAK_SKIP`` of the positions of channels 0..c-1, it goes there instead: with two
+    equal peaks (put Y on Y: two cubes of one colour) the channels land one on each cube, not
+    between them; with one peak it is ``soft_argmax`` but for the tails.
     """
     temp = log_temp.exp()
     taken = torch.zeros_like(h[:, 0].flatten(1), dtype=torch.bool)   # (B, HW)

@@ -82,7 +82,8 @@ from fep_language_robot.core.node_main import (Param, declare_params, device_pro
 from fep_language_robot.inference import (DEFAULT_LR, DEFAULT_PATIENCE,
                                           DEFAULT_REPLAN_ITERATIONS, DEFAULT_REPLAN_PAST,
                                           REPLAN_PASTS, PlanCancelled, Planner)
-from fep_language_robot.observations import (ObservationBuffer, SilentTopicError, WindowError,
+from fep_language_robot.observations import (DEFAULT_MAX_EDGE_GAP_S, ObservationBuffer,
+                                             SilentTopicError, WindowError,
                                              subscribe_observations)
 from fep_language_robot.worker import WorkerThread
 
@@ -568,8 +569,13 @@ class PlanWorker(WorkerThread):
             next_ns = now + period_ns
             if k < 2:
                 continue
+            t1 = t0 + (k - 1) * dt_ns
+            try:    # instant k-1's messages may still be on their way (a loaded simulator)
+                self.observations.wait_latest(t1, DEFAULT_MAX_EDGE_GAP_S)
+            except SilentTopicError:
+                pass    # window() says what is missing
             try:
-                frames, joints = self.observations.window(t0, t0 + (k - 1) * dt_ns, k)
+                frames, joints = self.observations.window(t0, t1, k)
                 new = self.planner.replan(plan, frames, joints, self.replan_iterations,
                                           past=self.replan_past)
             except (WindowError, ValueError) as e:

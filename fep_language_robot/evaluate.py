@@ -16,10 +16,13 @@ markers, its recording the reference):
    = mean squared error of the imagined frames 1..T-1 against the demonstrator's, pixels in
    [0, 1]; proprioceptive error = mean absolute error of the joints 1..T-1 normalised with the
    checkpoint's ranges; ``vp_error`` their sum.  Frame 0 is the observation in both, so it is
-   left out.  ``visual_error_arm`` and ``visual_error_cubes``: the same visual error on the
-   pixels where the arm (the cubes) is in the demonstrator's frame of each instant (the
-   simulator's segmentation mask, recorded with the demo by ``SegmentingRunner``); None for
-   the scenes of bags, which hold no mask.
+   left out.  A ``put Y on Y`` has two demos, one per cube of colour Y carried (the sentence
+   names only the colour, ``success.judge`` accepts either): its errors are the nearer demo's
+   (``reference_errors``; the scene row's ``reference``: 0 the demo, 1 its twin).
+   ``visual_error_arm`` and ``visual_error_cubes``: the same visual error on the pixels where
+   the arm (the cubes) is in the demonstrator's frame of each instant (the simulator's
+   segmentation mask, recorded with the demo by ``SegmentingRunner``); None for the scenes of
+   bags, which hold no mask.
 4. Description (unless ``describe`` is off): the ``Describer`` (``describe_method``, default
    ``'compare'``) infers the sentence of the demonstrator's sequence; accuracy is the share of
    exact matches.
@@ -165,6 +168,24 @@ def part_errors(frames, reference, masks):
     """Return {visual_error_arm, visual_error_cubes} (None each without ``masks``)."""
     return {f'visual_error_{part}': None if masks is None
             else visual_error(frames, reference, masks[part]) for part in PARTS}
+
+
+def reference_errors(plan, references, ranges):
+    """Return the errors of a ``Plan`` against the nearest of its demos (least ``vp_error``).
+
+    ``references``: dicts of a demo's ``frames_model``, ``masks_model`` (``at_size``) and
+    ``joints``; a ``put Y on Y`` has two, one per cube of colour Y that may be carried.
+    Return {visual_error, visual_error_arm, visual_error_cubes, proprio_error, vp_error,
+    reference}: 0 the scene's demo, 1 its twin.
+    """
+    out = []
+    for i, ref in enumerate(references):
+        vis = visual_error(plan.frames, ref['frames_model'])
+        prop = proprio_error(plan.joints, ref['joints'], ranges)
+        out.append({'visual_error': vis,
+                    **part_errors(plan.frames, ref['frames_model'], ref['masks_model']),
+                    'proprio_error': prop, 'vp_error': vis + prop, 'reference': i})
+    return min(out, key=lambda e: e['vp_error'])
 
 
 def start_scene(messages):
@@ -362,12 +383,14 @@ def evaluate_replay(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0
             'seconds': round(time.perf_counter() - started, 2)}
 
 
-def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
+def demo_scenes(runner, tasks, grid, per_cell, seed, T, say, twins=False):
     """Run the demonstrator's demos of ``tasks``: ``per_cell`` successful scenes each.
 
     Return scenes (sentence, seed, grid, frames, joints resampled to T, goal, frame0,
     q0, masks: ``resample_masks``, None unless ``runner`` is a ``SegmentingRunner``); a scene
-    whose demo fails is replaced by the next seed.
+    whose demo fails is replaced by the next seed.  With ``twins``, a ``put Y on Y`` scene also
+    holds ``twin``: {frames, joints, masks} of the demo that carries the other cube of colour Y
+    (``DemoRunner.run(twin=True)``), when that demo succeeds.
     """
     scenes = []
     for task in tasks:
@@ -383,10 +406,16 @@ def demo_scenes(runner, tasks, grid, per_cell, seed, T, say):
             frames, joints = resample_demo(messages, T)
             goal = task_goal(task.sentence, start_scene(messages))
             frame0, q0 = observe_start(runner.sim, task.sentence, s, grid)
-            scenes.append({'sentence': task.sentence, 'seed': s, 'grid': grid,
-                           'frames': frames, 'joints': joints, 'goal': goal,
-                           'frame0': frame0, 'q0': q0,
-                           'masks': resample_masks(messages, T)})
+            scene = {'sentence': task.sentence, 'seed': s, 'grid': grid,
+                     'frames': frames, 'joints': joints, 'goal': goal,
+                     'frame0': frame0, 'q0': q0, 'masks': resample_masks(messages, T)}
+            if twins and task.action == 'put' and task.base == task.noun:   # its second demo
+                messages, _, end = runner.run(task.sentence, s, grid, START_NS, twin=True)
+                if end['success']:
+                    frames, joints = resample_demo(messages, T)
+                    scene['twin'] = {'frames': frames, 'joints': joints,
+                                     'masks': resample_masks(messages, T)}
+            scenes.append(scene)
             kept += 1
     return scenes
 
@@ -444,7 +473,8 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
         if bags:
             scenes = bag_scenes(runner, bags, planner.T)
         else:
-            scenes = demo_scenes(runner, tasks, grid, per_cell, seed, planner.T, say)
+            scenes = demo_scenes(runner, tasks, grid, per_cell, seed, planner.T, say,
+                                 twins=True)
         if not scenes:
             raise ValueError('no scenes to evaluate')
         # 2. Plans in batches, each executed and judged in its own scene.
@@ -488,16 +518,18 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     ranges = planner.joint_ranges
     rows = []
     for c in scenes:
-        c['frames_model'], c['masks_model'] = at_size(c['frames'], c.get('masks'),
-                                                      c['plan'].frames.shape[1])
+        size = c['plan'].frames.shape[1]
+        c['frames_model'], c['masks_model'] = at_size(c['frames'], c.get('masks'), size)
+        if 'twin' in c:
+            t = c['twin']
+            t['frames_model'], t['masks_model'] = at_size(t['frames'], t['masks'], size)
     for i, c in enumerate(scenes if montage_dir else ()):
         name = png_name(i, c['sentence']).replace('.png', f'_seed{c["seed"]}.png')
         os.makedirs(montage_dir, exist_ok=True)
         write_png(os.path.join(montage_dir, name), montage(c['plan'].frames, c['frames_model']))
     for c in scenes:
         plan, d = c['plan'], c.get('description')
-        vis = visual_error(plan.frames, c['frames_model'])
-        prop = proprio_error(plan.joints, c['joints'], ranges)
+        errors = reference_errors(plan, [c] + ([c['twin']] if 'twin' in c else []), ranges)
         rows.append({'sentence': c['sentence'], 'seed': c['seed'],
                      'tag': tag_of(c['sentence'], trained, c['grid']),
                      'success': c['success'], 'reason': c['reason'],
@@ -506,10 +538,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                      'success_replan': c.get('success_replan'),
                      'reason_replan': c.get('reason_replan'), 'replans': c.get('replans'),
                      'replan_seconds': c.get('replan_seconds'),
-                     'visual_error': vis,
-                     **part_errors(plan.frames, c['frames_model'], c['masks_model']),
-                     'proprio_error': prop,
-                     'vp_error': vis + prop, 'plan_loss': plan.loss,
+                     **errors, 'plan_loss': plan.loss,
                      'plan_seconds': plan.seconds,
                      'described': d and d.sentence,
                      'described_ok': d and d.sentence == c['sentence'],

@@ -384,6 +384,24 @@ class _Inference:
         return per_row.view(-1, self.samples).mean(1)
 
 
+def _better_reading(terms, twins, c):
+    """Return the terms (C,) of ``c`` candidates from rows (C + len(twins),) of two readings.
+
+    Row ``c + k`` is the second reading of candidate ``twins[k]``; each twin keeps the terms of
+    its reading with the smaller ``total``.
+    """
+    if not twins:
+        return terms
+    idx = torch.as_tensor(twins, device=terms['total'].device)
+    second = terms['total'][c:] < terms['total'][idx]
+    out = {}
+    for key, v in terms.items():
+        first = v[:c].clone()
+        first[idx] = torch.where(second, v[c:], v[idx])
+        out[key] = first
+    return out
+
+
 def _sentence_means(table, sentences, device):
     """Return {sentence: mean trained PB (pb_dim,)} of a checkpoint's table ({} without one)."""
     if not table or 'pb' not in table or len(sentences) != len(table['pb']):
@@ -646,22 +664,39 @@ class Describer(_Inference):
         least free energy names the sentence; ``softmax(-F)`` over the candidates gives
         ``confidence`` (its posterior probability) and each word's probability (the mass of
         the candidates that agree on it).  All candidates of a sequence run in one batch.
+
+        A put Y on Y (two cubes of one colour, ``cfg.pointers`` >= 2) is read both ways: its
+        plan with the pointers as they fall (object on one cube, base on the other) and with
+        the two swapped; the sentence names only the colour, so either cube may be the one that
+        moved, and the candidate is scored by the reading that explains the observation better.
         """
         cfg, tasks = self.cfg, self.candidates
         c = len(tasks)
         cand_words = np.stack([encode(t) for t in tasks])              # (C, 5)
         words = torch.as_tensor(cand_words, device=self.device)
+        twins = [i for i, t in enumerate(tasks) if t.action == 'put' and t.noun == t.base] \
+            if cfg.pointers >= 2 else []
+        rows = list(range(c)) + twins                                   # R rows, twins again
         out = []
         for i in range(len(x)):
             started = time.perf_counter()
             x0, j0 = x[i, :1].expand(c, *x.shape[2:]), j[i, :1].expand(c, j.shape[-1])
             a_mu, a_sigma, pb = self._goal_start(tasks, x0, j0, words)
             with torch.no_grad():
-                gen = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None],
-                                         sample=False)
-                target = x[i:i + 1, 1:].expand(c, -1, -1, -1, -1)       # (C, S, 3, N, N)
-                codes = self.model.proprio.code.encode(j[i:i + 1, 1:]).expand(c, -1, -1, -1)
+                where = None
+                if twins:       # (R, P, 2): the twins' second reading has pointers 0, 1 swapped
+                    where = self.model.pointers(x0, pb).view(c, -1, 2)
+                    second = where[twins].clone()
+                    second[:, [0, 1]] = second[:, [1, 0]]
+                    where = torch.cat([where, second])
+                a_mu, a_sigma, pb = a_mu[rows], a_sigma[rows], pb[rows]
+                gen = self.model.rollout(a_mu, a_sigma, pb, x0[rows, None], j0[rows, None],
+                                         sample=False, pointers=where)
+                n = len(rows)
+                target = x[i:i + 1, 1:].expand(n, -1, -1, -1, -1)       # (R, S, 3, N, N)
+                codes = self.model.proprio.code.encode(j[i:i + 1, 1:]).expand(n, -1, -1, -1)
                 terms = L.observation_free_energy(cfg, gen, target, codes, pb)
+                terms = _better_reading(terms, twins, c)
                 free = terms.pop('total')
                 post = torch.softmax(-free.double(), 0).cpu().numpy()
             best = int(np.argmax(post))

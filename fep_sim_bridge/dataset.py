@@ -49,7 +49,7 @@ from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.language import ALL_TASKS, parse
 from fep_sim_bridge.bags import BagError, BagWriter, image_msg, joint_state_msg, string_msg
 from fep_sim_bridge.demonstrator import PlanError, ScriptedPlanner
-from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, shares_scene
+from fep_sim_bridge.sim import PHYSICS_HZ, ArmSim, shares_scene, twin_scene
 from fep_sim_bridge.success import judge
 
 START_NS = 1_000_000_000
@@ -89,8 +89,11 @@ class DemoRunner:
             out.append(('/sim/scene', t_ns, 'text', scene_json(scene)))
         return last_scene
 
-    def run(self, sentence, seed, grid, t_reset_ns):
-        """Run one demo from its reset at ``t_reset_ns``; return (messages, end_ns, end marker)."""
+    def run(self, sentence, seed, grid, t_reset_ns, twin=False):
+        """Run one demo from its reset at ``t_reset_ns``; return (messages, end_ns, end marker).
+
+        ``twin``: for ``put Y on Y``, carry the other cube of colour Y (``sim.twin_scene``).
+        """
         sentence = parse(sentence).sentence
         sim, out = self.sim, []
         sim.reset(seed, grid, sentence)
@@ -103,7 +106,8 @@ class DemoRunner:
             t += TICK_NS
         cells = {c['id']: c['cell'] for c in scene['cubes']}
         try:
-            plan = self.planner.plan(sentence, scene, self.T)
+            plan = self.planner.plan(sentence, twin_scene(sentence, scene) if twin else scene,
+                                     self.T)
         except PlanError as e:
             end = episode_marker('end', sentence, seed, grid, cells, self.T, success=False,
                                  reason=f'no plan: {e}')

@@ -236,6 +236,20 @@ def named_cubes(task):
     return [task.noun, task.base + '2' if task.base == task.noun else task.base]
 
 
+def twin_scene(task, scene):
+    """Return ``scene`` (a dict) with the two cubes of ``put Y on Y`` under each other's ids.
+
+    The two look the same, so the scene is the same scene, and a demonstrator planning in it
+    carries the other one (``Y2`` onto ``Y``): the sentence's second demonstration.  Any other
+    task's scene is returned as it is.
+    """
+    task = parse(task)
+    if task.action != 'put' or task.base != task.noun:
+        return scene
+    swap = {task.noun: task.noun + '2', task.noun + '2': task.noun}
+    return {**scene, 'cubes': [{**c, 'id': swap.get(c['id'], c['id'])} for c in scene['cubes']]}
+
+
 def _place(rng, ids, pos, placed=None):
     """Place ``ids`` one by one on random cells ``MIN_SPACING`` from the cubes placed so far.
 

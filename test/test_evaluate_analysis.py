@@ -304,3 +304,35 @@ def test_cells_are_selected_by_sentence_set_and_action():
         select_tasks(actions=['jump'])
     with pytest.raises(ValueError, match='no cells selected'):
         select_tasks(['grasp red'], trained, ['put'])
+
+
+def test_put_y_on_y_has_a_twin_demo_and_a_plan_is_held_to_the_nearer():
+    """put Y on Y's twin demo carries the other cube of colour Y from the same first frame (a
+    success too); a plan's errors are those against the demo it is nearer."""
+    from types import SimpleNamespace
+    from fep_language_robot.core.joints import JOINT_LIMITS
+    from fep_language_robot.evaluate import reference_errors
+    runner = SegmentingRunner()
+    demos = []
+    try:
+        for twin in (False, True):
+            messages, _, end = runner.run('put blue on blue', SEED, GRID, START_NS, twin=twin)
+            assert end['success'], end['reason']
+            frames, joints = resample_demo(messages, runner.T)
+            demos.append({'frames_model': frames, 'joints': joints,
+                          'masks_model': resample_masks(messages, runner.T),
+                          'end': {c['id']: c['position'] for c in runner.sim.scene()['cubes']}})
+    finally:
+        runner.close()
+    one, two = demos
+    assert one['end']['blue'][2] > one['end']['blue2'][2] + CUBE_SIZE / 2    # blue on blue2
+    assert two['end']['blue2'][2] > two['end']['blue'][2] + CUBE_SIZE / 2    # blue2 on blue
+    np.testing.assert_array_equal(one['frames_model'][0], two['frames_model'][0])
+    like_two = SimpleNamespace(frames=two['frames_model'], joints=two['joints'])
+    errors = reference_errors(like_two, demos, JOINT_LIMITS)
+    assert errors['reference'] == 1 and errors['vp_error'] == 0.0
+    assert errors['visual_error_arm'] == 0.0
+    alone = reference_errors(like_two, demos[:1], JOINT_LIMITS)
+    assert alone['reference'] == 0 and alone['vp_error'] > 0.01
+    like_one = SimpleNamespace(frames=one['frames_model'], joints=one['joints'])
+    assert reference_errors(like_one, demos, JOINT_LIMITS)['reference'] == 0

@@ -450,3 +450,43 @@ def test_evaluate_contrast_compares_sentences_of_one_first_frame():
     assert c['plans'] == pytest.approx(0.1)  # |d| 0 and 0.2 on the two joints of step 1
     assert c['demos'] == pytest.approx(1.0)
     assert contrast(scenes[2:3], ranges) == {'pairs': 0, 'plans': None, 'demos': None}
+
+
+@pytest.mark.timeout(120)
+def test_describer_reads_put_y_on_y_both_ways():
+    """A put Y on Y candidate is scored by the better of two readings, its pointers as they fall
+    and swapped (either cube of colour Y may be the one carried); other candidates by one."""
+    from fep_language_robot.core.language import encode
+    from fep_language_robot.model import loss as L
+    from fep_language_robot.model.config import load_config
+    from fep_language_robot.model.network import Model
+    cfg = load_config('cpu', dict(TINY, pointers=2))
+    torch.manual_seed(0)
+    model = Model(cfg)
+    data = make_data(1, T, seed=3, sentences=('put blue on yellow .',))
+    frames = data.frames.permute(0, 1, 3, 4, 2).numpy()
+    ranges = data.joint_ranges.double().numpy()
+    q = denormalise(data.joints.double().numpy(), ranges)
+    describer = Describer(model=model, joint_ranges=ranges, iterations=1, samples=1,
+                          device='cpu', candidates=['put blue on blue .', 'grasp red .'])
+    ranked = {s: f for s, f, _ in describer.describe(frames, q)[0].ranking}
+    # The two readings, rolled out here from the describer's own start.
+    x, j = describer._frames(frames)[1], describer._joints(q)[1]
+    tasks = describer.candidates
+    x0, j0 = x[:, 0].expand(2, -1, -1, -1), j[:, 0].expand(2, -1)
+    words = torch.as_tensor(np.stack([encode(t) for t in tasks]))
+    a_mu, a_sigma, pb = describer._goal_start(tasks, x0, j0, words)
+    codes = model.proprio.code.encode(j[:, 1:])
+    with torch.no_grad():
+        where = model.pointers(x0, pb).view(2, -1, 2)
+
+        def free(i, pointers):
+            gen = model.rollout(a_mu[i:i + 1], a_sigma[i:i + 1], pb[i:i + 1], x0[i:i + 1, None],
+                                j0[i:i + 1, None], sample=False, pointers=pointers[None])
+            return float(L.observation_free_energy(cfg, gen, x[:, 1:], codes,
+                                                   pb[i:i + 1])['total'])
+        both = [free(0, where[0]), free(0, where[0].flip(0))]
+        assert free(1, where[1]) == pytest.approx(ranked['grasp red .'], rel=2e-5)
+    # The readings differ (by 9e-4 of the free energy on this random model, float noise 1e-6).
+    assert abs(both[0] - both[1]) > 2e-4 * abs(both[0])
+    assert ranked['put blue on blue .'] == pytest.approx(min(both), rel=2e-5)

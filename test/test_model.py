@@ -501,6 +501,32 @@ def test_outside_training_each_pointer_reads_its_own_peak():
         assert not torch.allclose(ptr(frame, pb), trained)
 
 
+def test_pointer_blocks_read_the_noun_for_the_object_and_the_verb_for_the_base():
+    """With pointer_blocks, pointer 0's map follows the noun's block of PB only and pointer 1's
+    the verb's; without, a change of either block moves both."""
+    from fep_language_robot.model.keypoints import Pointers
+    keys = dict(TINY, pb_dim=6, pb_additive=True, pb_noun_dims=2, pointers=2)
+    frame = torch.rand(1, 3, 64, 64) * 2 - 1
+    pb = torch.randn(1, 6)
+    verb, noun = pb.clone(), pb.clone()
+    verb[0, :4] += 1.0                          # another verb, the same noun
+    noun[0, 4:] += 1.0                          # another noun, the same verb
+    for blocks in (True, False):
+        torch.manual_seed(0)
+        ptr = Pointers(load_config('cpu', dict(keys, pointer_blocks=blocks)))
+        with torch.no_grad():
+            m, m_verb, m_noun = (ptr.maps(frame, p) for p in (pb, verb, noun))
+        moved = [[float((a[0, i] - m[0, i]).abs().max()) for i in range(2)]
+                 for a in (m_verb, m_noun)]
+        if blocks:
+            assert moved[0][0] < 1e-5 and moved[1][1] < 1e-5       # each ignores the other
+            assert moved[0][1] > 1e-2 and moved[1][0] > 1e-2       # and follows its own
+        else:
+            assert min(min(r) for r in moved) > 1e-2
+    with pytest.raises(ConfigError, match='pointer_blocks needs pointers: 2 and pb_noun_dims'):
+        load_config('cpu', dict(TINY, pointers=2, pointer_blocks=True))
+
+
 def test_the_pointers_term_counts_the_named_cubes_only():
     """Pointer 0 is held to the object, pointer 1 to a put's base; a move's base is masked."""
     from fep_language_robot.model.loss import pointer_error

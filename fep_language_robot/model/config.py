@@ -120,6 +120,11 @@ class Config:
     # of the training demos' start markers, data.named_cube_points): squared error of (x, y)
     # in [-1, 1].  0: the pointers learn from the joints alone
     pointer_weight: float = 0.0
+    # pointer_blocks: with pb_noun_dims k > 0 and 2 pointers, pointer 0 reads the noun's block
+    # of PB (its last k dims) and pointer 1 the verb's (the rest): the sentence's object is
+    # named by its noun, a put's base by its verb (``put on green``), so that a noun seen as a
+    # put's object in one composition only cannot move the base pointer (false: both read all)
+    pointer_blocks: bool = False
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -271,6 +276,9 @@ class Config:
                               f'fewer dims than pb_dim ({self.pb_dim}), one left for the verb')
         if self.pointer_weight and not self.pointers:
             raise ConfigError('pointer_weight needs pointers > 0')
+        if self.pointer_blocks and not (self.pointers == 2 and self.pb_noun_dims):
+            raise ConfigError('pointer_blocks needs pointers: 2 and pb_noun_dims > 0 (the '
+                              f'blocks they read), got {self.pointers} and {self.pb_noun_dims}')
         if self.scene_fixed and not self.scene_keypoints:
             raise ConfigError('scene_fixed needs scene_keypoints > 0')
         if self.T < 2:

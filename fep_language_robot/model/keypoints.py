@@ -141,7 +141,8 @@ class Pointers(nn.Module):
     colour whatever the verb; the proprioceptive layers then get the named cube's position as
     two numbers, the same for a composition never learned as for a learned one, where the
     visual layers' keypoints find it only through gates the whole sentence biases.  With two,
-    one can follow the object and one a put's base.  Trained on the whole map (its training
+    one can follow the object and one a put's base (with ``cfg.pointer_blocks`` each reads its
+    word's block of PB only).  Trained on the whole map (its training
     term pulls each pointer to its cube); outside training each reads its own peak
     (``peak_argmax``), so that put Y on Y points at two cubes, not between them.
     """
@@ -153,6 +154,12 @@ class Pointers(nn.Module):
         self.conv1 = nn.Conv2d(3, 2 * f, 5, padding=2, padding_mode='replicate')
         self.conv2 = nn.Conv2d(2 * f, f, 3, padding=1, padding_mode='replicate')
         self.query = nn.Linear(cfg.pb_dim, p * f)
+        # Which PB dims each pointer's query reads (cfg.pointer_blocks): (P * F, pb_dim).
+        reads = torch.ones(p, cfg.pb_dim)
+        if cfg.pointer_blocks:
+            k = cfg.pb_noun_dims
+            reads[0, :-k], reads[1, -k:] = 0.0, 0.0     # object: the noun; base: the verb
+        self.register_buffer('reads', reads.repeat_interleave(f, 0), persistent=False)
         self.log_temp = nn.Parameter(torch.full((p,), math.log(SCENE_TEMP)))
         self.register_buffer('grid', pixel_grid(cfg.image_size, cfg.image_size),
                              persistent=False)
@@ -165,7 +172,8 @@ class Pointers(nn.Module):
         """Return the maps that PB selects in a frame: (B, P, N, N), in standard deviations."""
         b, n = frame.shape[0], frame.shape[-1]
         h = self.conv2(F.relu(self.conv1(frame)))                   # (B, F, N, N)
-        q = self.query(pb).view(b, -1, h.shape[1])                  # (B, P, F)
+        q = F.linear(pb, self.query.weight * self.reads, self.query.bias)
+        q = q.view(b, -1, h.shape[1])                               # (B, P, F)
         return standardise((q @ h.flatten(2)).view(b, -1, n, n))    # (B, P, N, N)
 
     def forward(self, frame, pb):

@@ -4,7 +4,7 @@ API (stable; the planner and the training loop build on it)::
 
     model = Model(cfg)                       # cfg: config.Config
     out = model.rollout(a_mu, a_sigma, pb, frames, joints, obs_ratio=None, eps=None,
-                        generator=None, sample=True)
+                        generator=None, sample=True, pointers=None)
     # or model(...), the same call (so that DistributedDataParallel can wrap it)
 
 - ``a_mu``, ``a_sigma``: (B, S, z) adaptive variables A of the posterior (A_sigma is a log std);
@@ -24,6 +24,8 @@ API (stable; the planner and the training loop build on it)::
   frames 1..K-1 as they are (the world as it was seen, whatever ``obs_ratio``), the steps after
   generate from their own predictions, and the pointers (``cfg.pointers``) read frame K-1, not
   frame 0.
+- ``pointers``: (B, P, 2) positions the pointers (``cfg.pointers``) take instead of reading a
+  frame (the describer's second reading of put Y on Y, ``inference.Describer``); None: read.
 - ``eps``: (B, S, z) posterior noise; drawn from ``generator`` when None and ``sample`` is True;
   ``sample=False`` uses the posterior means.
 
@@ -187,7 +189,7 @@ class Model(nn.Module):
         return self._step_linears
 
     def rollout(self, a_mu, a_sigma, pb, frames, joints, obs_ratio=None, eps=None,
-                generator=None, sample=True):
+                generator=None, sample=True, pointers=None):
         """Run the model for ``a_mu.shape[1]`` steps; return a ``Rollout`` (see the module doc).
 
         The gradients of the weights used at every step are formed once per rollout
@@ -200,13 +202,13 @@ class Model(nn.Module):
             m.begin(defer, low)
         try:
             return self._rollout(a_mu, a_sigma, pb, frames, joints, obs_ratio, eps, generator,
-                                 sample, defer, low)
+                                 sample, defer, low, pointers)
         finally:
             for m in self.step_linears():
                 m.end()
 
     def _rollout(self, a_mu, a_sigma, pb, frames, joints, obs_ratio, eps, generator, sample,
-                 defer, low):
+                 defer, low, pointers):
         cfg = self.cfg
         b, steps = a_mu.shape[:2]
         k_obs = frames.shape[1]
@@ -239,7 +241,8 @@ class Model(nn.Module):
         where = None
         if self.pointers is not None:   # read beside the scene keypoints: (B, 2C + 2P)
             # With an observed past, the latest frame: a cube moved since frame 0 is where it is.
-            where = self.pointers(frames[:, k_obs - 1 if past else 0], pb)
+            where = (self.pointers(frames[:, k_obs - 1 if past else 0], pb) if pointers is None
+                     else pointers.reshape(b, -1))
             scene = where if scene is None else torch.cat([scene, where], 1)
         for t in range(steps):  # step t + 1 predicts frame t + 1
             # Step 1 runs eagerly: its zero state needs no gradient, and a compiled variant of

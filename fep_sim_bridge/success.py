@@ -35,7 +35,7 @@ action confused, the motion itself well formed), the next two are failures of th
 - ``nothing moved``: no cube moved and none is held.
 - ``swapped``: put: the base was put on the cube to move, what the sentence says with the
   roles of its two cubes swapped (``put yellow on green``: green put on yellow; in ``put Y on
-  Y`` the swap is a success).
+  Y`` carrying the other cube of colour Y is the sentence too, and it is tagged as that).
 """
 
 from dataclasses import dataclass
@@ -164,6 +164,9 @@ def failure_tag(goal, scene_before, scene_after):
     else:
         return 'nothing moved', (f'no cube moved more than {_cm(MOVE_TOL)} ({most}: '
                                  f'{_cm(shift[most])}) and none is held')
+    if acted == goal.base and colour_of(acted) == goal.moved:
+        goal = Goal(goal.sentence, acted, None, goal.moved)     # put Y on Y: the other Y carried
+        why = _judge(goal, scene_after)[1]
     c = end[acted]
     below = _below(c, end)
     if acted != goal.moved:

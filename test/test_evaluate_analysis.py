@@ -117,8 +117,8 @@ def test_failure_tags_of_cubes_set_down_short_of_or_off_the_goal(sim):
     # A cube moved the full distance on the table is a move, whatever the sentence asked.
     assert tag('grasp red', *set_down(sim, 'grasp red', {'red': (-d, 0.0)}))[0] == 'wrong verb'
     # put Y on Y: the second cube (the base) put on the first is the sentence too (the two look
-    # the same); put X on Y with Y put on X is the swap; the base moved anywhere else is
-    # another object.
+    # the same), and is judged as that when it fails; put X on Y with Y put on X is the swap; a
+    # base of another colour moved anywhere else is another object.
     swapped = set_down(sim, 'put yellow on yellow', {}, on=('yellow2', 'yellow', (0.0, 0.0)))
     assert tag('put yellow on yellow', *swapped) == (None, 'stacked (yellow2 on yellow)')
     assert tag('put red on yellow', *swapped)[0] == 'wrong object'
@@ -126,9 +126,12 @@ def test_failure_tags_of_cubes_set_down_short_of_or_off_the_goal(sim):
     assert tag('put green on blue', *blue_on_green) == (
         'swapped', 'blue put on green instead of green on blue')
     assert tag('put blue on green', *blue_on_green) == (None, 'stacked')
+    off = set_down(sim, 'put yellow on yellow', {}, on=('yellow2', 'yellow', (0.022, 0.0)))
+    t, reason = tag('put yellow on yellow', *off)      # the other yellow, carried short
+    assert t == 'short' and 'yellow2 2.2 cm off yellow' in reason, reason
     away = set_down(sim, 'put yellow on yellow', {}, on=('yellow2', 'red', (0.0, 0.0)))
-    t, reason = tag('put yellow on yellow', *away)
-    assert t == 'wrong object' and reason.startswith('yellow2 moved most')
+    assert tag('put yellow on yellow', *away) == ('wrong base', 'yellow2 put on red, not on yellow')
+    assert tag('put red on yellow', *away)[0] == 'wrong object'
 
 
 @pytest.fixture(scope='module')

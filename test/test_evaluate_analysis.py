@@ -130,7 +130,8 @@ def test_failure_tags_of_cubes_set_down_short_of_or_off_the_goal(sim):
     t, reason = tag('put yellow on yellow', *off)      # the other yellow, carried short
     assert t == 'short' and 'yellow2 2.2 cm off yellow' in reason, reason
     away = set_down(sim, 'put yellow on yellow', {}, on=('yellow2', 'red', (0.0, 0.0)))
-    assert tag('put yellow on yellow', *away) == ('wrong base', 'yellow2 put on red, not on yellow')
+    assert tag('put yellow on yellow', *away) == ('wrong base',
+                                                  'yellow2 put on red, not on yellow')
     assert tag('put red on yellow', *away)[0] == 'wrong object'
 
 

@@ -502,8 +502,9 @@ def test_outside_training_each_pointer_reads_its_own_peak():
 
 
 def test_pointer_blocks_read_the_noun_for_the_object_and_the_verb_for_the_base():
-    """With pointer_blocks, pointer 0's map follows the noun's block of PB only and pointer 1's
-    the verb's; without, a change of either block moves both."""
+    """pointer_blocks 'both': pointer 0's map follows the noun's block of PB only and pointer
+    1's the verb's; 'base': pointer 1 as with 'both', pointer 0 both blocks; 'none': a change
+    of either block moves both."""
     from fep_language_robot.model.keypoints import Pointers
     keys = dict(TINY, pb_dim=6, pb_additive=True, pb_noun_dims=2, pointers=2)
     frame = torch.rand(1, 3, 64, 64) * 2 - 1
@@ -511,20 +512,22 @@ def test_pointer_blocks_read_the_noun_for_the_object_and_the_verb_for_the_base()
     verb, noun = pb.clone(), pb.clone()
     verb[0, :4] += 1.0                          # another verb, the same noun
     noun[0, 4:] += 1.0                          # another noun, the same verb
-    for blocks in (True, False):
+    # Which pointer's map a change of (verb, noun) moves: [[p0, p1] for the verb, the noun].
+    expected = {'both': [[False, True], [True, False]], 'base': [[True, True], [True, False]],
+                'none': [[True, True], [True, True]]}
+    for blocks, follows in expected.items():
         torch.manual_seed(0)
         ptr = Pointers(load_config('cpu', dict(keys, pointer_blocks=blocks)))
         with torch.no_grad():
             m, m_verb, m_noun = (ptr.maps(frame, p) for p in (pb, verb, noun))
-        moved = [[float((a[0, i] - m[0, i]).abs().max()) for i in range(2)]
-                 for a in (m_verb, m_noun)]
-        if blocks:
-            assert moved[0][0] < 1e-5 and moved[1][1] < 1e-5       # each ignores the other
-            assert moved[0][1] > 1e-2 and moved[1][0] > 1e-2       # and follows its own
-        else:
-            assert min(min(r) for r in moved) > 1e-2
+        for a, row in zip((m_verb, m_noun), follows):
+            for i, moves in enumerate(row):
+                change = float((a[0, i] - m[0, i]).abs().max())
+                assert change > 1e-2 if moves else change < 1e-5, (blocks, i, change)
     with pytest.raises(ConfigError, match='pointer_blocks needs pointers: 2 and pb_noun_dims'):
-        load_config('cpu', dict(TINY, pointers=2, pointer_blocks=True))
+        load_config('cpu', dict(TINY, pointers=2, pointer_blocks='base'))
+    with pytest.raises(ConfigError, match='pointer_blocks must be one of none, both, base'):
+        load_config('cpu', dict(keys, pointer_blocks='verb'))
 
 
 def test_the_pointers_term_counts_the_named_cubes_only():

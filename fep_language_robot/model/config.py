@@ -24,6 +24,7 @@ _SHARE_PARAMS = os.path.join('share', 'fep_language_robot', 'params')
 CONV_MODES = ('paper', 'fused')
 PRODUCT_DTYPES = ('float32', 'bfloat16', 'auto')
 LR_SCHEDULES = ('constant', 'cosine')
+POINTER_BLOCKS = ('none', 'both', 'base')
 
 
 class ConfigError(ValueError):
@@ -120,11 +121,12 @@ class Config:
     # of the training demos' start markers, data.named_cube_points): squared error of (x, y)
     # in [-1, 1].  0: the pointers learn from the joints alone
     pointer_weight: float = 0.0
-    # pointer_blocks: with pb_noun_dims k > 0 and 2 pointers, pointer 0 reads the noun's block
-    # of PB (its last k dims) and pointer 1 the verb's (the rest): the sentence's object is
-    # named by its noun, a put's base by its verb (``put on green``), so that a noun seen as a
-    # put's object in one composition only cannot move the base pointer (false: both read all)
-    pointer_blocks: bool = False
+    # pointer_blocks: with pb_noun_dims k > 0 and 2 pointers, which block of PB each pointer's
+    # query reads: 'both': pointer 0 the noun's (its last k dims), pointer 1 the verb's (the
+    # rest), the object being named by the noun and a put's base by the verb (``put on
+    # green``); 'base': pointer 1 the verb's, pointer 0 all of PB; 'none': both read all.  So
+    # that a noun seen as a put's object in one composition only cannot move the base pointer
+    pointer_blocks: str = 'none'
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -276,7 +278,10 @@ class Config:
                               f'fewer dims than pb_dim ({self.pb_dim}), one left for the verb')
         if self.pointer_weight and not self.pointers:
             raise ConfigError('pointer_weight needs pointers > 0')
-        if self.pointer_blocks and not (self.pointers == 2 and self.pb_noun_dims):
+        if self.pointer_blocks not in POINTER_BLOCKS:
+            raise ConfigError(f'pointer_blocks must be one of {", ".join(POINTER_BLOCKS)}, '
+                              f'got {self.pointer_blocks!r}')
+        if self.pointer_blocks != 'none' and not (self.pointers == 2 and self.pb_noun_dims):
             raise ConfigError('pointer_blocks needs pointers: 2 and pb_noun_dims > 0 (the '
                               f'blocks they read), got {self.pointers} and {self.pb_noun_dims}')
         if self.scene_fixed and not self.scene_keypoints:
@@ -362,6 +367,8 @@ def from_dict(values, where='config'):
         raise ConfigError(f'unknown key{"s" if len(unknown) > 1 else ""} '
                           f'{", ".join(unknown)} in {where}; valid keys: '
                           f'{", ".join(FIELDS)}')
+    if isinstance(values.get('pointer_blocks'), bool):     # the runs of 2026-12-22 (a bool)
+        values = {**values, 'pointer_blocks': 'both' if values['pointer_blocks'] else 'none'}
     return Config(**{k: _coerce(k, v) for k, v in values.items()}).validate()
 
 

@@ -141,8 +141,8 @@ class Pointers(nn.Module):
     colour whatever the verb; the proprioceptive layers then get the named cube's position as
     two numbers, the same for a composition never learned as for a learned one, where the
     visual layers' keypoints find it only through gates the whole sentence biases.  With two,
-    one can follow the object and one a put's base (with ``cfg.pointer_blocks`` each reads its
-    word's block of PB only).  Trained on the whole map (its training
+    one can follow the object and one a put's base (``cfg.pointer_blocks``: the base's from the
+    verb's block of PB only, and the object's from the noun's).  Trained on the whole map (its training
     term pulls each pointer to its cube); outside training each reads its own peak
     (``peak_argmax``), so that put Y on Y points at two cubes, not between them.
     """
@@ -156,9 +156,11 @@ class Pointers(nn.Module):
         self.query = nn.Linear(cfg.pb_dim, p * f)
         # Which PB dims each pointer's query reads (cfg.pointer_blocks): (P * F, pb_dim).
         reads = torch.ones(p, cfg.pb_dim)
-        if cfg.pointer_blocks:
-            k = cfg.pb_noun_dims
-            reads[0, :-k], reads[1, -k:] = 0.0, 0.0     # object: the noun; base: the verb
+        k = cfg.pb_noun_dims
+        if cfg.pointer_blocks == 'both':
+            reads[0, :-k] = 0.0                         # the object: the noun's block
+        if cfg.pointer_blocks in ('both', 'base'):
+            reads[1, -k:] = 0.0                         # a put's base: the verb's block
         self.register_buffer('reads', reads.repeat_interleave(f, 0), persistent=False)
         self.log_temp = nn.Parameter(torch.full((p,), math.log(SCENE_TEMP)))
         self.register_buffer('grid', pixel_grid(cfg.image_size, cfg.image_size),

@@ -142,8 +142,8 @@ class Pointers(nn.Module):
     two numbers, the same for a composition never learned as for a learned one, where the
     visual layers' keypoints find it only through gates the whole sentence biases.  With two,
     one can follow the object and one a put's base (``cfg.pointer_blocks``: the base's from the
-    verb's block of PB only, and the object's from the noun's).  Trained on the whole map (its training
-    term pulls each pointer to its cube); outside training each reads its own peak
+    verb's block of PB only, and the object's from the noun's).  Trained on the whole map (its
+    training term pulls each pointer to its cube); outside training each reads its own peak
     (``peak_argmax``), so that put Y on Y points at two cubes, not between them.
     """
 

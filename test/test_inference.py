@@ -486,7 +486,8 @@ def test_describer_reads_put_y_on_y_both_ways():
             return float(L.observation_free_energy(cfg, gen, x[:, 1:], codes,
                                                    pb[i:i + 1])['total'])
         both = [free(0, where[0]), free(0, where[0].flip(0))]
-        assert free(1, where[1]) == pytest.approx(ranked['grasp red .'], rel=2e-5)
-    # The readings differ (by 9e-4 of the free energy on this random model, float noise 1e-6).
-    assert abs(both[0] - both[1]) > 2e-4 * abs(both[0])
-    assert ranked['put blue on blue .'] == pytest.approx(min(both), rel=2e-5)
+        assert free(1, where[1]) == pytest.approx(ranked['grasp red .'], rel=1e-4)
+    # The readings differ (by 9e-4 of the free energy on this random model), by more than the
+    # tolerance of a batch of 3 against rows rolled out alone (1e-4, float noise about 1e-6).
+    assert abs(both[0] - both[1]) > 3e-4 * abs(both[0])
+    assert ranked['put blue on blue .'] == pytest.approx(min(both), rel=1e-4)

@@ -317,6 +317,10 @@ class ActionProbe(Listener):
         self.spin_until(lambda: self.client.server_is_ready()
                         and len(self.got['/joint_states']) > 10, 60,
                         'the planner and the simulator', procs)
+        # server_is_ready says the client sees the server; the server's replies need it to have
+        # seen the client too (discovery runs both ways): a goal sent at once on a loaded
+        # machine got no response within 20 s once in a CI run.
+        self.spin(1.0)
 
     def send(self, sentence, execute=False, procs=()):
         """Send a goal; return (goal handle, feedback list of (monotonic s, Feedback))."""

@@ -35,7 +35,7 @@ import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -48,7 +48,7 @@ from fep_language_robot.core.node_main import receive_ns
 from fep_language_robot.data import image_to_rgb
 from fep_language_robot.inference import default_checkpoint, resize_frames
 from fep_language_robot.montage import montage, png_name, write_png
-from fep_language_robot.observations import ObservationBuffer, WindowError
+from fep_language_robot.observations import SENSOR_QOS, ObservationBuffer, WindowError
 from fep_language_robot.splits import make_split
 from fep_sim_bridge.sim_client import SceneWatcher, lay_out
 from fep_sim_bridge.success import judge, task_goal
@@ -220,9 +220,9 @@ class DemoNode(Node):
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(Image, '/camera/image_raw', self.on_image,
-                                 qos_profile_sensor_data)
+                                 SENSOR_QOS)
         self.create_subscription(JointState, '/joint_states', self.on_joints,
-                                 qos_profile_sensor_data)
+                                 SENSOR_QOS)
         self.create_subscription(String, '/sim/scene', lambda m: self.sim.on_scene(m.data),
                                  latched)
         self.create_subscription(String, '/planner/status',

@@ -1,6 +1,6 @@
 """describer_node: say which sentence describes the behaviour the robot just showed.
 
-Buffers the last ``buffer_messages`` messages of ``/camera/image_raw`` (sensor-data QoS) and
+Buffers the last ``buffer_messages`` messages of ``/camera/image_raw`` (best effort) and
 ``/joint_states``, each at its receive time, and describes a window of them with the language
 inference (``fep_language_robot.inference.Describer``) whenever
 
@@ -22,7 +22,9 @@ sentence goes out on ``/describer/sentence`` (``std_msgs/String``), the details 
 trigger, window, seconds, loss and, for ``method`` compare, the ranking of the best candidate
 sentences [sentence, free energy, probability]; or state ``error`` with the reason, e.g. not
 enough data in the window).  Descriptions run one at a time on a worker thread; at most
-``queue_size`` wait, more are rejected with an ``error`` status.  A bad checkpoint stops the
+``queue_size`` wait, more are rejected with an ``error`` status.  No callback blocks, so the
+node spins on a single-threaded executor (rclpy's multi-threaded one falls behind a 20 Hz camera
+on a slow CPU).  A bad checkpoint stops the
 node at start-up (exit 1).
 """
 
@@ -31,6 +33,7 @@ import threading
 from dataclasses import dataclass, field
 
 import numpy as np
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Empty, String
 from trajectory_msgs.msg import JointTrajectory
@@ -351,7 +354,8 @@ class DescriberNode(Node):
 
 def main(argv=None):
     """Run the describer node; exit status 1 with a clear message for a bad checkpoint."""
-    return run_node(DescriberNode, NAME, __doc__, PARAMS, argv, fatal=(CheckpointError,))
+    return run_node(DescriberNode, NAME, __doc__, PARAMS, argv, executor=SingleThreadedExecutor,
+                    fatal=(CheckpointError,))
 
 
 if __name__ == '__main__':

@@ -19,12 +19,19 @@ import time
 from collections import deque
 
 import numpy as np
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 
 from fep_language_robot.core.joints import JOINT_NAMES
 from fep_language_robot.core.node_main import receive_ns
 from fep_language_robot.data import DatasetError, image_to_rgb, resample
+
+# Camera frames and joint states: best effort as sensor data, but a queue of 100 (5 s at 20 Hz)
+# rather than sensor-data QoS's 5: rclpy's MultiThreadedExecutor (the planner's) falls behind by
+# more than 5 messages now and then, and keep-last drops the rest (measured on a 2-core AMD EPYC
+# with AVX2, a bag of 103 frames at 20 Hz: 23-40 arrived with 5, 103 with 100).
+SENSOR_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST,
+                        reliability=ReliabilityPolicy.BEST_EFFORT)
 
 # A window must hold a message this close (seconds) to each of its ends, so that a buffer that
 # no longer reaches back to the window's start (or a topic that stopped) is not resampled into
@@ -164,7 +171,8 @@ class ObservationBuffer:
 def subscribe_observations(node, buffer, image_topic, joint_topic, image_size=None):
     """Feed ``buffer`` with ``node``'s camera frames and joint states, at their receive times.
 
-    Both topics use sensor-data QoS; frames are resized to ``image_size`` (None: as they come).
+    Both topics use ``SENSOR_QOS`` (best effort); frames are resized to ``image_size`` (None:
+    as they come).
     Unusable messages are dropped with a throttled warning.
     """
     def on_image(msg, info):
@@ -179,5 +187,5 @@ def subscribe_observations(node, buffer, image_topic, joint_topic, image_size=No
             node.get_logger().warning('joint state ignored: names and positions differ or a '
                                       'value is not finite', throttle_duration_sec=WARN_EVERY_S)
 
-    node.create_subscription(Image, image_topic, on_image, qos_profile_sensor_data)
-    node.create_subscription(JointState, joint_topic, on_joints, qos_profile_sensor_data)
+    node.create_subscription(Image, image_topic, on_image, SENSOR_QOS)
+    node.create_subscription(JointState, joint_topic, on_joints, SENSOR_QOS)

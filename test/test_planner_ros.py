@@ -195,6 +195,7 @@ def test_describer_describes_an_episode(checkpoint, tmp_path):
         assert s['window']['start_ns'] == pytest.approx(marks[0], abs=0.02e9)
         assert s['window']['end_ns'] == pytest.approx(marks[1], abs=0.02e9)
         assert s['window']['seconds'] == pytest.approx((T - 1) * 0.1, abs=0.25)
+        assert 'words' in s, s
         assert len(s['words']) == 5 and len(s['word_probs']) == 5
         assert 0 <= s['confidence'] <= 1 and s['seconds'] > 0
         if shipped or s['state'] == 'done':

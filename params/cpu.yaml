@@ -6,8 +6,8 @@
 # other jobs), `fep bench train --preset cpu --batch 20`:
 #   training: ~0.11-0.14 s per sequence at batch 20 at load 2-3 (0.21 s at load 5; batch 5:
 #   0.19-0.33 s, per-op overhead); an epoch of the shipped data (960 sequences, batch 10,
-#   compile) took 85-190 s on the 2-core AMD EPYCs of 2026-12, so the 52 epochs below 1.2-2.7 h;
-#   1.5 M parameters.
+#   compile) took 85-190 s on the 2-core AMD EPYCs of 2026-12 at 64 pixels; at the 32 pixels
+#   and batch 20 below 28-31 s, so the 52 epochs about 25 minutes; 1.5 M parameters.
 #   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): ~0.5 s (min
 #   of 6 at load 2; up to 1 s under load), 5-10x the planner goal of 0.1 s: the floor is set by the image-size work of every step
 #   (attention warps at 64x64/40x40, VWM fusion, ~4 convolutions) and its backward, not by the
@@ -32,8 +32,9 @@
 #   plans in 5 new scenes succeed 19/20 (joint MAE 0.016) after 40 epochs, against 2/20 (0.152,
 #   still at the mean trajectory) with the flattened maps too; with 20 scenes either way the
 #   model memorises its scenes (README, "New scenes: memorised or generalised");
-#   batch 10, lr 3e-3: more updates per epoch (the joint loss stays at the mean trajectory for
-#   about 500 updates before the scene and the sentence start to shape it).
+#   lr 3e-3 (batch 10 at 64 pixels, for more updates an epoch while the joint loss stayed at
+#   the mean trajectory for about 500 updates; with the pointers that plateau is gone, and at
+#   32 pixels batch 20, below).
 #   forget_bias and the length curriculum (T_start, T_epochs), in this preset for a while to
 #   leave the mean trajectory sooner, are off again: with both, the descent after the plateau
 #   was slower (joint loss 7.7 at epoch 40 against 4.5 without, the same data and additive PBs)
@@ -49,6 +50,15 @@
 #   sentence's object and a put's base), taught by a term from the demos' scene cells: on 8
 #   validation compositions plans of new scenes succeeded 34 of 48 times against 6 of 48, and
 #   the plateau at the mean trajectory was gone (docs/experiments.md, "Pointers").
+#   image_size 32 (the whole frame, no attention window: glimpse_size 32), batch 20: epochs of
+#   28-31 s against 57-222 s at 64 pixels with batch 10; U-P and T >= 80 % on new scenes after
+#   13.2 training minutes against 48 (`fep bench time-to-quality`, docs/benchmarks.md) and the
+#   same final quality on learned sentences (docs/shipped.md);
+#   pb_dim 16, pb_noun_dims 6, pointer_blocks both: PB = [V[verb], N[noun]] on separate dims, the
+#   object pointer reading the noun's block and a put's base pointer the verb's, so that a noun
+#   seen as a put's object in one composition cannot move the base pointer: on 8 validation
+#   compositions 44 of 48 plans succeeded against 37 of 48 (docs/experiments.md, "Pointers that
+#   read their word's block of PB"); at 64 pixels the same keys stalled (pointer term 0.33-0.42).
 #   epochs 52, the step size on a cosine from epoch 44: at the constant step a loss spike at
 #   epoch 48 took the puts (T 20/32 after 29/32 at 44); from 44 on a cosine, T 32/32 at 48
 #   (docs/shipped.md).
@@ -58,6 +68,8 @@ pb_drive: true
 pb_per_sentence: true
 pb_init_std: 1.0
 use_attention: false
+image_size: 32
+glimpse_size: 32
 keypoints: true
 keypoints_only: true
 vision_channels: [4, 8, 8]
@@ -73,7 +85,7 @@ k: 1.0
 epochs: 52
 lr_schedule: cosine
 lr_decay_start: 44
-batch_size: 10
+batch_size: 20
 lr: 3.0e-3
 lr_table: 3.0e-2
 checkpoint_every: 5
@@ -81,3 +93,6 @@ num_threads: 1
 pb_additive: true
 pointers: 2
 pointer_weight: 10.0
+pb_dim: 16
+pb_noun_dims: 6
+pointer_blocks: both

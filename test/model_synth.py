@@ -15,7 +15,7 @@ COLOURS = {'red': (220, 40, 40), 'green': (40, 200, 60), 'blue': (40, 60, 220),
            'yellow': (230, 220, 40)}
 SQUARE = 10
 # Synthetic demos record no scene cells, which the pointers' training term needs.
-NO_POINTERS = {'pointers': 0, 'pointer_weight': 0.0}
+NO_POINTERS = {'pointers': 0, 'pointer_weight': 0.0, 'pointer_blocks': 'none'}
 
 
 def make_data(n, T, seed=0, size=64, sentences=SENTENCES):

@@ -27,6 +27,7 @@ from fep_language_robot.training.table import init_table, sentence_groups
 
 TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'num_threads': 1,
+        'pb_noun_dims': 0, 'pointer_blocks': 'none',   # PBs on all dims, set by hand below
         'pb_drive': True, 'obs_ratio': 0.0, 'use_attention': False, 'keypoints': False,
         'keypoints_only': False, 'pb_per_sentence': True, 'compile': False,
         'pointers': 0, 'pointer_weight': 0.0}          # pointers where a test says so
@@ -228,7 +229,7 @@ def test_planner_composes_the_pb_of_a_sentence_never_learned(tmp_path):
     truth = np.stack([v[SPLIT.verbs.index(t.verb)] + n[SPLIT.nouns.index(t.noun)]
                       for t in SPLIT.test])
     g = torch.Generator().manual_seed(0)
-    x0 = to_model_frames(torch.randint(0, 256, (len(SPLIT.test), 3, 64, 64), generator=g,
+    x0 = to_model_frames(torch.randint(0, 256, (len(SPLIT.test), 3, 32, 32), generator=g,
                                        dtype=torch.uint8))
     j0 = torch.rand(len(SPLIT.test), 6, generator=g)
     words = torch.as_tensor(np.stack([encode(t) for t in SPLIT.test]))

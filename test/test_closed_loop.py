@@ -5,7 +5,7 @@ import pytest
 
 from fep_language_robot.closed_loop import execute_closed_loop, perturb_scene
 from fep_language_robot.evaluate import observe_start
-from fep_language_robot.inference import Planner
+from fep_language_robot.inference import Planner, resize_frames
 from fep_sim_bridge.sim import ArmSim
 
 
@@ -34,7 +34,8 @@ def test_replan_keeps_the_observed_past_and_plans_the_rest(loop):
     assert new.joints.shape == plan.joints.shape and new.frames.shape == plan.frames.shape
     assert new.observed == 7 and new.iterations <= 2 and np.isfinite(new.loss)
     np.testing.assert_array_equal(new.joints[:7], np.stack(joints))
-    np.testing.assert_array_equal(new.frames[:7], np.stack(frames))
+    np.testing.assert_array_equal(new.frames[:7],    # at the model's frame size
+                                  resize_frames(np.stack(frames), planner.image_size))
     assert set(new.terms) == {'vision', 'joints', 'language', 'binding', 'kl'}
     # The remainder goes on from where the arm is (a small step), not from the plan's start.
     assert np.abs(new.joints[7, :5] - new.joints[6, :5]).max() < 0.2

@@ -8,7 +8,7 @@ from fep_language_robot.bench_compose import compose_bench, format_result
 from fep_language_robot.data import load_bags
 
 TINY = {'T': 10, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
-        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4}
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'pb_noun_dims': 2}
 
 
 @pytest.mark.timeout(600)

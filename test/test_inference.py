@@ -460,7 +460,7 @@ def test_describer_reads_put_y_on_y_both_ways():
     from fep_language_robot.model import loss as L
     from fep_language_robot.model.config import load_config
     from fep_language_robot.model.network import Model
-    cfg = load_config('cpu', dict(TINY, pointers=2))
+    cfg = load_config('cpu', dict(TINY, pointers=2, pb_noun_dims=1))
     torch.manual_seed(0)
     model = Model(cfg)
     data = make_data(1, T, seed=3, sentences=('put blue on yellow .',))

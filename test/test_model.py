@@ -16,9 +16,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 T = 6
 TINY = {'T': T, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
-        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4,
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'pb_noun_dims': 2,
         'use_attention': True, 'obs_ratio': 0.1,  # the paper's window and mixing, tested here
-        'pointers': 0, 'pointer_weight': 0.0}       # on where a test says so
+        'image_size': 64, 'glimpse_size': 40,     # on the paper's frames
+        'pointers': 0, 'pointer_weight': 0.0, 'pointer_blocks': 'none'}  # where a test says so
 ABLATIONS = {'full': {}, 'no_vwm1': {'use_vwm1': False}, 'no_vwm2': {'use_vwm2': False},
              'no_attention': {'use_attention': False},
              'none': {'use_vwm1': False, 'use_vwm2': False, 'use_attention': False},
@@ -344,7 +345,7 @@ def test_fixed_window_is_the_identity_warp():
     # The no-attention window resizes with matrices made once: the same values and gradients
     # as the warp of the identity map (with zeros outside the window on the way back).
     from fep_language_robot.model.attention import FixedWindow, warp
-    win = FixedWindow(load_config('cpu'))
+    win = FixedWindow(load_config('cpu', {'image_size': 64, 'glimpse_size': 40}))
     g = torch.Generator().manual_seed(0)
     identity = torch.tensor([[1.0, 0.0, 0.0]]).expand(3, 3)
     for fn, size, n in ((win.glimpse, 40, 64), (win.inverse, 64, 40)):
@@ -525,7 +526,7 @@ def test_pointer_blocks_read_the_noun_for_the_object_and_the_verb_for_the_base()
                 change = float((a[0, i] - m[0, i]).abs().max())
                 assert change > 1e-2 if moves else change < 1e-5, (blocks, i, change)
     with pytest.raises(ConfigError, match='pointer_blocks needs pointers: 2 and pb_noun_dims'):
-        load_config('cpu', dict(TINY, pointers=2, pointer_blocks='base'))
+        load_config('cpu', dict(TINY, pointers=2, pb_noun_dims=0, pointer_blocks='base'))
     with pytest.raises(ConfigError, match='pointer_blocks must be one of none, both, base'):
         load_config('cpu', dict(keys, pointer_blocks='verb'))
 

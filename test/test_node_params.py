@@ -167,4 +167,7 @@ def test_readme_quick_start_plans_executes_and_describes(tmp_path):
     assert '"state": "done"' in proc.stdout and 'describer:' in proc.stdout, proc.stdout
     import cv2
     img = cv2.imread(str(tmp_path / 'imagined.png'))
-    assert img is not None and img.shape[0] == 64 and img.shape[1] >= 64 * 7, proc.stdout
+    from fep_language_robot.checkpoint import read_checkpoint
+    from fep_language_robot.inference import default_checkpoint
+    size = read_checkpoint(default_checkpoint())['config']['image_size']   # the model's frames
+    assert img is not None and img.shape[0] == size and img.shape[1] >= size * 7, proc.stdout

@@ -25,6 +25,7 @@ T = 10
 SENTENCES = ('grasp red .', 'move green left .')
 TINY = {'T': T, 'vision_channels': [4, 8, 8], 'proprio_units': [16, 16, 8],
         'readout_hidden': 16, 'd_dim': 16, 'z_dim': 2, 'lang_units': 8, 'pb_dim': 2,
+        'pb_noun_dims': 1,
         'batch_size': 2, 'checkpoint_every': 1000, 'lr': 1e-2, 'lr_table': 1e-1,
         'num_threads': 1, 'image_size': 32, 'glimpse_size': 32, **NO_POINTERS}
 

@@ -49,6 +49,12 @@ def checkpoint(tmp_path_factory):
     return str(tmp / 'run' / 'last.pt'), TINY_T, False
 
 
+def frame_size(path):
+    """Return the frame size (pixels) of the checkpoint at ``path``."""
+    from fep_language_robot.checkpoint import read_checkpoint
+    return int(read_checkpoint(path)['config']['image_size'])
+
+
 class Listener(Probe):
     """A probe node that records what arrives on the topics it is given."""
 
@@ -120,7 +126,8 @@ def test_planner_plans_executes_and_survives_bad_input(checkpoint):
         assert len(images) == T
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in images]
         assert [s - t0 for s in stamps] == [round(t * 1e9) for t in tfs]
-        assert all((m.encoding, m.height, m.width) == ('rgb8', 64, 64) for m in images)
+        size = frame_size(path)
+        assert all((m.encoding, m.height, m.width) == ('rgb8', size, size) for m in images)
 
         # Executed on the arm: the joints end at the plan's final point.
         final = np.array(traj.points[-1].positions)
@@ -226,10 +233,12 @@ def test_demo_runs_the_closed_loop(checkpoint, tmp_path, capsys):
     import cv2
     img = cv2.imread(r.png)
     n = len(set(range(0, T, 5)) | {T - 1})     # instants shown
-    assert img.shape == (2 * 64 * 3 + 4, n * 64 * 3 + (n - 1) * 4, 3)
+    from fep_language_robot.montage import UPSCALE
+    cell = UPSCALE * frame_size(path)           # a frame as drawn
+    assert img.shape == (2 * cell + 4, n * cell + (n - 1) * 4, 3)
     # The camera row shows the scene: not black, not one colour, and its first frame is the
     # frame the plan started from (the same resting scene: rendering noise only).
-    camera = img[64 * 3 + 4:, :64 * 3].astype(float)
+    camera = img[cell + 4:, :cell].astype(float)
     assert camera.mean() > 20 and camera.std() > 10, (camera.mean(), camera.std())
     from fep_language_robot.demo import FRAME0_TOLERANCE
     assert r.frame0_diff is not None and r.frame0_diff < FRAME0_TOLERANCE, r
@@ -270,7 +279,8 @@ def test_a_goal_sent_right_after_a_reset_is_planned_from_the_new_scene(checkpoin
             parameters=[Parameter('seed', value=11).to_parameter_msg()]))
         ros.spin_until(done.done, 20, 'the seed parameter', [sim])
         ros.spin(1.0)                  # the planner's buffer fills with frames of seed 3
-        old = image_to_rgb(ros.got['/camera/image_raw'][-1][1]).astype(float)
+        size = frame_size(path)       # the camera's frames as the planner sees them
+        old = image_to_rgb(ros.got['/camera/image_raw'][-1][1], size).astype(float)
         done = reset.call_async(Trigger.Request())
         ros.spin_until(done.done, 20, 'the reset', [sim])
         pub.publish(String(data='grasp red .'))
@@ -284,7 +294,7 @@ def test_a_goal_sent_right_after_a_reset_is_planned_from_the_new_scene(checkpoin
         status = ros.statuses('/planner/status')[-1]
         assert status['state'] == 'done', status
         frame0 = image_to_rgb(ros.got['/planner/imagined/image_raw'][0][1]).astype(float)
-        new = image_to_rgb([m for t, m in ros.got['/camera/image_raw'] if t > t_goal][-1])
+        new = image_to_rgb([m for t, m in ros.got['/camera/image_raw'] if t > t_goal][-1], size)
         # The arm rests at home, so every frame of a layout is the same (to rendering noise);
         # two layouts differ by their five cubes, a few percent of the pixels.
         d_new = np.abs(frame0 - new.astype(float)).mean()

@@ -13,6 +13,7 @@ from fep_language_robot.training.table import init_table
 
 TINY = {**NO_POINTERS, 'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8],
         'd_dim': 8, 'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4,
+        'pb_noun_dims': 2, 'image_size': 64, 'glimpse_size': 40,
         'num_threads': 1, 'pb_drive': True, 'obs_ratio': 0.0, 'use_attention': True,
         'keypoints': False, 'keypoints_only': False, 'pb_init_std': 0.1}
 

@@ -11,7 +11,8 @@ from fep_language_robot.checkpoint import LAST, read_checkpoint
 from fep_sim_bridge.dataset import generate
 
 TINY = {'T': 10, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
-        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 2}
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 2,
+        'pb_noun_dims': 2}
 CELLS = ['grasp red', 'move blue left']
 D2 = ['grasp red', 'move red left', 'put red on green', 'grasp green', 'grasp blue',
       'move blue left']       # the training cells of D2 (seed 0); validation 1: move blue left

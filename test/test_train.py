@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from model_synth import NO_POINTERS, make_data
+from model_synth import NO_POINTERS, make_data as make_frames
 
 from fep_language_robot.checkpoint import (export_checkpoint, load_checkpoint, read_checkpoint,
                                            resize_frames)
@@ -26,7 +26,13 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / 'bags' / 'sample'
 TINY = {'T': 5, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'batch_size': 3,
+        'pb_noun_dims': 2,
         'num_threads': 1, **NO_POINTERS}
+
+
+def make_data(*args, size=32, **kwargs):
+    """Synthetic demos at the cpu preset's frame size (32 x 32)."""
+    return make_frames(*args, size=size, **kwargs)
 
 
 def metrics(out):
@@ -259,7 +265,7 @@ def smaller_frames(data, size):
 @pytest.mark.timeout(120)
 def test_resize_carries_a_run_on_small_frames_over_to_larger_ones(tmp_path):
     """A run trained on 32 x 32 frames resumes on 64 x 64 (resized) with what it learned."""
-    data = make_data(6, 5, seed=1)
+    data = make_data(6, 5, seed=1, size=64)
     small = dict(TINY, image_size=32, glimpse_size=32, checkpoint_every=60)
     out = str(tmp_path / 'a')
     train(smaller_frames(data, 32), load_config('cpu', small), out, epochs=60, progress=False)
@@ -271,7 +277,8 @@ def test_resize_carries_a_run_on_small_frames_over_to_larger_ones(tmp_path):
     point = read_resume(out, ['image_size=64', 'glimpse_size=40', 'lr=0.002'])
     assert (point.cfg.image_size, point.cfg.glimpse_size, point.cfg.lr) == (64, 40, 0.002)
     resumed = train(data, point.cfg, out, epochs=61, resume=point, progress=False)
-    fresh = train(data, load_config('cpu', dict(TINY, glimpse_size=40)), str(tmp_path / 'c'),
+    fresh = train(data, load_config('cpu', dict(TINY, image_size=64, glimpse_size=40)),
+                  str(tmp_path / 'c'),
                   epochs=1, progress=False)
     # The first epoch on the larger frames starts from what the small ones taught.
     for k in ('vision', 'joints'):
@@ -319,8 +326,8 @@ def test_bad_data_is_refused_before_writing(tmp_path):
         check_data(bad, cfg)
     with pytest.raises(TrainError, match='shorter than T = 5'):
         check_data(make_data(3, 4), cfg)
-    with pytest.raises(TrainError, match='32x32'):
-        check_data(make_data(3, 5, size=32), cfg)
+    with pytest.raises(TrainError, match='64x64'):
+        check_data(make_data(3, 5, size=64), cfg)
     out = tmp_path / 'run'
     with pytest.raises(TrainError, match='NaN'):
         train(bad, cfg, str(out), epochs=1, progress=False)
@@ -479,7 +486,8 @@ def test_additive_pbs_stay_a_verb_part_plus_a_noun_part(tmp_path):
     assert torch.allclose(pb[2] - pb[0], pb[3] - pb[1], atol=1e-5)
     assert torch.allclose(read_checkpoint(str(tmp_path / 'four'))['table']['pb'][4:], pb,
                           atol=1e-5)      # one PB per sentence, whatever pb_per_sentence
-    cfg0 = load_config('cpu', dict(TINY, pb_additive=False, pb_init_std=1.0, batch_size=2))
+    cfg0 = load_config('cpu', dict(TINY, pb_additive=False, pb_noun_dims=0, pb_init_std=1.0,
+                                   batch_size=2))
     train(big, cfg0, str(tmp_path / 'free'), epochs=2, progress=False)
     pb0 = read_checkpoint(str(tmp_path / 'free'))['table']['pb'][:4]
     assert not torch.allclose(pb0[2] - pb0[0], pb0[3] - pb0[1], atol=1e-2)

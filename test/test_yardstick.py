@@ -7,7 +7,8 @@ import pytest
 from fep_language_robot.bench_yardstick import SENTENCES, format_result, yardstick
 
 TINY = {'T': 5, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
-        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'keypoints_only': True}
+        'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'keypoints_only': True,
+        'pb_noun_dims': 2}
 
 
 @pytest.mark.timeout(600)

@@ -607,6 +607,10 @@ def build_parser():
     p.add_argument('--describe-start', default=DEFAULT_START, choices=STARTS,
                    help='where the describer\'s candidate plans start (as --start; default '
                         f'{DEFAULT_START})')
+    p.add_argument('--fit-noun', action='store_true',
+                   help='fit the noun\'s block of PB too, in plans and descriptions (default: '
+                        'held at the noun\'s part of the table for checkpoints with PB in '
+                        'blocks, pb_noun_dims > 0)')
     p.add_argument('--perturb', default='none', choices=('none', 'cube', 'arm'),
                    help='0.8 s into each execution, before the grasp: move the sentence\'s cube '
                         '3-5 cm (cube) or push the arm joints 0.15 rad (arm); default none')

@@ -432,7 +432,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
              describe_method=DEFAULT_DESCRIBE, start=DEFAULT_START, patience=DEFAULT_PATIENCE,
              lr=DEFAULT_LR, log=None, perturb='none', replan_every=0,
              describe_start=DEFAULT_START, montage_dir=None, replan_past=DEFAULT_REPLAN_PAST,
-             actions=None):
+             actions=None, hold_noun=True):
     """Run the evaluation (see the module docstring); return the report as a dict.
 
     ``cells``, ``actions``: which cells (``select_tasks``; ``learned`` and ``unlearned`` by the
@@ -441,6 +441,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     ``bags``: evaluate on the scenes of these recorded demos instead of the cells' new scenes.
     ``start``, ``patience``, ``lr``: the planner's settings (``inference.Planner``);
     ``describe_start``: where the describer's candidate plans start (its ``start``).
+    ``hold_noun``: the planner's and the describer's (``inference``, module doc).
     ``montage_dir``: write one PNG per scene there, the imagined frames above the
     demonstrator's (``NN_<sentence>_seed<S>.png``, every 5th instant).
     ``perturb`` (``closed_loop.PERTURBATIONS``): a perturbation during each execution;
@@ -458,7 +459,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
                          f'--replan-every >= 0, got {perturb!r} and {replan_every}')
     path = default_checkpoint() if checkpoint is None else os.fspath(checkpoint)
     opts = dict(device=device, iterations=iterations or DEFAULT_ITERATIONS,
-                samples=samples or DEFAULT_SAMPLES, seed=seed)
+                samples=samples or DEFAULT_SAMPLES, seed=seed, hold_noun=hold_noun)
     planner = Planner(path, start=start, patience=patience, lr=lr, **opts)
     describer = Describer(model=planner.model, joint_ranges=planner.joint_ranges,
                           sentences=planner.sentences, table=planner.table,
@@ -550,7 +551,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
     return {'checkpoint': path, 'grid': grids, 'seed': int(seed), 'per_cell': int(per_cell),
             'iterations': planner.iterations, 'samples': planner.samples,
             'planner': {'start': planner.start, 'patience': planner.patience,
-                        'lr': planner.lr},
+                        'lr': planner.lr, 'hold_noun': planner.hold_noun},
             'device': str(planner.device), 'split': planner.split,
             'cells': summarise(rows, key='sentence'), 'tags': summarise(rows, key='tag'),
             'failures': count_failures(rows), 'contrast': contrast(scenes, ranges),
@@ -675,9 +676,10 @@ def _settings(report):
     """Return the planner's settings for the title when they are not the defaults."""
     p = report.get('planner')
     defaults = (DEFAULT_START, DEFAULT_PATIENCE, DEFAULT_LR)
+    noun = '' if not p or p.get('hold_noun', True) else 'noun fitted, '
     if not p or (p['start'], p['patience'], p['lr']) == defaults:
-        return ''
-    return f'start {p["start"]}, patience {p["patience"]}, lr {p["lr"]:g}, '
+        return noun
+    return f'start {p["start"]}, patience {p["patience"]}, lr {p["lr"]:g}, {noun}'
 
 
 def run_from_cli(args, error):
@@ -704,6 +706,7 @@ def run_from_cli(args, error):
                               describe_start=args.describe_start, montage_dir=args.montage,
                               replan_past=args.replan_past,
                               replan_every=args.replan_every, actions=args.actions,
+                              hold_noun=not args.fit_noun,
                               **{k: getattr(args, k) for k in ('start', 'patience', 'lr')
                                  if getattr(args, k) is not None})
     except (CheckpointError, SentenceError, ValueError) as e:

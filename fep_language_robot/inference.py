@@ -58,6 +58,16 @@ Where the variables start (``start``):
   stays at the prediction).
 - ``'zero'``: A = 0 (posterior mean 0), A_sigma = the checkpoint's ``a_sigma_init``, PB = 0.
 
+Holding the noun (``hold_noun``, default on): with PB in blocks (``pb_noun_dims`` k > 0: PB =
+[V[verb], N[noun]], the noun on the last k dims), a goal whose PB starts from the table (a
+trained sentence's PB, or an unlearned one's composed PB) keeps the noun's block at N[noun]
+through the PB-only fit, the plan and its replans: only the verb's block and A are fitted.  The
+sentence names its noun, and the table holds that noun's part as every trained sentence with it
+learned it; the fit would only move the object pointer off it (put yellow on green: onto blue).
+On the shipped checkpoint, the held-out compositions 41/48 either way, their vp error 0.019 /
+0.017 against 0.027 / 0.029 and their descriptions 44/48 against 42/48, the learned sentences
+unchanged (docs/experiments.md).  A description by PB inference (``'pb'``) fits all of PB.
+
 Stopping (``patience``): a sequence stops once its best loss has not improved by more than
 ``tol`` (relative) for ``patience`` iterations in a row (its best is kept; the loop ends when
 all have stopped); ``patience=0`` runs all ``iterations``.  The old settings
@@ -101,6 +111,7 @@ DEFAULT_START = 'compose'
 STARTS = ('model', 'zero', 'compose', 'compose-only')
 DEFAULT_PATIENCE = 3
 DEFAULT_TOL = 1e-3
+DEFAULT_HOLD_NOUN = True
 # Iterations of one replanning cycle (warm-started from the plan being executed), and how the
 # observed past enters it (``Planner.replan``).
 DEFAULT_REPLAN_ITERATIONS = 3
@@ -196,7 +207,8 @@ class _Inference:
     def __init__(self, checkpoint=None, device='auto', iterations=DEFAULT_ITERATIONS,
                  samples=DEFAULT_SAMPLES, seed=0, lr=DEFAULT_LR, threads=None, model=None,
                  joint_ranges=None, split=None, sentences=(), start=DEFAULT_START,
-                 patience=DEFAULT_PATIENCE, tol=DEFAULT_TOL, table=None):
+                 patience=DEFAULT_PATIENCE, tol=DEFAULT_TOL, table=None,
+                 hold_noun=DEFAULT_HOLD_NOUN):
         if int(iterations) < 1 or int(samples) < 1:
             raise ValueError(f'iterations and samples must be at least 1, got {iterations} '
                              f'and {samples}')
@@ -207,6 +219,7 @@ class _Inference:
         self.iterations, self.samples, self.seed = int(iterations), int(samples), int(seed)
         self.lr = float(lr)
         self.start, self.patience, self.tol = start, int(patience), float(tol)
+        self.hold_noun = bool(hold_noun)
         self.device = pick_device(device)
         if threads is None and self.device.type == 'cpu':
             threads = DEFAULT_CPU_THREADS
@@ -280,7 +293,7 @@ class _Inference:
                 a_sigma = torch.log(out.sigma_p)
             return a_mu, a_sigma, rollout(a_mu, a_sigma).pb_tilde
 
-    def _optimise(self, start, loss_fn, progress):
+    def _optimise(self, start, loss_fn, progress, pb_free=None):
         """Minimise ``loss_fn`` over A and PB from ``start``; keep each sequence's best.
 
         ``start``: the initial (a_mu, a_sigma, pb) of the ``n`` sequences.  ``loss_fn(a_mu,
@@ -289,6 +302,7 @@ class _Inference:
         per-sequence terms.  Return the best variables, losses, terms, the best iteration of
         each sequence and each one's loss history (a list per sequence: the iterations it ran;
         with ``patience`` a sequence stops on its own, so a batch equals its goals alone).
+        ``pb_free`` (n, pb_dim), 1 where PB is fitted and 0 where it is held (``_pb_free``).
         """
         k = self.samples
         n = start[0].shape[0]
@@ -310,6 +324,8 @@ class _Inference:
                                     pb.repeat_interleave(k, 0), eps)
             opt.zero_grad(set_to_none=True)
             losses.sum().backward()
+            if pb_free is not None:
+                pb.grad.mul_(pb_free)
             with torch.no_grad():
                 # A sequence that has stopped keeps its best (the batch goes on for the others).
                 active = stalled < self.patience if self.patience else torch.ones_like(
@@ -356,6 +372,7 @@ class _Inference:
             else:
                 starts.append(pb[i].detach())
         pb = torch.stack(starts)
+        free = self._pb_free(tasks)
         a_mu, a_sigma, pb_tilde = self._prior_start(
             lambda m, s: self.model.rollout(m, s, pb, x0[:, None], j0[:, None], sample=False),
             a_mu.detach(), a_sigma.detach())
@@ -371,6 +388,7 @@ class _Inference:
                 best_pb = torch.where(better[:, None], pb, best_pb)
             opt.zero_grad(set_to_none=True)
             loss.sum().backward()
+            pb.grad.mul_(free)
             opt.step()
         if self.start == 'compose-only':    # an unlearned sentence keeps its composed PB
             keep = torch.tensor([t.sentence not in self.trained_pb
@@ -378,6 +396,21 @@ class _Inference:
                                 device=self.device)
             best_pb = torch.where(keep[:, None], torch.stack(starts), best_pb)
         return a_mu, a_sigma, best_pb.detach()
+
+    def _pb_free(self, tasks):
+        """Return (n, pb_dim): 0 on the noun's block of goals whose PB starts from the table.
+
+        With ``hold_noun`` and PB in blocks (module doc); 1 everywhere else (PB fitted).
+        """
+        free = torch.ones(len(tasks), self.cfg.pb_dim, device=self.device)
+        k = self.cfg.pb_noun_dims
+        if not (self.hold_noun and k and self.start != 'zero'):
+            return free
+        for i, t in enumerate(tasks):
+            if t.sentence in self.trained_pb or (self.start in ('compose', 'compose-only')
+                                                 and self.composed(t) is not None):
+                free[i, -k:] = 0.0
+        return free
 
     def _mean_over_samples(self, per_row):
         """Average per-row values (n * samples,) over each sequence's samples: (n,)."""
@@ -523,7 +556,7 @@ class Planner(_Inference):
         if should_stop is not None and should_stop():
             raise PlanCancelled(0)
         (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
-            self._goal_start(tasks, x0, j0, words), goal_loss, step)
+            self._goal_start(tasks, x0, j0, words), goal_loss, step, self._pb_free(tasks))
         with torch.no_grad():
             out = self.model.rollout(a_mu, a_sigma, pb, x0[:, None], j0[:, None], sample=False)
         # Decoded joints lie inside the checkpoint's ranges; the clip to the hardware limits
@@ -594,7 +627,7 @@ class Planner(_Inference):
         saved, self.iterations = self.iterations, max(1, int(iterations))
         try:
             (a_mu, a_sigma, pb), losses, terms, best_iter, hist = self._optimise(
-                start, replan_loss, progress)
+                start, replan_loss, progress, self._pb_free([task]))
         finally:
             self.iterations = saved
         with torch.no_grad():

@@ -245,6 +245,33 @@ def test_planner_composes_the_pb_of_a_sentence_never_learned(tmp_path):
     assert dist['model'].min() > 1.0, dist
 
 
+@pytest.mark.timeout(120)
+def test_planner_holds_the_noun_block_of_pb_and_fits_the_verb_block(tmp_path):
+    """With PB in blocks (pb_noun_dims), a plan keeps the noun's block where the table puts it
+    (the composed PB of an unlearned sentence, the trained PB of a learned one) and fits the
+    verb's block; ``hold_noun=False`` fits both; a goal from zero (start 'zero') fits both."""
+    from fep_language_robot.inference import Planner
+    path = checkpoint(tmp_path / 'c.pt', True, pb_noun_dims=2)
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (2, 32, 32, 3), generator=g, dtype=torch.uint8).numpy()
+    joints = np.zeros((2, 6))
+    goals = [SPLIT.test[0].sentence, SPLIT.train[0].sentence]     # unlearned, learned
+    moved = {}
+    for hold in (True, False):
+        planner = Planner(str(path), device='cpu', iterations=3, samples=1, patience=0,
+                          hold_noun=hold)
+        plans = planner.plan(goals, frames, joints)
+        starts = torch.stack([planner.composed(SPLIT.test[0]),
+                              planner.trained_pb[SPLIT.train[0].sentence]]).numpy()
+        ends = np.stack([p.latents[2] for p in plans])
+        moved[hold] = np.abs(ends - starts)
+        assert moved[hold][:, :2].max() > 1e-3, moved    # the verb's block is fitted
+    assert moved[True][:, 2:].max() < 1e-7, moved        # the noun's block is held
+    assert moved[False][:, 2:].max() > 1e-3, moved
+    zero = Planner(str(path), device='cpu', start='zero', hold_noun=True)
+    assert zero._pb_free([SPLIT.train[0]]).min() == 1.0
+
+
 def test_pointer_scores_count_the_named_cubes():
     """A pointer is on a named cube when the cube nearest it has that cube's colour."""
     from fep_language_robot.analyse_pointers import score, summary

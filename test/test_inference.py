@@ -349,12 +349,14 @@ def test_fep_evaluate_json_and_markdown(trained, tmp_path):
     assert all(s['same_start'] for s in report['scenes'])
     table = md.read_text()
     assert '| cell | tag | n | success |' in table and '| grasp red . | U-P | 1 |' in table
-    assert report['planner'] == {'start': 'compose', 'patience': 3, 'lr': 0.1}
+    assert report['planner'] == {'start': 'compose', 'patience': 3, 'lr': 0.1,
+                                 'hold_noun': True}
     assert 'patience' not in table.splitlines()[0]
     from fep_language_robot.evaluate import evaluate, markdown
     plan_only = evaluate(path, cells=['grasp red'], iterations=1, samples=1, device='cpu',
                          describe=False, start='zero', patience=0, lr=0.05)
-    assert plan_only['planner'] == {'start': 'zero', 'patience': 0, 'lr': 0.05}
+    assert plan_only['planner'] == {'start': 'zero', 'patience': 0, 'lr': 0.05,
+                                    'hold_noun': True}
     assert 'start zero, patience 0, lr 0.05' in markdown(plan_only).splitlines()[0]
     with pytest.raises(ValueError, match='patience'):
         evaluate(path, cells=['grasp red'], patience=-1)

@@ -67,9 +67,9 @@ from fep_language_robot.core.episode import DATA_RATE_HZ, DEFAULT_T, GRIDS
 from fep_language_robot.core.joints import JOINT_NAMES, denormalise, normalise
 from fep_language_robot.core.language import ACTIONS, ALL_TASKS, SentenceError, parse
 from fep_language_robot.data import DatasetError, compute_joint_ranges, load_bags, resample
-from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_ITERATIONS, DEFAULT_LR,
-                                          DEFAULT_PATIENCE, DEFAULT_REPLAN_PAST, DEFAULT_SAMPLES,
-                                          DEFAULT_START,
+from fep_language_robot.inference import (DEFAULT_DESCRIBE, DEFAULT_HOLD_NOUN,
+                                          DEFAULT_ITERATIONS, DEFAULT_LR, DEFAULT_PATIENCE,
+                                          DEFAULT_REPLAN_PAST, DEFAULT_SAMPLES, DEFAULT_START,
                                           Describer, Planner, default_checkpoint, resize_frames)
 from fep_language_robot.montage import montage, png_name, write_png
 from fep_sim_bridge.dataset import LEAD_TICKS, START_NS, STEPS_PER_TICK, DemoRunner
@@ -432,7 +432,7 @@ def evaluate(checkpoint=None, cells=None, grid='test', per_cell=1, seed=0, itera
              describe_method=DEFAULT_DESCRIBE, start=DEFAULT_START, patience=DEFAULT_PATIENCE,
              lr=DEFAULT_LR, log=None, perturb='none', replan_every=0,
              describe_start=DEFAULT_START, montage_dir=None, replan_past=DEFAULT_REPLAN_PAST,
-             actions=None, hold_noun=True):
+             actions=None, hold_noun=DEFAULT_HOLD_NOUN):
     """Run the evaluation (see the module docstring); return the report as a dict.
 
     ``cells``, ``actions``: which cells (``select_tasks``; ``learned`` and ``unlearned`` by the
@@ -676,7 +676,7 @@ def _settings(report):
     """Return the planner's settings for the title when they are not the defaults."""
     p = report.get('planner')
     defaults = (DEFAULT_START, DEFAULT_PATIENCE, DEFAULT_LR)
-    noun = '' if not p or p.get('hold_noun', True) else 'noun fitted, '
+    noun = '' if not p or p.get('hold_noun', DEFAULT_HOLD_NOUN) else 'noun fitted, '
     if not p or (p['start'], p['patience'], p['lr']) == defaults:
         return noun
     return f'start {p["start"]}, patience {p["patience"]}, lr {p["lr"]:g}, {noun}'

@@ -531,6 +531,30 @@ def test_pointer_blocks_read_the_noun_for_the_object_and_the_verb_for_the_base()
         load_config('cpu', dict(keys, pointer_blocks='verb'))
 
 
+def test_drive_blocks_verb_keeps_the_noun_out_of_every_gate():
+    """drive_blocks 'verb': the task drive's gate biases follow the verb's block of PB and not
+    the noun's; 'all': both move them."""
+    from fep_language_robot.model.task import TaskDrive
+    keys = dict(TINY, pb_dim=6, pb_additive=True, pb_noun_dims=2)
+    pb = torch.randn(3, 6)
+    verb, noun = pb.clone(), pb.clone()
+    verb[:, :4] += 1.0
+    noun[:, 4:] += 1.0
+    for blocks, noun_moves in (('verb', False), ('all', True)):
+        torch.manual_seed(0)
+        drive = TaskDrive(load_config('cpu', dict(keys, drive_blocks=blocks)))
+        with torch.no_grad():
+            base, by_verb, by_noun = (torch.cat([b.flatten(1) for b in sum(drive(p), [])], 1)
+                                      for p in (pb, verb, noun))
+        assert float((by_verb - base).abs().max()) > 1e-2
+        change = float((by_noun - base).abs().max())
+        assert change > 1e-2 if noun_moves else change < 1e-6, (blocks, change)
+    with pytest.raises(ConfigError, match='drive_blocks needs pb_drive: true and pb_noun_dims'):
+        load_config('cpu', dict(TINY, pb_noun_dims=0, pointer_blocks='none', drive_blocks='verb'))
+    with pytest.raises(ConfigError, match='drive_blocks must be one of all, verb'):
+        load_config('cpu', dict(keys, drive_blocks='noun'))
+
+
 def test_the_pointers_term_counts_the_named_cubes_only():
     """Pointer 0 is held to the object, pointer 1 to a put's base; a move's base is masked."""
     from fep_language_robot.model.loss import pointer_error

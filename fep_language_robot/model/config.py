@@ -25,6 +25,7 @@ CONV_MODES = ('paper', 'fused')
 PRODUCT_DTYPES = ('float32', 'bfloat16', 'auto')
 LR_SCHEDULES = ('constant', 'cosine')
 POINTER_BLOCKS = ('none', 'both', 'base')
+DRIVE_BLOCKS = ('all', 'verb')
 
 
 class ConfigError(ValueError):
@@ -127,6 +128,11 @@ class Config:
     # green``); 'base': pointer 1 the verb's, pointer 0 all of PB; 'none': both read all.  So
     # that a noun seen as a put's object in one composition only cannot move the base pointer
     pointer_blocks: str = 'none'
+    # drive_blocks: with pb_drive and pb_noun_dims k > 0, which of PB the task drive reads:
+    # 'all', or 'verb' (the first pb_dim - k dims): the noun then reaches the layers only
+    # through where the object pointer lands, so that a noun learned with one put (put yellow
+    # on yellow) biases no gate a put on another base never saw
+    drive_blocks: str = 'all'
     # --- loss (equation 31) ---
     w: float = 0.05                  # meta-prior on the KL for steps t >= 2
     w_first: float = 1.0             # KL weight at t = 1 (authors' code: 1; paper silent)
@@ -284,6 +290,12 @@ class Config:
         if self.pointer_blocks != 'none' and not (self.pointers == 2 and self.pb_noun_dims):
             raise ConfigError('pointer_blocks needs pointers: 2 and pb_noun_dims > 0 (the '
                               f'blocks they read), got {self.pointers} and {self.pb_noun_dims}')
+        if self.drive_blocks not in DRIVE_BLOCKS:
+            raise ConfigError(f'drive_blocks must be one of {", ".join(DRIVE_BLOCKS)}, '
+                              f'got {self.drive_blocks!r}')
+        if self.drive_blocks != 'all' and not (self.pb_drive and self.pb_noun_dims):
+            raise ConfigError('drive_blocks needs pb_drive: true and pb_noun_dims > 0, got '
+                              f'{self.pb_drive} and {self.pb_noun_dims}')
         if self.scene_fixed and not self.scene_keypoints:
             raise ConfigError('scene_fixed needs scene_keypoints > 0')
         if self.T < 2:

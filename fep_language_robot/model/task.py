@@ -7,7 +7,8 @@ weights get the fan-in scale of the whole input and PB ~ 0.1 moves the gates by 
 generated joints did not depend on PB at all.  Here each layer gets its own small map from PB
 to its gate biases (fan-in ``pb_dim``), added after the vision gates' normalisation so that the
 norm does not cancel it: a sentence can select what a layer attends to from the first step.
-PB is constant over a sequence, so the biases are computed once per rollout.
+PB is constant over a sequence, so the biases are computed once per rollout.  With
+``cfg.drive_blocks`` 'verb' the drive reads the verb's block of PB alone (``pb_noun_dims``).
 """
 
 from torch import nn
@@ -20,11 +21,13 @@ class TaskDrive(nn.Module):
 
     def __init__(self, cfg):
         super().__init__()
-        self.vision = nn.ModuleList(nn.Linear(cfg.pb_dim, N_GATES * c)
+        self.width = cfg.pb_dim - (cfg.pb_noun_dims if cfg.drive_blocks == 'verb' else 0)
+        self.vision = nn.ModuleList(nn.Linear(self.width, N_GATES * c)
                                     for c in cfg.vision_channels)
-        self.proprio = nn.ModuleList(nn.Linear(cfg.pb_dim, N_GATES * u)
+        self.proprio = nn.ModuleList(nn.Linear(self.width, N_GATES * u)
                                      for u in cfg.proprio_units)
 
     def forward(self, pb):
         """Return (vision biases [(B, 4C, 1, 1)], proprio biases [(B, 4U)])."""
+        pb = pb[:, :self.width]
         return ([m(pb)[:, :, None, None] for m in self.vision], [m(pb) for m in self.proprio])

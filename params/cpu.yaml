@@ -59,6 +59,11 @@
 #   seen as a put's object in one composition cannot move the base pointer: on 8 validation
 #   compositions 44 of 48 plans succeeded against 37 of 48 (docs/experiments.md, "Pointers that
 #   read their word's block of PB"); at 64 pixels the same keys stalled (pointer term 0.33-0.42).
+#   drive_blocks verb: the task drive's gate biases read the verb's block of PB alone, so that
+#   the noun reaches the layers only through where the object pointer lands: on 8 validation
+#   compositions 38 of 48 plans succeeded against 34 of 48, their vis + prop error 0.016 / 0.020
+#   against 0.032 / 0.028, side by side on one machine (docs/experiments.md, "The task drive
+#   without the noun");
 #   epochs 52, the step size on a cosine from epoch 44: at the constant step a loss spike at
 #   epoch 48 took the puts (T 20/32 after 29/32 at 44); from 44 on a cosine, T 32/32 at 48
 #   (docs/shipped.md).
@@ -96,3 +101,4 @@ pointer_weight: 10.0
 pb_dim: 16
 pb_noun_dims: 6
 pointer_blocks: both
+drive_blocks: verb

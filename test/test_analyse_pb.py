@@ -28,6 +28,7 @@ from fep_language_robot.training.table import init_table, sentence_groups
 TINY = {'T': 8, 'vision_channels': [2, 4, 4], 'proprio_units': [16, 8, 8], 'd_dim': 8,
         'z_dim': 3, 'readout_hidden': 8, 'lang_units': 8, 'pb_dim': 4, 'num_threads': 1,
         'pb_noun_dims': 0, 'pointer_blocks': 'none',   # PBs on all dims, set by hand below
+        'drive_blocks': 'all',
         'pb_drive': True, 'obs_ratio': 0.0, 'use_attention': False, 'keypoints': False,
         'keypoints_only': False, 'pb_per_sentence': True, 'compile': False,
         'pointers': 0, 'pointer_weight': 0.0}          # pointers where a test says so

@@ -487,7 +487,7 @@ def test_additive_pbs_stay_a_verb_part_plus_a_noun_part(tmp_path):
     assert torch.allclose(read_checkpoint(str(tmp_path / 'four'))['table']['pb'][4:], pb,
                           atol=1e-5)      # one PB per sentence, whatever pb_per_sentence
     cfg0 = load_config('cpu', dict(TINY, pb_additive=False, pb_noun_dims=0, pb_init_std=1.0,
-                                   batch_size=2))
+                                   drive_blocks='all', batch_size=2))
     train(big, cfg0, str(tmp_path / 'free'), epochs=2, progress=False)
     pb0 = read_checkpoint(str(tmp_path / 'free'))['table']['pb'][:4]
     assert not torch.allclose(pb0[2] - pb0[0], pb0[3] - pb0[1], atol=1e-2)

@@ -4,14 +4,14 @@
 #
 # Sized by measurement on the shared 2-core CPU (torch 2.13 CPU build, 1 thread, load 2-3 from
 # other jobs), `fep bench train --preset cpu --batch 20`:
-#   training: ~0.11-0.14 s per sequence at batch 20 at load 2-3 (0.21 s at load 5; batch 5:
-#   0.19-0.33 s, per-op overhead); an epoch of the shipped data (960 sequences, batch 10,
-#   compile) took 85-190 s on the 2-core AMD EPYCs of 2026-12 at 64 pixels; at the 32 pixels
-#   and batch 20 below 28-31 s, so the 52 epochs about 25 minutes; 1.5 M parameters.
-#   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): ~0.5 s (min
-#   of 6 at load 2; up to 1 s under load), 5-10x the planner goal of 0.1 s: the floor is set by the image-size work of every step
-#   (attention warps at 64x64/40x40, VWM fusion, ~4 convolutions) and its backward, not by the
-#   layer sizes (vision [2, 2, 2] / proprio [16, 16, 16] is only ~1.3x faster).
+#   training at 32 pixels, batch 20, compile: 0.030 s a sequence on a 2-core AMD EPYC with
+#   AVX-512, 0.042-0.054 on one with AVX2 only (eager 0.05-0.065); an epoch of the shipped data
+#   (960 sequences) 28-31 s there, 40-77 s here with another job on the other core, so the 52
+#   epochs 24-42 minutes; 0.64 M parameters (docs/benchmarks.md).
+#   planning iteration (5 samples, 49 steps, forward + backward, weights frozen): 0.71-0.80 s
+#   on the AVX2 EPYC, 4 iterations a plan (`fep bench plan`): the floor is set by the work of
+#   every step on the frames (working-memory warps and fusion, ~4 convolutions) and its
+#   backward, not by the layer sizes.
 # Choices against the paper preset, each measured:
 #   conv_mode fused: one conv per ConvLSTM layer instead of three (17% faster per step);
 #   kernel 3 / deconv 4 instead of 5 / 6; 4/8/8 maps, LSTMs 64/64/32, d 64, z 10;

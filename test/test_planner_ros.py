@@ -501,6 +501,10 @@ def test_a_new_action_goal_preempts_the_running_one(checkpoint):
         # Planned next, after the first had stopped: its iterations all came after that.
         assert [f.iteration for f in planning(second_fb)] == list(range(1, 7))
         assert min(t for t, f in second_fb if f.phase == 'planning') > first_end - 0.5
+        # The status topic is not ordered with the action's result: wait for its 'done'.
+        ros.spin_until(lambda: any(s['goal_id'] == r2.goal_id and s['state'] == 'done'
+                                   for s in ros.statuses('/planner/status')), 5,
+                       'the second goal\'s done status')
         by_id = {}
         for s in ros.statuses('/planner/status'):
             by_id.setdefault(s['goal_id'], []).append(s['state'])

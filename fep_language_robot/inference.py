@@ -64,9 +64,10 @@ trained sentence's PB, or an unlearned one's composed PB) keeps the noun's block
 through the PB-only fit, the plan and its replans: only the verb's block and A are fitted.  The
 sentence names its noun, and the table holds that noun's part as every trained sentence with it
 learned it; the fit would only move the object pointer off it (put yellow on green: onto blue).
-On the shipped checkpoint, the held-out compositions 41/48 either way, their vp error 0.019 /
-0.017 against 0.027 / 0.029 and their descriptions 44/48 against 42/48, the learned sentences
-unchanged (docs/experiments.md).  A description by PB inference (``'pb'``) fits all of PB.
+On the checkpoint shipped 2026-12-23, the held-out compositions 41/48 either way, their vp
+error 0.019 / 0.017 against 0.027 / 0.029 and their descriptions 44/48 against 42/48, the
+learned sentences unchanged (docs/experiments.md).  A description by PB inference (``'pb'``)
+fits all of PB.
 
 Stopping (``patience``): a sequence stops once its best loss has not improved by more than
 ``tol`` (relative) for ``patience`` iterations in a row (its best is kept; the loop ends when

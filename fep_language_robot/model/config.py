@@ -92,8 +92,9 @@ class Config:
     # [V[verb], N[noun]] with the noun on the last k (training/table.py): additive PBs of 10
     # dims cannot hold A1's 8 verb parts and 5 noun parts apart (7 + 4 contrasts), and the
     # shipped model's nouns lie in its verbs' span as far as random parts would
-    # (`fep analyse pb`, noun_in_verb_span).  0: both on every dim.  Measured worse on the
-    # validation compositions (docs/experiments.md): kept for experiments, off in the presets.
+    # (`fep analyse pb`, noun_in_verb_span).  0: both on every dim.  At 64 pixels measured
+    # worse on the validation compositions; at 32, with pointers reading their word's block
+    # (pointer_blocks), better: the `cpu` preset has 6 of 16 (docs/experiments.md).
     pb_noun_dims: int = 0
     # keypoints: each proprioceptive layer also reads the soft-argmax (x, y) of every channel of
     # its visual layer (model/keypoints.py), a smooth code of where things are.
